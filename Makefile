@@ -1,0 +1,48 @@
+# slscan: `make demo` and `make test` set everything up on a fresh Debian machine with Python 3.11
+# (a virtual environment in .venv, the package and its dependencies, and, when run as root,
+# Debian's libllvm19 for Mitsuba's fast LLVM variant), then run the demo / the test suite.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.slscan-installed
+APT_PACKAGES := libllvm19
+
+.PHONY: demo test bench lint format system-deps clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+# Debian packages the tests and the demo need beyond pip; installed only when running as root.
+system-deps:
+	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	  missing=""; \
+	  for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	  if [ -n "$$missing" ]; then \
+	    echo "installing Debian packages:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	  fi; \
+	fi
+
+demo: system-deps $(STAMP)
+	$(BIN)/slscan demo --out demo-out
+
+test: system-deps $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: system-deps $(STAMP)
+	$(BIN)/python benchmarks/run.py
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) demo-out benchmarks/out .pytest_cache .ruff_cache *.egg-info

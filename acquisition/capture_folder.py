@@ -1,0 +1,232 @@
+"""Capture folders: what a real or simulated capture writes, and how it is read back.
+
+Layout::
+
+    DIR/capture.json        manifest (format version, codec and parameters, frames in order,
+                            camera settings, timestamps, rig file, completeness)
+    DIR/frame_000.png ...   one PNG (8- or 16-bit) per pattern, in manifest order
+    DIR/rig.yml             the rig, when known
+    DIR/ground_truth.npz    exact ground truth, for simulated captures
+
+Every frame is written to a temporary name and renamed, and the manifest is rewritten the same
+way after each frame, so a capture interrupted at any point keeps every frame it wrote and
+:class:`CaptureWriter` resumes it where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+MANIFEST = "capture.json"
+FORMAT = "slscan-capture"
+FORMAT_VERSION = 1
+
+
+class CaptureError(ValueError):
+    """A capture folder that is missing, incomplete or inconsistent."""
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.part")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    tmp.replace(path)
+
+
+def frame_filename(index: int) -> str:
+    return f"frame_{index:03d}.png"
+
+
+class CaptureWriter:
+    """Writes a capture folder frame by frame, crash-safe and resumable.
+
+    Args:
+        folder: the capture folder (created if absent).
+        codec: codec name; params: its parameters; pattern_names: one name per frame.
+        camera: camera settings to record (e.g. source, exposure, bit depth).
+        resume: continue an existing capture of the same codec and parameters, keeping its
+            frames; without it an existing manifest is an error (nothing is overwritten).
+    """
+
+    def __init__(
+        self,
+        folder: str | Path,
+        codec: str,
+        params: dict[str, Any],
+        pattern_names: list[str],
+        camera: dict[str, Any] | None = None,
+        resume: bool = False,
+    ) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        manifest_path = self.folder / MANIFEST
+        fresh = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "codec": {"name": codec, "params": params},
+            "frames": [
+                {"file": frame_filename(i), "pattern": name, "timestamp": None}
+                for i, name in enumerate(pattern_names)
+            ],
+            "camera": camera or {},
+            "rig": None,
+            "ground_truth": None,
+            "complete": False,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+        if manifest_path.exists():
+            if not resume:
+                raise CaptureError(
+                    f"{self.folder} already holds a capture; choose another folder or resume it"
+                )
+            old = _read_manifest(self.folder)
+            if old["codec"] != fresh["codec"] or len(old["frames"]) != len(pattern_names):
+                raise CaptureError(
+                    f"cannot resume {self.folder}: it was captured with codec "
+                    f"{old['codec']['name']} {old['codec']['params']}, not {codec} {params}"
+                )
+            self.manifest = old
+        else:
+            self.manifest = fresh
+            self._save_manifest()
+
+    def _save_manifest(self) -> None:
+        data = json.dumps(self.manifest, indent=1).encode()
+        _atomic_write_bytes(self.folder / MANIFEST, data)
+
+    def missing_frames(self) -> list[int]:
+        """Indices of frames not yet written (all of them for a new capture)."""
+        return [
+            i
+            for i, f in enumerate(self.manifest["frames"])
+            if f["timestamp"] is None or not (self.folder / f["file"]).is_file()
+        ]
+
+    def write_frame(self, index: int, image: np.ndarray, timestamp: float | None = None) -> None:
+        """Store frame ``index`` (uint8 or uint16, ``H×W`` or ``H×W×3`` RGB) as PNG."""
+        img = np.asarray(image)
+        if img.dtype not in (np.uint8, np.uint16):
+            raise CaptureError(f"frame {index}: images must be uint8 or uint16, got {img.dtype}")
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+        entry = self.manifest["frames"][index]
+        ok, buf = cv2.imencode(".png", img)
+        if not ok:
+            raise CaptureError(f"frame {index}: PNG encoding failed")
+        _atomic_write_bytes(self.folder / entry["file"], buf.tobytes())
+        entry["timestamp"] = time.time() if timestamp is None else float(timestamp)
+        self._save_manifest()
+
+    def set_rig(self, filename: str) -> None:
+        self.manifest["rig"] = filename
+        self._save_manifest()
+
+    def set_ground_truth(self, filename: str) -> None:
+        self.manifest["ground_truth"] = filename
+        self._save_manifest()
+
+    def finish(self) -> None:
+        missing = self.missing_frames()
+        if missing:
+            raise CaptureError(f"capture {self.folder} still lacks frames {missing}")
+        self.manifest["complete"] = True
+        self._save_manifest()
+
+
+def _read_manifest(folder: Path) -> dict[str, Any]:
+    path = folder / MANIFEST
+    if not folder.is_dir():
+        raise CaptureError(f"capture folder not found: {folder}")
+    if not path.is_file():
+        raise CaptureError(f"{folder} is not a capture folder: no {MANIFEST}")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CaptureError(f"{path} is not valid JSON: {exc}") from None
+    if manifest.get("format") != FORMAT:
+        raise CaptureError(f"{path} is not an slscan capture manifest")
+    if manifest.get("format_version", 0) > FORMAT_VERSION:
+        raise CaptureError(
+            f"{path} has format version {manifest['format_version']}; this "
+            f"slscan reads up to {FORMAT_VERSION}: upgrade slscan"
+        )
+    for key in ("codec", "frames"):
+        if key not in manifest:
+            raise CaptureError(f"{path} has no '{key}'")
+    return manifest
+
+
+@dataclass
+class Capture:
+    """A capture folder read back: its manifest and frames in order."""
+
+    folder: Path
+    manifest: dict[str, Any]
+    frames: list[np.ndarray]
+
+    @property
+    def codec_name(self) -> str:
+        return self.manifest["codec"]["name"]
+
+    @property
+    def codec_params(self) -> dict[str, Any]:
+        return dict(self.manifest["codec"].get("params", {}))
+
+    @property
+    def rig_path(self) -> Path | None:
+        rig = self.manifest.get("rig")
+        return self.folder / rig if rig else None
+
+    @property
+    def ground_truth_path(self) -> Path | None:
+        gt = self.manifest.get("ground_truth")
+        return self.folder / gt if gt else None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        h, w = self.frames[0].shape[:2]
+        return w, h
+
+
+def read_capture(folder: str | Path) -> Capture:
+    """Read and check a capture folder.
+
+    Raises:
+        CaptureError: no manifest, an incomplete capture, a missing or unreadable frame, or
+            frames of mixed sizes, each naming the frame and the file.
+    """
+    folder = Path(folder)
+    manifest = _read_manifest(folder)
+    entries = manifest["frames"]
+    if not entries:
+        raise CaptureError(f"capture {folder} lists no frames")
+    frames: list[np.ndarray] = []
+    for i, entry in enumerate(entries):
+        path = folder / entry["file"]
+        label = f"frame {i} ({entry.get('pattern', '?')})"
+        if not path.is_file():
+            hint = "" if manifest.get("complete") else " (the capture is incomplete: resume it)"
+            raise CaptureError(f"capture {folder}: {label} is missing: {path.name}{hint}")
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise CaptureError(f"capture {folder}: {label} cannot be read as an image: {path.name}")
+        if img.ndim == 3:
+            img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+        if frames and img.shape[:2] != frames[0].shape[:2]:
+            h0, w0 = frames[0].shape[:2]
+            raise CaptureError(
+                f"capture {folder}: {label} ({path.name}) is {img.shape[1]}x{img.shape[0]} but "
+                f"frame 0 is {w0}x{h0}; all frames must have the same size"
+            )
+        frames.append(img)
+    return Capture(folder, manifest, frames)

@@ -1,0 +1,34 @@
+"""Pattern codecs: each family's generator and decoder side by side.
+
+``make_codec(name, **params)`` builds a codec from its command-line / manifest name.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .correspondence import Correspondence
+from .frames import FrameError
+from .gray import GrayCode
+
+CODECS: dict[str, type] = {"gray": GrayCode}
+
+
+class CodecError(ValueError):
+    """An unknown codec name or invalid codec parameters."""
+
+
+def make_codec(name: str, **params: Any) -> GrayCode:
+    """The codec called ``name`` with ``params`` (as stored in a capture manifest)."""
+    cls = CODECS.get(name)
+    if cls is None:
+        raise CodecError(f"unknown codec {name!r}; known codecs: {', '.join(sorted(CODECS))}")
+    try:
+        return cls(**params)
+    except TypeError as exc:
+        raise CodecError(f"invalid parameters for codec {name!r}: {exc}") from None
+    except ValueError as exc:
+        raise CodecError(f"invalid parameters for codec {name!r}: {exc}") from None
+
+
+__all__ = ["CODECS", "CodecError", "Correspondence", "FrameError", "GrayCode", "make_codec"]

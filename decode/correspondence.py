@@ -1,0 +1,72 @@
+"""The decoder output: camera pixel → projector coordinates."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class Correspondence:
+    """Per camera pixel: projector column ``u`` and row ``v`` (sub-pixel floats in projector
+    pixels, NaN where invalid or not encoded), a validity mask, a confidence and the texture.
+
+    Attributes:
+        u, v: ``H×W`` float32 projector coordinates; an axis the codec does not encode is all
+            NaN.
+        mask: ``H×W`` bool, True where the pixel decoded.
+        confidence: ``H×W`` float32 in [0, 1]; its meaning is codec-specific and documented by
+            the codec (for Gray code: the weakest bit's pattern/inverse margin over the
+            white-black contrast). 0 where invalid.
+        white, black: ``H×W`` float32 fully lit and unlit images in [0, 1] (texture, shadow
+            evidence); None when the codec has none.
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    mask: np.ndarray
+    confidence: np.ndarray
+    white: np.ndarray | None = None
+    black: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.mask.shape  # type: ignore[return-value]
+
+    @property
+    def has_u(self) -> bool:
+        return bool(np.any(np.isfinite(self.u)))
+
+    @property
+    def has_v(self) -> bool:
+        return bool(np.any(np.isfinite(self.v)))
+
+    def save(self, path: str | Path) -> None:
+        """Write an ``.npz`` with arrays ``u``, ``v``, ``mask``, ``confidence`` (and ``white``,
+        ``black`` when present)."""
+        arrays = {"u": self.u, "v": self.v, "mask": self.mask, "confidence": self.confidence}
+        if self.white is not None:
+            arrays["white"] = self.white
+        if self.black is not None:
+            arrays["black"] = self.black
+        np.savez_compressed(path, **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Correspondence:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"correspondence file not found: {path}")
+        with np.load(path) as z:
+            missing = [k for k in ("u", "v", "mask", "confidence") if k not in z]
+            if missing:
+                raise ValueError(f"{path} is not a correspondence file: no {', '.join(missing)}")
+            return cls(
+                u=z["u"],
+                v=z["v"],
+                mask=z["mask"].astype(bool),
+                confidence=z["confidence"],
+                white=z["white"] if "white" in z else None,
+                black=z["black"] if "black" in z else None,
+            )

@@ -1,0 +1,59 @@
+"""Checking and normalising captured frames before any codec looks at them."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+
+class FrameError(ValueError):
+    """The frames of a capture cannot be decoded (wrong count, sizes, type, no signal)."""
+
+
+def full_scale(dtype: np.dtype) -> float:
+    """The value of full white for an image dtype (float images are taken to be in [0, 1])."""
+    if dtype == np.uint8:
+        return 255.0
+    if dtype == np.uint16:
+        return 65535.0
+    if np.issubdtype(dtype, np.floating):
+        return 1.0
+    raise FrameError(f"unsupported image type {dtype}; use uint8, uint16 or float32")
+
+
+def to_float_stack(frames: Sequence[np.ndarray] | np.ndarray, expected: int) -> np.ndarray:
+    """Validate ``expected`` frames and return them as a float32 ``N×H×W`` stack in [0, 1].
+
+    Colour frames (``H×W×3``) are converted to grey by their channel mean.
+
+    Raises:
+        FrameError: wrong number of frames, mixed sizes or types, or an unsupported type.
+    """
+    n = len(frames)
+    if n != expected:
+        raise FrameError(f"expected {expected} frames for this codec, got {n}")
+    if n == 0:
+        raise FrameError("no frames")
+    first = np.asarray(frames[0])
+    shape, dtype = first.shape[:2], first.dtype
+    for i, f in enumerate(frames):
+        f = np.asarray(f)
+        if f.ndim not in (2, 3) or (f.ndim == 3 and f.shape[2] not in (1, 3)):
+            raise FrameError(f"frame {i} has shape {f.shape}; expected H×W or H×W×3")
+        if f.shape[:2] != shape:
+            raise FrameError(
+                f"frame {i} is {f.shape[1]}x{f.shape[0]} but frame 0 is {shape[1]}x{shape[0]}; "
+                "all frames of a capture must have the same size"
+            )
+        if f.dtype != dtype:
+            raise FrameError(f"frame {i} is {f.dtype} but frame 0 is {dtype}")
+    scale = np.float32(1.0 / full_scale(dtype))
+    out = np.empty((n, *shape), dtype=np.float32)
+    for i, f in enumerate(frames):
+        f = np.asarray(f)
+        if f.ndim == 3:
+            np.multiply(f.mean(axis=2, dtype=np.float32), scale, out=out[i])
+        else:
+            np.multiply(f, scale, out=out[i], dtype=np.float32)
+    return out

@@ -1,0 +1,188 @@
+"""Gray-code structured light with inverse patterns.
+
+Frame order (also the order of :meth:`GrayCode.pattern_names`): ``white``, ``black``, then for
+each encoded axis (columns, then rows) and each bit from the most significant down, the
+pattern followed by its inverse. A 1280×800 projector has 11 column and 10 row bits:
+2 + 2·21 = 44 frames.
+
+Decoding compares each pattern with its inverse, which cancels albedo, ambient light and any
+monotonic camera or projector response. The margin of a bit is |pattern − inverse| over the
+pixel's white − black contrast: about 1 for a clean bit, lower where a stripe edge crosses the
+pixel. A pixel is valid when its contrast is at least ``min_contrast`` and, per axis, at most one
+bit is *partial* (margin below ``edge_margin``), and that bit is the one that separates the
+decoded value from a neighbouring value. A clean pixel, whose footprint (under one projector
+pixel at the default rig) straddles at most one stripe edge per axis, passes. A mixed pixel at
+a depth discontinuity, which sums two unrelated codes, fails on every bit where they differ and
+is rejected instead of decoding to a value that belongs to neither surface.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .correspondence import Correspondence
+from .frames import FrameError, to_float_stack
+
+AXES = ("both", "columns", "rows")
+
+
+def n_bits(size: int) -> int:
+    """Bits needed to code ``size`` distinct stripes."""
+    return max(1, int(np.ceil(np.log2(size))))
+
+
+def gray_encode(values: np.ndarray) -> np.ndarray:
+    return values ^ (values >> 1)
+
+
+def gray_decode(codes: np.ndarray, bits: int) -> np.ndarray:
+    """Inverse of :func:`gray_encode` for ``bits``-bit codes (a prefix XOR, bit-parallel)."""
+    values = codes.copy()
+    shift = 1
+    while shift < bits:
+        values ^= values >> shift
+        shift <<= 1
+    return values
+
+
+@dataclass(frozen=True)
+class GrayCode:
+    """Gray-code codec for a ``width×height`` projector.
+
+    Attributes:
+        width, height: projector resolution in pixels.
+        axes: ``both`` (columns and rows), ``columns`` or ``rows``.
+        min_contrast: minimum white−black difference, as a fraction of full scale, for a pixel
+            to count as lit by the projector.
+        edge_margin: a bit whose |pattern − inverse| is below this fraction of the pixel's
+            white−black contrast is partial (a stripe edge inside the pixel, or mixed light).
+    """
+
+    width: int
+    height: int
+    axes: str = "both"
+    min_contrast: float = 0.02
+    edge_margin: float = 0.3
+
+    name = "gray"
+
+    def __post_init__(self) -> None:
+        if self.width < 2 or self.height < 2:
+            raise ValueError(f"projector size must be at least 2x2, got {self.width}x{self.height}")
+        if self.axes not in AXES:
+            raise ValueError(f"axes must be one of {AXES}, got {self.axes!r}")
+        if not 0 < self.min_contrast < 1 or not 0 <= self.edge_margin < 1:
+            raise ValueError("min_contrast must lie in (0, 1) and edge_margin in [0, 1)")
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def column_bits(self) -> int:
+        return n_bits(self.width) if self.axes in ("both", "columns") else 0
+
+    @property
+    def row_bits(self) -> int:
+        return n_bits(self.height) if self.axes in ("both", "rows") else 0
+
+    @property
+    def frame_count(self) -> int:
+        return 2 + 2 * (self.column_bits + self.row_bits)
+
+    def params(self) -> dict:
+        """Parameters as stored in a capture manifest (``GrayCode(**params)`` rebuilds it)."""
+        return {
+            "width": self.width,
+            "height": self.height,
+            "axes": self.axes,
+            "min_contrast": self.min_contrast,
+            "edge_margin": self.edge_margin,
+        }
+
+    def pattern_names(self) -> list[str]:
+        names = ["white", "black"]
+        for axis, bits in (("col", self.column_bits), ("row", self.row_bits)):
+            for b in range(bits - 1, -1, -1):
+                names += [f"{axis}_bit{b:02d}", f"{axis}_bit{b:02d}_inv"]
+        return names
+
+    # ------------------------------------------------------------------ generator
+    def patterns(self) -> list[np.ndarray]:
+        """The projector images, uint8 ``height×width``, in frame order."""
+        out = [
+            np.full((self.height, self.width), 255, np.uint8),
+            np.zeros((self.height, self.width), np.uint8),
+        ]
+        for bits, size, along_x in (
+            (self.column_bits, self.width, True),
+            (self.row_bits, self.height, False),
+        ):
+            codes = gray_encode(np.arange(size))
+            for b in range(bits - 1, -1, -1):
+                stripe = (((codes >> b) & 1) * 255).astype(np.uint8)
+                img = (
+                    np.broadcast_to(stripe[None, :], (self.height, self.width))
+                    if along_x
+                    else np.broadcast_to(stripe[:, None], (self.height, self.width))
+                )
+                out += [np.ascontiguousarray(img), 255 - img]
+        return out
+
+    # ------------------------------------------------------------------ decoder
+    def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+        """Decode a capture (frames in :meth:`pattern_names` order, uint8/uint16/float).
+
+        Returns integer-valued ``u``/``v`` (the centre of the decoded projector pixel) and
+        ``confidence``: the weakest bit's margin, in [0, 1] (near 0 for a pixel on a stripe
+        edge, 1 for a pixel well inside a stripe).
+
+        Raises:
+            FrameError: wrong frame count or sizes, or no pixel with projector contrast.
+        """
+        stack = to_float_stack(frames, self.frame_count)
+        white, black = stack[0], stack[1]
+        contrast = white - black
+        lit = contrast >= self.min_contrast
+        if not np.any(lit):
+            raise FrameError(
+                f"no pixel has white-black contrast above {self.min_contrast:.0%} of full scale "
+                f"(largest is {float(contrast.max()):.1%}): the capture is black or the "
+                "projector was not seen; check exposure, projector and frame order"
+            )
+        inv_contrast = np.where(lit, 1.0 / np.where(lit, contrast, 1.0), 0.0).astype(np.float32)
+        mask = lit.copy()
+        confidence = np.ones_like(contrast)
+        results = []
+        k = 2
+        for bits, size in ((self.column_bits, self.width), (self.row_bits, self.height)):
+            if bits == 0:
+                results.append(np.full(contrast.shape, np.nan, np.float32))
+                continue
+            code = np.zeros(contrast.shape, dtype=np.int32)
+            partial = np.zeros(contrast.shape, dtype=np.int8)
+            partial_bit = np.zeros(contrast.shape, dtype=np.int32)  # 1 << b of a partial bit
+            for b in range(bits - 1, -1, -1):
+                diff = stack[k] - stack[k + 1]
+                k += 2
+                code |= (diff > 0).astype(np.int32) << b
+                margin = np.abs(diff) * inv_contrast
+                weak = margin < self.edge_margin
+                partial += weak
+                partial_bit |= weak.astype(np.int32) << b
+                np.minimum(confidence, margin, out=confidence)
+            value = gray_decode(code, bits)
+            # The partial bit must be the one Gray code flips between value and value ± 1.
+            to_next = gray_encode(value + 1) ^ code
+            to_prev = np.where(value > 0, gray_encode(np.maximum(value - 1, 0)) ^ code, 0)
+            edge_ok = (partial == 0) | (
+                (partial == 1) & ((partial_bit == to_next) | (partial_bit == to_prev))
+            )
+            mask &= edge_ok & (value < size)
+            results.append(value.astype(np.float32))
+        u, v = results
+        u[~mask] = np.nan
+        v[~mask] = np.nan
+        confidence = np.clip(confidence, 0, 1)
+        confidence[~mask] = 0
+        return Correspondence(u=u, v=v, mask=mask, confidence=confidence, white=white, black=black)

@@ -1,0 +1,291 @@
+"""The ``slscan`` command line: a thin layer over the library's jobs."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+
+from ..acquisition.capture_folder import CaptureError, read_capture
+from ..decode import CodecError
+from ..decode.frames import FrameError
+from ..decode.gray import GrayCode
+from ..simulate.radiometry import ProjectorResponse, SensorModel
+from ..simulate.renderer import RenderSettings
+from ..simulate.scene import Scene, SceneError
+from ..triangulate.ply import PlyError
+from ..triangulate.rig import Rig, RigFileError, default_rig
+from ..triangulate.triangulation import TriangulationError
+
+# Bad input raises one of these (all ValueErrors) with a message that names the problem; the
+# command prints it on one line instead of a traceback.
+USER_ERRORS = (
+    CaptureError,
+    CodecError,
+    FrameError,
+    RigFileError,
+    SceneError,
+    PlyError,
+    TriangulationError,
+    ValueError,
+    FileNotFoundError,
+)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected WIDTHxHEIGHT, e.g. 1280x800, got {text!r}"
+        ) from None
+    if w < 2 or h < 2:
+        raise argparse.ArgumentTypeError(f"size must be at least 2x2, got {text!r}")
+    return w, h
+
+
+def _gray_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--axes",
+        choices=["both", "columns", "rows"],
+        default="both",
+        help="which projector axes to encode (default both)",
+    )
+    p.add_argument(
+        "--min-contrast",
+        type=float,
+        default=0.02,
+        help="minimum white-black contrast, fraction of full scale (default 0.02)",
+    )
+    p.add_argument(
+        "--edge-margin",
+        type=float,
+        default=0.3,
+        help="pattern/inverse margin, as a fraction of the pixel's contrast, below "
+        "which a bit counts as a stripe edge (at most one per axis; default "
+        "0.3)",
+    )
+
+
+def _make_gray(args: argparse.Namespace, size: tuple[int, int]) -> GrayCode:
+    try:
+        return GrayCode(
+            size[0],
+            size[1],
+            axes=args.axes,
+            min_contrast=args.min_contrast,
+            edge_margin=args.edge_margin,
+        )
+    except ValueError as exc:
+        raise CodecError(str(exc)) from None
+
+
+# ---------------------------------------------------------------------- subcommands
+def cmd_rig_default(args: argparse.Namespace) -> None:
+    default_rig().save(args.out)
+    print(f"wrote {args.out}")
+
+
+def cmd_patterns_gray(args: argparse.Namespace) -> None:
+    codec = _make_gray(args, args.projector)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for i, (name, img) in enumerate(zip(codec.pattern_names(), codec.patterns(), strict=True)):
+        cv2.imwrite(str(out / f"pattern_{i:03d}_{name}.png"), img)
+    print(f"wrote {codec.frame_count} Gray-code patterns for {codec.width}x{codec.height} to {out}")
+
+
+def cmd_simulate(args: argparse.Namespace) -> None:
+    from .jobs import simulate_capture
+
+    rig = Rig.load(args.rig) if args.rig else default_rig()
+    scene = Scene.load(args.scene)
+    codec = _make_gray(args, rig.projector.size)
+    settings = RenderSettings(
+        light=args.light,
+        method=args.method,
+        samples_per_axis=args.samples,
+        global_spp=args.spp,
+        seed=args.seed,
+        projector=ProjectorResponse(gamma=args.gamma, black_level=args.black_level),
+        sensor=SensorModel(
+            exposure=args.exposure,
+            read_noise=args.read_noise,
+            bits=args.bits,
+            full_well=args.full_well,
+        ),
+    )
+    out = simulate_capture(
+        scene, rig, codec, args.out, settings, show_progress=True, resume=args.resume
+    )
+    print(f"wrote capture {out} ({codec.frame_count} frames, ground truth, rig)")
+
+
+def cmd_decode(args: argparse.Namespace) -> None:
+    from .jobs import decode_capture
+    from .pictures import save_map
+
+    capture = read_capture(args.capture)
+    corr = decode_capture(capture)
+    corr.save(args.out)
+    print(
+        f"decoded {int(corr.mask.sum())} of {corr.mask.size} pixels "
+        f"({corr.mask.mean():.1%}); wrote {args.out}"
+    )
+    if args.pictures:
+        stem = Path(args.out).with_suffix("")
+        for axis in ("u", "v"):
+            values = getattr(corr, axis)
+            if getattr(corr, f"has_{axis}"):
+                save_map(f"{stem}_{axis}.png", values, corr.mask, f"projector {axis}", "px")
+        save_map(f"{stem}_confidence.png", corr.confidence, corr.mask, "confidence", "", 0, 1)
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> None:
+    from .jobs import reconstruct
+
+    rangemap, _, _ = reconstruct(args.capture, args.rig, args.method)
+    rangemap.save_ply(args.out, mesh=args.mesh)
+    kind = "mesh" if args.mesh else "point cloud"
+    print(f"wrote {kind} {args.out} with {rangemap.count} points")
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from .demo import format_summary, run_demo
+
+    summary = run_demo(args.out, camera_scale=args.camera_scale, seed=args.seed)
+    print(format_summary(summary, Path(args.out)))
+
+
+# ---------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="slscan",
+        description="Structured-light 3D scanning with a projector and a camera "
+        "(and a Mitsuba-rendered virtual rig).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p_rig = sub.add_parser("rig", help="rig files")
+    rig_sub = p_rig.add_subparsers(dest="rig_command", required=True, metavar="ACTION")
+    p = rig_sub.add_parser("default", help="write the built-in virtual rig (OpenCV YAML)")
+    p.add_argument("--out", default="rig.yml", help="output file (default rig.yml)")
+    p.set_defaults(func=cmd_rig_default)
+
+    p_pat = sub.add_parser("patterns", help="write a codec's projector patterns as PNG")
+    pat_sub = p_pat.add_subparsers(dest="family", required=True, metavar="FAMILY")
+    p = pat_sub.add_parser("gray", help="Gray code with inverse patterns")
+    p.add_argument(
+        "--projector",
+        type=_size,
+        default=(1280, 800),
+        help="projector resolution WIDTHxHEIGHT (default 1280x800)",
+    )
+    p.add_argument("--out", required=True, help="output folder")
+    _gray_options(p)
+    p.set_defaults(func=cmd_patterns_gray)
+
+    p = sub.add_parser("simulate", help="render a capture folder through the virtual rig")
+    p.add_argument("--scene", required=True, help="scene description (JSON, see README)")
+    p.add_argument("--rig", help="rig file (default: the built-in rig)")
+    p.add_argument("--codec", choices=["gray"], default="gray", help="pattern family")
+    p.add_argument("--out", required=True, help="capture folder to write")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted capture in --out, keeping its frames",
+    )
+    p.add_argument(
+        "--light",
+        choices=["direct", "global"],
+        default="direct",
+        help="direct light or global illumination with interreflections",
+    )
+    p.add_argument(
+        "--method",
+        choices=["transport", "mitsuba"],
+        default="transport",
+        help="direct light: precomputed light transport (fast, exact) or a full "
+        "Mitsuba render per frame",
+    )
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=3,
+        help="n for n×n samples per pixel in direct light (odd, default 3)",
+    )
+    p.add_argument("--spp", type=int, default=64, help="samples per pixel, global light")
+    p.add_argument("--gamma", type=float, default=2.2, help="projector gamma (default 2.2)")
+    p.add_argument(
+        "--black-level",
+        type=float,
+        default=0.002,
+        help="projector black level, fraction of white (default 0.002)",
+    )
+    p.add_argument(
+        "--exposure",
+        type=float,
+        default=0.7,
+        help="fraction of full well reached by a white surface at 500 mm",
+    )
+    p.add_argument("--read-noise", type=float, default=5.0, help="electrons RMS (default 5)")
+    p.add_argument("--full-well", type=float, default=10000.0, help="electrons (default 1e4)")
+    p.add_argument(
+        "--bits", type=int, default=8, choices=[8, 10, 12, 14, 16], help="ADC bit depth (default 8)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    _gray_options(p)
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("decode", help="decode a capture folder to a correspondence .npz")
+    p.add_argument("capture", help="capture folder")
+    p.add_argument("--out", required=True, help="output .npz (u, v, mask, confidence)")
+    p.add_argument("--pictures", action="store_true", help="also write PNGs of the maps")
+    p.set_defaults(func=cmd_decode)
+
+    p = sub.add_parser("reconstruct", help="decode and triangulate a capture to PLY")
+    p.add_argument("capture", help="capture folder")
+    p.add_argument("--rig", help="rig file (default: the capture's rig.yml)")
+    p.add_argument("--out", required=True, help="output .ply")
+    p.add_argument(
+        "--mesh",
+        action="store_true",
+        help="write a mesh of the pixel grid instead of a point cloud",
+    )
+    p.add_argument(
+        "--method",
+        choices=["auto", "ray-ray", "ray-plane"],
+        default="auto",
+        help="triangulation (default: ray-ray when rows are decoded)",
+    )
+    p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("demo", help="synthetic scan of the built-in bunny scene, end to end")
+    p.add_argument("--out", default="demo-out", help="output folder (default demo-out)")
+    p.add_argument(
+        "--camera-scale",
+        type=float,
+        default=1.0,
+        help="camera resolution factor (default 1 = 1280x1024)",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status (2 for bad input, with a one-line message)."""
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except USER_ERRORS as exc:
+        print(f"slscan: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

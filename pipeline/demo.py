@@ -1,0 +1,123 @@
+"""``slscan demo``: a synthetic scan of the built-in bunny scene, end to end, with pictures."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..decode.gray import GrayCode
+from ..simulate.renderer import RenderSettings
+from ..simulate.scene import default_scene
+from ..simulate.variant import mitsuba
+from ..triangulate.rig import default_rig
+from .evaluation import depth_error, score_correspondence, score_depth
+from .jobs import load_ground_truth, reconstruct, simulate_capture
+from .pictures import save_map, save_montage
+
+
+def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int = 0) -> dict:
+    """Render the bunny scene through the default rig with Gray code, decode, triangulate,
+    and write PLYs, pictures and an accuracy summary into ``out``.
+
+    Args:
+        camera_scale: camera resolution factor (1.0 = 1280×1024; tests use less).
+
+    Returns:
+        The summary (also written to ``out/summary.json``).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rig = default_rig()
+    if camera_scale != 1.0:
+        rig = rig.with_camera(rig.camera.scaled(camera_scale))
+    codec = GrayCode(*rig.projector.size)
+    capture_dir = out / "capture"
+    timings = {}
+    t0 = time.perf_counter()
+    mi = mitsuba()
+    simulate_capture(
+        default_scene(),
+        rig,
+        codec,
+        capture_dir,
+        RenderSettings(seed=seed),
+        show_progress=True,
+        resume=(capture_dir / "capture.json").exists(),
+    )
+    timings["render_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    rangemap, corr, capture = reconstruct(capture_dir)
+    timings["decode_triangulate_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rangemap.save_ply(out / "scan.ply")
+    rangemap.save_ply(out / "scan_mesh.ply", mesh=True)
+    timings["ply_s"] = time.perf_counter() - t0
+
+    gt = load_ground_truth(capture)
+    assert gt is not None
+    dscore = score_correspondence(corr, gt)
+    zscore = score_depth(rangemap, gt)
+
+    names = codec.pattern_names()
+    picks = [0, 1, 2, 3, 8, 20, 22, 23, 30, 42]
+    save_montage(
+        out / "captures.png",
+        [capture.frames[i] for i in picks],
+        [names[i] for i in picks],
+        columns=5,
+    )
+    save_map(
+        out / "decoded_u.png", corr.u, corr.mask, "projector column u", "px", 0, rig.projector.width
+    )
+    save_map(
+        out / "decoded_v.png", corr.v, corr.mask, "projector row v", "px", 0, rig.projector.height
+    )
+    save_map(out / "depth.png", rangemap.depth, rangemap.mask, "depth z", "mm")
+    err = depth_error(rangemap, gt)
+    save_map(
+        out / "depth_error.png",
+        err,
+        np.isfinite(err),
+        "depth error vs ground truth",
+        "mm",
+        -1.0,
+        1.0,
+        cv2.COLORMAP_JET,
+    )
+
+    summary = {
+        "mitsuba_variant": mi.variant(),
+        "camera": f"{rig.camera.width}x{rig.camera.height}",
+        "projector": f"{rig.projector.width}x{rig.projector.height}",
+        "frames": codec.frame_count,
+        "decode": dscore.as_dict(),
+        "depth_mm": zscore.as_dict(),
+        "points": rangemap.count,
+        "timings_s": timings,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def format_summary(summary: dict, out: Path) -> str:
+    d, z, t = summary["decode"], summary["depth_mm"], summary["timings_s"]
+    return "\n".join(
+        [
+            f"slscan demo: bunny at 500 mm, camera {summary['camera']}, projector "
+            f"{summary['projector']}, {summary['frames']} Gray-code frames "
+            f"(Mitsuba {summary['mitsuba_variant']})",
+            f"  decoded {d['coverage']:.2%} of {d['lit_pixels']} projector-lit pixels; "
+            f"exact column and row {d['exact']:.2%}; off by >1 px {d['off_by_more_than_one']:.3%}",
+            f"  depth error vs ground truth over {z['points']} points: RMS {z['rms']:.3f} mm, "
+            f"median |e| {z['median_abs']:.3f} mm, 99th pct {z['p99_abs']:.3f} mm",
+            f"  time: render {t['render_s']:.1f} s, decode+triangulate "
+            f"{t['decode_triangulate_s']:.2f} s, PLY {t['ply_s']:.2f} s",
+            f"  wrote {out}/scan.ply, scan_mesh.ply, captures.png, decoded_u.png, decoded_v.png, "
+            "depth.png, depth_error.png, summary.json",
+        ]
+    )

@@ -1,0 +1,121 @@
+"""Scoring decoded correspondences and reconstructions against simulated ground truth."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..decode.correspondence import Correspondence
+from ..simulate.ground_truth import GroundTruth
+from ..triangulate.rangemap import RangeMap
+
+
+@dataclass(frozen=True)
+class DecodeScore:
+    """Decoder accuracy on the projector-lit pixels of a simulated capture.
+
+    ``exact``: fraction of lit pixels decoded to the ground-truth integer column (and row);
+    ``off_by_more_than_one``: fraction of lit pixels more than one projector pixel off;
+    ``coverage``: fraction of lit pixels decoded; ``false_positive``: decoded pixels outside
+    the lit mask, as a fraction of lit pixels; errors in projector pixels.
+    """
+
+    lit_pixels: int
+    coverage: float
+    exact: float
+    off_by_more_than_one: float
+    false_positive: float
+    rms_u: float
+    rms_v: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def score_correspondence(corr: Correspondence, gt: GroundTruth) -> DecodeScore:
+    lit = gt.lit_mask
+    n_lit = int(lit.sum())
+    if n_lit == 0:
+        raise ValueError("the ground truth has no projector-lit pixels")
+    dec = corr.mask & lit
+    exact = dec.copy()
+    far = np.zeros_like(dec)
+    rms = []
+    for axis, truth in (("u", gt.u), ("v", gt.v)):
+        value = getattr(corr, axis)
+        if not np.any(np.isfinite(value)):
+            rms.append(float("nan"))
+            continue
+        err = value - truth
+        exact &= np.floor(truth + 0.5) == value
+        far |= dec & (np.abs(value - np.floor(truth + 0.5)) > 1)
+        rms.append(float(np.sqrt(np.mean(err[dec] ** 2))) if dec.any() else float("nan"))
+    return DecodeScore(
+        lit_pixels=n_lit,
+        coverage=float(dec.sum() / n_lit),
+        exact=float(exact.sum() / n_lit),
+        off_by_more_than_one=float(far.sum() / n_lit),
+        false_positive=float((corr.mask & ~lit).sum() / n_lit),
+        rms_u=rms[0],
+        rms_v=rms[1],
+    )
+
+
+@dataclass(frozen=True)
+class DepthScore:
+    """Depth error (reconstruction − truth, mm) over pixels valid in both."""
+
+    points: int
+    rms: float
+    median_abs: float
+    p99_abs: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def depth_error(rangemap: RangeMap, gt: GroundTruth) -> np.ndarray:
+    """``H×W`` signed depth error in mm, NaN where either is invalid."""
+    err = rangemap.depth - gt.depth
+    err[~(rangemap.mask & gt.hit_mask)] = np.nan
+    return err
+
+
+def score_depth(rangemap: RangeMap, gt: GroundTruth) -> DepthScore:
+    err = depth_error(rangemap, gt)
+    e = np.abs(err[np.isfinite(err)])
+    if e.size == 0:
+        return DepthScore(0, float("nan"), float("nan"), float("nan"))
+    return DepthScore(
+        int(e.size), float(np.sqrt(np.mean(e**2))), float(np.median(e)), float(np.percentile(e, 99))
+    )
+
+
+def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """Least-squares sphere through N×3 points (algebraic fit refined by Gauss–Newton on the
+    geometric distance).
+
+    Returns:
+        centre (3,), radius, and the signed radial residuals (N,) in the points' units.
+    """
+    P = np.asarray(points, dtype=np.float64)
+    if len(P) < 4:
+        raise ValueError("a sphere fit needs at least 4 points")
+    A = np.hstack([2 * P, np.ones((len(P), 1))])
+    b = np.sum(P**2, axis=1)
+    sol = np.linalg.lstsq(A, b, rcond=None)[0]
+    c = sol[:3]
+    r = float(np.sqrt(sol[3] + c @ c))
+    for _ in range(20):
+        d = P - c
+        dist = np.linalg.norm(d, axis=1)
+        res = dist - r
+        J = np.hstack([-d / dist[:, None], -np.ones((len(P), 1))])
+        step = np.linalg.lstsq(J, -res, rcond=None)[0]
+        c = c + step[:3]
+        r += float(step[3])
+        if np.linalg.norm(step) < 1e-12:
+            break
+    res = np.linalg.norm(P - c, axis=1) - r
+    return c, r, res

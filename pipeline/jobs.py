@@ -1,0 +1,128 @@
+"""The jobs behind the ``slscan`` subcommands, callable from tests and scripts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..acquisition.capture_folder import Capture, CaptureError, CaptureWriter, read_capture
+from ..decode import CodecError, Correspondence, make_codec
+from ..decode.frames import FrameError
+from ..decode.gray import GrayCode
+from ..simulate.ground_truth import GroundTruth
+from ..simulate.renderer import RenderSettings, VirtualRig
+from ..simulate.scene import Scene
+from ..triangulate.rangemap import RangeMap
+from ..triangulate.rig import Rig, RigFileError
+from .progress import progress_bar
+
+RIG_FILE = "rig.yml"
+GROUND_TRUTH_FILE = "ground_truth.npz"
+
+
+def simulate_capture(
+    scene: Scene,
+    rig: Rig,
+    codec: GrayCode,
+    out: str | Path,
+    settings: RenderSettings | None = None,
+    show_progress: bool = False,
+    resume: bool = False,
+) -> Path:
+    """Render ``codec``'s patterns through the virtual rig into a capture folder (frames, rig
+    file, ground truth). With ``resume``, frames already in the folder are kept.
+
+    ``show_progress`` draws progress bars on stderr.
+    """
+    if codec.width != rig.projector.width or codec.height != rig.projector.height:
+        raise CodecError(
+            f"the codec is for a {codec.width}x{codec.height} projector but the rig's projector "
+            f"is {rig.projector.width}x{rig.projector.height}"
+        )
+    settings = settings or RenderSettings()
+    out = Path(out)
+    names = codec.pattern_names()
+    camera_info = {
+        "source": "slscan.simulate",
+        "width": rig.camera.width,
+        "height": rig.camera.height,
+        "bit_depth": settings.sensor.bits,
+        "exposure": settings.sensor.exposure,
+        "light": settings.light,
+        "method": settings.method,
+        "seed": settings.seed,
+    }
+    writer = CaptureWriter(out, codec.name, codec.params(), names, camera_info, resume=resume)
+    vr = VirtualRig(scene, rig, settings)
+    vr.precompute(
+        progress=progress_bar(
+            f"precompute ({settings.samples_per_axis}x{settings.samples_per_axis} sample passes)"
+        )
+        if show_progress
+        else None
+    )
+    rig.save(out / RIG_FILE)
+    writer.set_rig(RIG_FILE)
+    vr.ground_truth().save(out / GROUND_TRUTH_FILE)
+    writer.set_ground_truth(GROUND_TRUTH_FILE)
+    patterns = codec.patterns()
+    todo = writer.missing_frames()
+    progress = progress_bar(f"render {len(todo)} frames") if show_progress else None
+    for n, i in enumerate(todo):
+        writer.write_frame(i, vr.frame(patterns[i], i))
+        if progress is not None:
+            progress(n + 1, len(todo))
+    writer.finish()
+    return out
+
+
+def codec_for(capture: Capture) -> GrayCode:
+    return make_codec(capture.codec_name, **capture.codec_params)
+
+
+def decode_capture(capture: Capture) -> Correspondence:
+    """Decode a capture with the codec and parameters its manifest names.
+
+    Raises:
+        CaptureError: with the folder named, when the frames do not fit the codec.
+    """
+    codec = codec_for(capture)
+    try:
+        return codec.decode(capture.frames)
+    except FrameError as exc:
+        raise CaptureError(f"capture {capture.folder}: {exc}") from None
+
+
+def load_rig(capture: Capture, rig_path: str | Path | None = None) -> Rig:
+    """The rig given, or the capture's own rig file; checked against the frame size."""
+    path = Path(rig_path) if rig_path is not None else capture.rig_path
+    if path is None:
+        raise RigFileError(f"capture {capture.folder} has no rig file: pass --rig FILE")
+    rig = Rig.load(path)
+    w, h = capture.size
+    if rig.camera.size != (w, h):
+        raise RigFileError(
+            f"rig {path} is for a {rig.camera.width}x{rig.camera.height} camera but the "
+            f"frames of {capture.folder} are {w}x{h}: use the rig calibrated for this camera"
+        )
+    return rig
+
+
+def reconstruct(
+    folder: str | Path, rig_path: str | Path | None = None, method: str = "auto"
+) -> tuple[RangeMap, Correspondence, Capture]:
+    """Decode and triangulate one capture folder."""
+    capture = read_capture(folder)
+    rig = load_rig(capture, rig_path)
+    codec = codec_for(capture)
+    if (codec.width, codec.height) != rig.projector.size:
+        raise RigFileError(
+            f"the capture's patterns are for a {codec.width}x{codec.height} projector but the "
+            f"rig's projector is {rig.projector.width}x{rig.projector.height}"
+        )
+    corr = decode_capture(capture)
+    return RangeMap.from_correspondence(rig, corr, method), corr, capture
+
+
+def load_ground_truth(capture: Capture) -> GroundTruth | None:
+    path = capture.ground_truth_path
+    return GroundTruth.load(path) if path is not None and path.is_file() else None

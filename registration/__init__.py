@@ -1,0 +1,1 @@
+"""Registration: aligning the range maps of several views and merging them (not built yet)."""

@@ -1,0 +1,108 @@
+"""Non-idealities of the virtual rig: the projector's response and the camera's sensor.
+
+Radiance units: 1.0 is the radiance of a white Lambertian surface facing the projector at the
+reference distance under a full-white pattern (see :mod:`slscan.simulate.scene`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ProjectorResponse:
+    """Emitted value of a pattern pixel: ``black_level + (1 - black_level) * p ** gamma``.
+
+    Attributes:
+        gamma: exponent of the projector's response to normalised input ``p`` in [0, 1].
+        black_level: light emitted for input 0, as a fraction of full white (a 500:1 contrast
+            projector has 0.002).
+    """
+
+    gamma: float = 2.2
+    black_level: float = 0.002
+
+    def __post_init__(self) -> None:
+        if self.gamma <= 0:
+            raise ValueError("projector gamma must be > 0")
+        if not 0 <= self.black_level < 1:
+            raise ValueError("projector black_level must lie in [0, 1)")
+
+    def emitted(self, pattern: np.ndarray) -> np.ndarray:
+        """Pattern image (uint8, uint16, or float in [0, 1]) → float32 emitted values."""
+        p = np.asarray(pattern)
+        if p.dtype == np.uint8:
+            x = p.astype(np.float32) / 255.0
+        elif p.dtype == np.uint16:
+            x = p.astype(np.float32) / 65535.0
+        else:
+            x = np.clip(p.astype(np.float32), 0.0, 1.0)
+        if self.gamma != 1.0:
+            x = x**self.gamma
+        return (self.black_level + (1.0 - self.black_level) * x).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """An EMVA-1288-style linear camera: photon shot noise, read noise, full well, ADC.
+
+    Attributes:
+        exposure: fraction of the full well that radiance 1.0 fills (0.7 puts a white surface
+            at the reference distance at 70 % of full scale).
+        full_well: electrons at saturation.
+        read_noise: read noise, electrons RMS.
+        bits: ADC bit depth (8, 10, 12 or 16); the image is uint8 for 8 bits, else uint16.
+        shot_noise: False gives a noiseless sensor apart from quantisation.
+        poisson_below: mean signal (electrons) under which shot noise is drawn from the exact
+            Poisson distribution; above it from the Gaussian with the same mean and variance
+            (skewness < 0.22, and four times faster to draw).
+    """
+
+    exposure: float = 0.7
+    full_well: float = 10000.0
+    read_noise: float = 5.0
+    bits: int = 8
+    shot_noise: bool = True
+    poisson_below: float = 20.0
+
+    def __post_init__(self) -> None:
+        if self.bits not in (8, 10, 12, 14, 16):
+            raise ValueError(f"ADC bit depth must be 8, 10, 12, 14 or 16, got {self.bits}")
+        if self.exposure <= 0 or self.full_well <= 0 or self.read_noise < 0:
+            raise ValueError("exposure and full_well must be > 0, read_noise >= 0")
+
+    @property
+    def max_dn(self) -> int:
+        return (1 << self.bits) - 1
+
+    @property
+    def dtype(self) -> type:
+        return np.uint8 if self.bits == 8 else np.uint16
+
+    def electrons(self, radiance: np.ndarray) -> np.ndarray:
+        """Mean signal in electrons for a radiance image."""
+        return np.maximum(radiance, 0.0) * (self.exposure * self.full_well)
+
+    def capture(self, radiance: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Radiance image (float, ``H×W``) → digital image (uint8/uint16), with noise drawn
+        from ``rng``; values past the full well saturate at the ADC maximum."""
+        mean = self.electrons(np.asarray(radiance, dtype=np.float32))
+        if self.shot_noise:
+            e = mean + np.sqrt(mean) * rng.standard_normal(mean.shape, dtype=np.float32)
+            low = mean < self.poisson_below
+            if np.any(low):
+                e[low] = rng.poisson(mean[low].astype(np.float64))
+        else:
+            e = mean
+        if self.read_noise > 0:
+            e += rng.standard_normal(e.shape, dtype=np.float32) * np.float32(self.read_noise)
+        dn = np.rint(e * np.float32(self.max_dn / self.full_well))
+        return np.clip(dn, 0, self.max_dn).astype(self.dtype)
+
+    def noise_dn(self, radiance: float) -> float:
+        """Predicted temporal noise (DN RMS, without quantisation) at a radiance level."""
+        e = float(self.electrons(np.asarray(radiance)))
+        var = (e if self.shot_noise else 0.0) + self.read_noise**2
+        return float(np.sqrt(var) * self.max_dn / self.full_well)

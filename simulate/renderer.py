@@ -1,0 +1,316 @@
+"""The virtual rig: Mitsuba renders of pattern sequences through a calibrated :class:`Rig`.
+
+Two ways to render a frame:
+
+* ``transport`` (default for direct light): the direct light transport from projector texels
+  to camera pixels is linear in the pattern and, for a pinhole projector, each surface point
+  sees exactly one texel. So one pass of Mitsuba renders (one per pixel sub-sample, with a
+  white projector) gives a sparse matrix ``L = M @ T``: each camera pixel's radiance as a
+  weighted sum of the emitted texel values. Every frame is then one sparse product: exact
+  for direct light on any BSDF, and milliseconds per pattern.
+* ``mitsuba``: a full Mitsuba path-traced render per frame (the scene loaded once, only the
+  projector texture swapped); required for global illumination (interreflections).
+
+Frames then pass through the projector response and the camera sensor model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..triangulate.lens import project
+from ..triangulate.rig import Rig
+from .ground_truth import GroundTruth
+from .mitsuba_scene import PROJECTOR_ID, pad_pattern, scene_dict, sensor_dict
+from .radiometry import ProjectorResponse, SensorModel
+from .scene import Scene, SceneError
+from .variant import mitsuba
+
+Progress = Callable[[int, int], None]
+
+LIGHT_MODES = ("direct", "global")
+METHODS = ("transport", "mitsuba")
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How the virtual rig renders.
+
+    Attributes:
+        light: ``direct`` (single bounce) or ``global`` (interreflections, path tracing).
+        method: ``transport`` (precomputed direct light transport) or ``mitsuba`` (a full
+            render per frame). Global light always renders with Mitsuba.
+        samples_per_axis: n for an n×n grid of samples inside each pixel (odd, so that the
+            pixel centre is one of them) in direct light; integrates the pixel footprint.
+        global_spp: samples per pixel for global-illumination renders.
+        max_depth: Mitsuba path depth for global illumination (2 is direct light).
+        ambient_spp: samples per pixel of the ambient-light image.
+        reference_distance: mm at which a white surface facing the projector under full
+            white has radiance 1.0 (defaults to the projector-to-scene working distance 500).
+        projector: projector response; sensor: camera sensor model.
+        seed: seeds noise and Monte-Carlo sampling, so a capture is reproducible.
+    """
+
+    light: str = "direct"
+    method: str = "transport"
+    samples_per_axis: int = 3
+    global_spp: int = 64
+    max_depth: int = 6
+    ambient_spp: int = 4
+    reference_distance: float = 500.0
+    projector: ProjectorResponse = field(default_factory=ProjectorResponse)
+    sensor: SensorModel = field(default_factory=SensorModel)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.light not in LIGHT_MODES:
+            raise ValueError(f"light must be one of {LIGHT_MODES}, got {self.light!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.samples_per_axis < 1 or self.samples_per_axis % 2 == 0:
+            raise ValueError("samples_per_axis must be odd (1, 3, 5, ...)")
+        if self.max_depth < 2:
+            raise ValueError("max_depth must be >= 2")
+
+
+class VirtualRig:
+    """A scene seen by a rig's camera under its projector, rendered by Mitsuba 3.
+
+    The Mitsuba scene is loaded once; each pattern only swaps the projector texture (or, with
+    the transport method, is one sparse matrix product).
+    """
+
+    def __init__(self, scene: Scene, rig: Rig, settings: RenderSettings | None = None) -> None:
+        if rig.camera.has_distortion or rig.projector.has_distortion:
+            raise SceneError(
+                "the renderer models distortion-free lenses; the rig has non-zero distortion "
+                "(set camera_distortion and projector_distortion to zero to simulate it)"
+            )
+        self.scene = scene
+        self.rig = rig
+        self.settings = settings or RenderSettings()
+        self.mi = mitsuba()
+        scale = self.settings.reference_distance**2
+        self._mi_scene = self.mi.load_dict(scene_dict(self.mi, scene, rig, scale))
+        self._params = self.mi.traverse(self._mi_scene)
+        self._texture_key = f"{PROJECTOR_ID}.irradiance.data"
+        self._ground_truth: GroundTruth | None = None
+        self._transport: sp.csr_matrix | None = None
+        self._ambient: np.ndarray | None = None
+        self._mitsuba_points: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ scene state
+    @property
+    def uses_transport(self) -> bool:
+        return self.settings.light == "direct" and self.settings.method == "transport"
+
+    def _set_emitted(self, emitted: np.ndarray) -> None:
+        self._params[self._texture_key] = self.mi.TensorXf(pad_pattern(emitted))
+        self._params.update()
+
+    def _render(
+        self, sensor: dict, integrator: dict, seed: int = 0, scene: object | None = None
+    ) -> np.ndarray:
+        img = self.mi.render(
+            scene if scene is not None else self._mi_scene,
+            sensor=self.mi.load_dict(sensor),
+            integrator=self.mi.load_dict(integrator),
+            seed=seed,
+        )
+        return np.array(img, dtype=np.float32)
+
+    def _sample_offsets(self) -> list[tuple[float, float]]:
+        n = self.settings.samples_per_axis
+        steps = [(i + 0.5) / n - 0.5 for i in range(n)]
+        return [(ox, oy) for oy in steps for ox in steps]
+
+    # ------------------------------------------------------------------ ground truth
+    def precompute(self, progress: Progress | None = None) -> None:
+        """Render the ground truth and the direct light transport now (otherwise done on first
+        use), reporting one step per pixel sub-sample pass."""
+        if self._ground_truth is None:
+            self._precompute(progress)
+        if self.uses_transport:
+            self._ambient_image()
+
+    def _precompute(self, progress: Progress | None = None) -> None:
+        """Ground truth and the direct light-transport matrix, from one render per sample."""
+        cam, proj = self.rig.camera, self.rig.projector
+        W, H = cam.size
+        Wp, Hp = proj.size
+        n_pix = W * H
+        integrator = {
+            "type": "aov",
+            "aovs": "pos:position,nn:geo_normal",
+            "img": {"type": "path", "max_depth": 2, "hide_emitters": True},
+        }
+        self._set_emitted(np.ones((Hp, Wp), dtype=np.float32))
+        offsets = self._sample_offsets()
+        # Pinhole projection into the projector (the renderer refuses distortion):
+        # [u·w, v·w, w] = K (R X + t).
+        KR = proj.K @ self.rig.R
+        Kt = proj.K @ self.rig.t
+        rows, cols, vals = [], [], []
+        centre = len(offsets) // 2
+        for k, offset in enumerate(offsets):
+            out = self._render(sensor_dict(self.mi, cam, offset), integrator)
+            weight = out[..., 0:3].mean(axis=-1).ravel()
+            lit = np.flatnonzero(weight > 0)
+            points = self._on_exact_rays(out[..., 3:6].reshape(-1, 3)[lit], lit, offset)
+            uvw = points @ KR.T + Kt
+            col = np.floor(uvw[:, 0] / uvw[:, 2] + 0.5)
+            row = np.floor(uvw[:, 1] / uvw[:, 2] + 0.5)
+            ok = (col >= 0) & (col < Wp) & (row >= 0) & (row < Hp)
+            rows.append(lit[ok])
+            cols.append((row[ok] * Wp + col[ok]).astype(np.int64))
+            vals.append(weight[lit[ok]] / len(offsets))
+            if k == centre:
+                self._mitsuba_points = out[..., 3:6].copy()
+                self._ground_truth = self._make_ground_truth(out, weight > 0)
+            if progress is not None:
+                progress(k + 1, len(offsets))
+        self._transport = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(n_pix, Wp * Hp),
+            dtype=np.float32,
+        )
+
+    def _on_exact_rays(
+        self, raw: np.ndarray, pixels: np.ndarray, offset: tuple[float, float]
+    ) -> np.ndarray:
+        """Mitsuba's float32 camera rays stray up to ~1e-3 px from the exact ones; keep its hit
+        distance but put each point on the exact float64 ray of its (sub-)pixel."""
+        W = self.rig.camera.width
+        K = self.rig.camera.K
+        x = pixels % W + offset[0]
+        y = pixels // W + offset[1]
+        d = np.stack([(x - K[0, 2]) / K[0, 0], (y - K[1, 2]) / K[1, 1], np.ones(len(x))], -1)
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        return np.einsum("ij,ij->i", raw.astype(np.float64), d)[:, None] * d
+
+    def _make_ground_truth(self, out: np.ndarray, lit: np.ndarray) -> GroundTruth:
+        H, W = out.shape[:2]
+        raw = out[..., 3:6]
+        hit = np.any(raw != 0, axis=-1)
+        points = self._on_exact_rays(raw.reshape(-1, 3), np.arange(H * W), (0.0, 0.0))
+        points = points.reshape(H, W, 3)
+        normals = out[..., 6:9].astype(np.float64)
+        lit = lit.reshape(H, W) & hit
+        # Orient normals towards the camera (Mitsuba's geometric normals are not).
+        flip = np.sum(normals * points, axis=-1) > 0
+        normals[flip] *= -1
+        norm = np.linalg.norm(normals, axis=-1, keepdims=True)
+        normals = np.divide(normals, norm, out=np.zeros_like(normals), where=norm > 0)
+        points[~hit] = np.nan
+        normals[~hit] = np.nan
+        uv = project(points @ self.rig.R.T + self.rig.t, self.rig.projector)
+        u, v = uv[..., 0], uv[..., 1]
+        u[~lit] = np.nan
+        v[~lit] = np.nan
+        return GroundTruth(
+            u=u,
+            v=v,
+            depth=points[..., 2].copy(),
+            points=points,
+            normals=normals,
+            hit_mask=hit,
+            lit_mask=lit,
+        )
+
+    def mitsuba_hit_points(self) -> np.ndarray:
+        """Mitsuba's own float32 hit points at the pixel centres (``H×W×3``, zero where
+        nothing is hit), before :meth:`ground_truth` moves them onto the exact pixel rays;
+        for checking the camera model."""
+        self.ground_truth()
+        return self._mitsuba_points
+
+    def ground_truth(self) -> GroundTruth:
+        """Exact ground truth at the camera's pixel centres (computed once)."""
+        if self._ground_truth is None:
+            self._precompute()
+        assert self._ground_truth is not None
+        return self._ground_truth
+
+    # ------------------------------------------------------------------ radiance
+    def _ambient_image(self) -> np.ndarray:
+        if self._ambient is None:
+            H, W = self.rig.camera.height, self.rig.camera.width
+            if self.scene.ambient == 0:
+                self._ambient = np.zeros((H, W), dtype=np.float32)
+            else:
+                ambient_scene = self.mi.load_dict(
+                    scene_dict(self.mi, self.scene, self.rig, 0.0, light="ambient")
+                )
+                img = self._render(
+                    sensor_dict(
+                        self.mi, self.rig.camera, spp=self.settings.ambient_spp, jitter=True
+                    ),
+                    {"type": "path", "max_depth": self._depth(), "hide_emitters": True},
+                    seed=self.settings.seed + 7919,
+                    scene=ambient_scene,
+                )
+                self._ambient = img.mean(axis=-1)
+        return self._ambient
+
+    def _depth(self) -> int:
+        return 2 if self.settings.light == "direct" else self.settings.max_depth
+
+    def radiance(self, pattern: np.ndarray, index: int = 0) -> np.ndarray:
+        """Noise-free camera radiance (``H×W`` float32) for one projector pattern.
+
+        Args:
+            pattern: the projector image ``H_p×W_p`` (uint8/uint16 or float in [0, 1]).
+            index: frame number, seeds the Monte-Carlo sampling of full renders.
+        """
+        proj = self.rig.projector
+        pat = np.asarray(pattern)
+        if pat.shape[:2] != (proj.height, proj.width):
+            raise ValueError(
+                f"pattern is {pat.shape[1]}x{pat.shape[0]} but the projector is "
+                f"{proj.width}x{proj.height}"
+            )
+        if pat.ndim == 3:
+            pat = pat.mean(axis=-1).astype(pat.dtype)
+        emitted = self.settings.projector.emitted(pat)
+        H, W = self.rig.camera.height, self.rig.camera.width
+        if self.uses_transport:
+            if self._transport is None:
+                self._precompute()
+            assert self._transport is not None
+            direct = (self._transport @ emitted.ravel()).reshape(H, W)
+            return direct + self._ambient_image()
+        self._set_emitted(emitted)
+        if self.settings.light == "direct":
+            n = self.settings.samples_per_axis
+            sensor = sensor_dict(self.mi, self.rig.camera, spp=n * n, jitter=False)
+        else:
+            sensor = sensor_dict(
+                self.mi, self.rig.camera, spp=self.settings.global_spp, jitter=True
+            )
+        integrator = {"type": "path", "max_depth": self._depth(), "hide_emitters": True}
+        img = self._render(sensor, integrator, seed=self.settings.seed * 100003 + index)
+        return img.mean(axis=-1) + self._ambient_image()
+
+    def capture(
+        self, patterns: Sequence[np.ndarray], progress: Progress | None = None
+    ) -> list[np.ndarray]:
+        """Camera frames (uint8/uint16 ``H×W``) of a pattern sequence, with sensor noise.
+
+        Frame ``i`` draws its noise from a generator seeded by ``(seed, i)``, so any frame of
+        a capture can be re-rendered identically.
+        """
+        frames = []
+        for i, pattern in enumerate(patterns):
+            frames.append(self.frame(pattern, i))
+            if progress is not None:
+                progress(i + 1, len(patterns))
+        return frames
+
+    def frame(self, pattern: np.ndarray, index: int) -> np.ndarray:
+        """Camera frame ``index`` of a capture (noise seeded by ``(seed, index)``)."""
+        rng = np.random.default_rng([self.settings.seed, index])
+        return self.settings.sensor.capture(self.radiance(pattern, index), rng)

@@ -1,0 +1,63 @@
+"""Shared fixtures: small virtual rigs and simulated captures rendered once per session.
+
+Test rigs keep the default projector (1280×800, full resolution, so depth quantisation is the
+real one) and shrink only the camera (fewer pixels, or a window of the full-resolution sensor),
+which keeps renders to a fraction of a second.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from slscan.decode import Correspondence, GrayCode
+from slscan.simulate import GroundTruth, VirtualRig, plane_scene, sphere_scene
+from slscan.triangulate import Rig, default_rig
+
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def small_rig(scale: float = 0.25) -> Rig:
+    """The default rig with the camera resolution scaled by ``scale`` (same field of view)."""
+    rig = default_rig()
+    return rig.with_camera(rig.camera.scaled(scale))
+
+
+def roi_rig(width: int, height: int) -> Rig:
+    """The default rig, camera at full resolution but reading only a centred window: the
+    pixel footprint (about 0.7 projector pixels) of the real rig, with few pixels."""
+    rig = default_rig()
+    cam = rig.camera
+    return rig.with_camera(
+        cam.cropped((cam.width - width) // 2, (cam.height - height) // 2, width, height)
+    )
+
+
+@dataclass
+class SimulatedGray:
+    rig: Rig
+    codec: GrayCode
+    frames: list[np.ndarray]
+    gt: GroundTruth
+    corr: Correspondence
+
+
+def _simulate(scene, rig: Rig) -> SimulatedGray:
+    codec = GrayCode(*rig.projector.size)
+    vr = VirtualRig(scene, rig)
+    frames = vr.capture(codec.patterns())
+    return SimulatedGray(rig, codec, frames, vr.ground_truth(), codec.decode(frames))
+
+
+@pytest.fixture(scope="session")
+def gray_plane() -> SimulatedGray:
+    """Gray code on a fronto-parallel plane at 500 mm, default noise, 320×256 window."""
+    return _simulate(plane_scene(), roi_rig(320, 256))
+
+
+@pytest.fixture(scope="session")
+def gray_sphere() -> SimulatedGray:
+    """Gray code on a 25 mm sphere at 500 mm, default noise, 300×300 window around it."""
+    return _simulate(sphere_scene(), roi_rig(300, 300))

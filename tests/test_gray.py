@@ -1,0 +1,117 @@
+"""Gray-code generator and decoder, on synthetic frames and on simulated captures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from slscan.decode import GrayCode
+from slscan.decode.frames import FrameError
+from slscan.decode.gray import gray_decode, gray_encode
+from slscan.pipeline.evaluation import fit_sphere, score_correspondence
+from slscan.triangulate import RangeMap
+
+
+def test_gray_code_round_trip_and_single_bit_steps():
+    values = np.arange(4096)
+    codes = gray_encode(values)
+    assert np.array_equal(gray_decode(codes, 12), values)
+    changed = codes[1:] ^ codes[:-1]
+    assert np.all(changed & (changed - 1) == 0)  # exactly one bit changes between neighbours
+
+
+def test_patterns_for_default_projector():
+    codec = GrayCode(1280, 800)
+    pats = codec.patterns()
+    assert codec.column_bits == 11 and codec.row_bits == 10
+    assert len(pats) == codec.frame_count == 44 == len(codec.pattern_names())
+    assert all(p.shape == (800, 1280) and p.dtype == np.uint8 for p in pats)
+    assert pats[0].min() == 255 and pats[1].max() == 0
+    for k in range(2, 44, 2):  # every pattern is followed by its inverse
+        assert np.array_equal(pats[k].astype(int) + pats[k + 1], np.full((800, 1280), 255))
+    # Stripes are constant along the other axis.
+    assert np.all(pats[2] == pats[2][:1]) and np.all(pats[24] == pats[24][:, :1])
+
+
+def _ideal_frames(codec: GrayCode, dtype=np.uint8) -> list[np.ndarray]:
+    """Frames of a camera that sees the projector image 1:1."""
+    top = np.iinfo(dtype).max
+    return [
+        (p.astype(np.float64) / 255 * 0.8 * top + 0.1 * top).astype(dtype) for p in codec.patterns()
+    ]
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_decode_ideal_frames_8_and_16_bit(dtype):
+    codec = GrayCode(100, 60)
+    corr = codec.decode(_ideal_frames(codec, dtype))
+    cols, rows = np.meshgrid(np.arange(100), np.arange(60))
+    assert corr.mask.all()
+    assert np.array_equal(corr.u, cols) and np.array_equal(corr.v, rows)
+    assert corr.confidence.min() == pytest.approx(1.0, abs=1e-6)
+
+
+def test_decode_columns_only():
+    codec = GrayCode(64, 48, axes="columns")
+    assert codec.frame_count == 2 + 2 * 6
+    corr = codec.decode(_ideal_frames(codec))
+    assert np.all(np.isnan(corr.v)) and corr.mask.all()
+    assert np.array_equal(corr.u[0], np.arange(64))
+
+
+def test_partial_bits_allowed_only_at_a_stripe_edge():
+    codec = GrayCode(32, 16, axes="columns")  # 5 bits, frames 2 + 2·(4 − b) hold bit b
+    frames = [f.astype(np.float32) / 255 for f in _ideal_frames(codec)]
+
+    def blur_bit(row, col, bit):
+        k = 2 + 2 * (4 - bit)
+        frames[k][row, col] = frames[k + 1][row, col] = 0.5
+
+    # Column 5 → 6 flips bit 1 of the Gray code: a stripe edge, still valid, within ±1.
+    blur_bit(0, 5, 1)
+    # A partial most significant bit at column 5 is no stripe edge: mixed light, rejected.
+    blur_bit(1, 5, 4)
+    # Two partial bits: rejected.
+    blur_bit(2, 7, 3)
+    blur_bit(2, 7, 1)
+    corr = codec.decode(frames)
+    assert corr.mask[0, 5] and abs(corr.u[0, 5] - 5) <= 1
+    assert corr.confidence[0, 5] == pytest.approx(0.0, abs=1e-6)
+    assert not corr.mask[1, 5] and not corr.mask[2, 7] and np.isnan(corr.u[2, 7])
+    assert corr.mask.sum() == corr.mask.size - 2
+
+
+def test_bad_frames():
+    codec = GrayCode(64, 48)
+    frames = _ideal_frames(codec)
+    with pytest.raises(FrameError, match=f"expected {codec.frame_count} frames.*got 3"):
+        codec.decode(frames[:3])
+    mixed = [*frames[:-1], np.zeros((10, 10), np.uint8)]
+    with pytest.raises(FrameError, match="frame 25 is 10x10 but frame 0 is 64x48"):
+        codec.decode(mixed)
+    black = [np.zeros_like(f) for f in frames]
+    with pytest.raises(FrameError, match="capture is black"):
+        codec.decode(black)
+
+
+def test_gray_on_plane_at_default_noise(gray_plane):
+    score = score_correspondence(gray_plane.corr, gray_plane.gt)
+    assert score.exact >= 0.990
+    assert score.off_by_more_than_one <= 0.0005
+    assert score.coverage >= 0.995
+    assert score.false_positive <= 0.002
+
+
+def test_gray_on_sphere_at_default_noise(gray_sphere):
+    sim = gray_sphere
+    score = score_correspondence(sim.corr, sim.gt)
+    assert score.exact >= 0.990
+    assert score.off_by_more_than_one <= 0.0005
+    # Least-squares sphere through the reconstruction (integer precision): radius and form.
+    # The sphere is segmented in 3-D (the board behind it is 75 mm away from its surface).
+    rm = RangeMap.from_correspondence(sim.rig, sim.corr)
+    on_sphere = rm.mask & (np.linalg.norm(rm.points - [0, 0, 500], axis=-1) < 30)
+    centre, radius, residuals = fit_sphere(rm.points[on_sphere])
+    assert on_sphere.sum() > 5000
+    assert abs(radius - 25.0) <= 0.1
+    assert np.sqrt(np.mean(residuals**2)) <= 0.35
+    np.testing.assert_allclose(centre, [0, 0, 500], atol=0.2)

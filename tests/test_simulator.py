@@ -1,0 +1,269 @@
+"""The virtual rig against exact ground truth: projector and camera models, the light-transport
+renderer against full Mitsuba renders, global illumination, and the sensor model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import small_rig
+from slscan.simulate import (
+    ProjectorResponse,
+    RenderSettings,
+    Scene,
+    SceneError,
+    SensorModel,
+    VirtualRig,
+    plane_scene,
+)
+from slscan.simulate.mitsuba_scene import sensor_dict
+from slscan.triangulate.lens import pixel_grid, project
+
+NO_RESPONSE = ProjectorResponse(gamma=1.0, black_level=0.0)
+
+BUNNY_GREY = Scene.from_dict(
+    {
+        "ambient": 0.0,
+        "objects": [
+            {
+                "shape": "plane",
+                "point": [0, 0, 580],
+                "normal": [0, 0, -1],
+                "size": [600, 500],
+                "albedo": 0.6,
+            },
+            {
+                "shape": "bunny",
+                "height": 150,
+                "albedo": 0.8,
+                "pose": [[1, 0, 0, 10], [0, 1, 0, 75], [0, 0, 1, 500], [0, 0, 0, 1]],
+            },
+        ],
+    }
+)
+
+
+def _coordinate_pattern(width: int, height: int) -> np.ndarray:
+    """RGB pattern whose red/blue and green/blue ratios encode each texel's column and row."""
+    cols, rows = np.meshgrid(np.arange(width), np.arange(height))
+    return np.stack(
+        [(cols + 1) / 2048, (rows + 1) / 2048, np.ones_like(cols, float)], axis=-1
+    ).astype(np.float32)
+
+
+@pytest.mark.parametrize("scene", [plane_scene(ambient=0.0), BUNNY_GREY], ids=["plane", "bunny"])
+def test_projector_model_reads_back_ground_truth_texel(scene):
+    """A full Mitsuba render, one sample at each pixel centre, of a pattern that encodes every
+    projector pixel's own column and row reads back floor(u+0.5), floor(v+0.5) of the ground
+    truth, through the default off-axis projector (cy = 795 of 800 rows)."""
+    rig = small_rig(0.25)
+    vr = VirtualRig(scene, rig, RenderSettings(samples_per_axis=1, projector=NO_RESPONSE))
+    gt = vr.ground_truth()
+    vr._set_emitted(_coordinate_pattern(*rig.projector.size))
+    img = vr._render(sensor_dict(vr.mi, rig.camera), {"type": "path", "max_depth": 2})
+    lit = gt.lit_mask
+    assert lit.sum() > 0.5 * lit.size
+    # The render is lit exactly where the ground truth says so.
+    assert np.array_equal(img[..., 2] > 0, lit)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        col = np.rint(img[..., 0] / img[..., 2] * 2048 - 1)
+        row = np.rint(img[..., 1] / img[..., 2] * 2048 - 1)
+    match = (col == np.floor(gt.u + 0.5)) & (row == np.floor(gt.v + 0.5))
+    assert match[lit].mean() >= 0.999
+
+
+def test_camera_model_reprojects_to_pixel_centres():
+    """Mitsuba's own hit points project through the rig's K to their pixel centres."""
+    rig = small_rig(0.25)
+    vr = VirtualRig(BUNNY_GREY, rig, RenderSettings(samples_per_axis=1))
+    raw = vr.mitsuba_hit_points().astype(np.float64)
+    hit = vr.ground_truth().hit_mask
+    err = np.linalg.norm(project(raw, rig.camera) - pixel_grid(*rig.camera.size), axis=-1)
+    assert err[hit].max() <= 1e-3
+    # The ground truth itself lies on the exact pixel rays.
+    gt_err = project(vr.ground_truth().points, rig.camera) - pixel_grid(*rig.camera.size)
+    assert np.abs(gt_err[hit]).max() < 1e-9
+
+
+def test_ground_truth_depth_normals_and_shadow():
+    rig = small_rig(0.25)
+    scene = Scene.from_dict(
+        {
+            "objects": [
+                {
+                    "shape": "plane",
+                    "point": [0, 0, 600],
+                    "normal": [0, 0, -1],
+                    "size": [2000, 2000],
+                },
+                {"shape": "box", "center": [0, 0, 500], "size": [40, 40, 40]},
+            ]
+        }
+    )
+    gt = VirtualRig(scene, rig).ground_truth()
+    assert gt.hit_mask.all()
+    # Box front face at z = 480 in the centre, background plane at 600 elsewhere.
+    H, W = gt.shape
+    assert gt.depth[H // 2, W // 2] == pytest.approx(480.0, abs=1e-3)
+    assert gt.depth[5, 5] == pytest.approx(600.0, abs=1e-3)
+    np.testing.assert_allclose(gt.normals[H // 2, W // 2], [0, 0, -1], atol=1e-5)
+    # The projector sits to the right: the box casts a shadow on the plane (hit, not lit).
+    shadow = gt.hit_mask & ~gt.lit_mask
+    assert shadow.sum() > 200
+    assert np.all(np.isnan(gt.u[shadow]))
+
+
+def test_transport_renderer_matches_full_mitsuba_renders():
+    """The light-transport renderer equals a full Mitsuba render of the same frame with the
+    same pixel samples (3×3, direct light), here with a glossy coating too."""
+    rig = small_rig(0.25)
+    scene = Scene.from_dict(
+        {
+            "ambient": 0.0,
+            "objects": [
+                {
+                    "shape": "plane",
+                    "point": [0, 0, 560],
+                    "normal": [0, 0, -1],
+                    "size": [2000, 2000],
+                    "albedo": 0.5,
+                },
+                {
+                    "shape": "sphere",
+                    "center": [0, 0, 500],
+                    "radius": 30,
+                    "albedo": [0.7, 0.6, 0.5],
+                    "roughness": 0.2,
+                    "specular": 0.5,
+                },
+            ],
+        }
+    )
+    from slscan.decode import GrayCode
+
+    patterns = GrayCode(*rig.projector.size).patterns()
+    fast = VirtualRig(scene, rig, RenderSettings(method="transport"))
+    full = VirtualRig(scene, rig, RenderSettings(method="mitsuba"))
+    for k in (0, 6, 21, 40):
+        a = fast.radiance(patterns[k], k)
+        b = full.radiance(patterns[k], k)
+        close = np.abs(a - b) <= 1e-4 * np.maximum(b, 1e-3) + 1e-6
+        assert close.mean() >= 0.999, f"frame {k}: {close.mean():.5f} of pixels agree"
+
+
+def test_global_illumination_adds_interreflections():
+    """In a concave V-groove, global illumination is brighter than direct light alone."""
+    rig = small_rig(0.125)
+    groove = Scene.from_dict(
+        {
+            "objects": [
+                {
+                    "shape": "plane",
+                    "point": [-40, 0, 520],
+                    "normal": [0.7071, 0, -0.7071],
+                    "size": [113, 300],
+                    "albedo": 0.9,
+                },
+                {
+                    "shape": "plane",
+                    "point": [40, 0, 520],
+                    "normal": [-0.7071, 0, -0.7071],
+                    "size": [113, 300],
+                    "albedo": 0.9,
+                },
+            ]
+        }
+    )
+    white = np.full(rig.projector.size[::-1], 255, np.uint8)
+    direct = VirtualRig(groove, rig, RenderSettings(light="direct"))
+    gi = VirtualRig(groove, rig, RenderSettings(light="global", global_spp=32, max_depth=4))
+    lit = direct.ground_truth().lit_mask
+    ratio = gi.radiance(white)[lit].mean() / direct.radiance(white)[lit].mean()
+    assert 1.05 < ratio < 2.0
+
+
+def test_sensor_photon_transfer():
+    """Flat-field mean and variance follow the EMVA model within 2 %."""
+    sensor = SensorModel(exposure=0.5, full_well=10000, read_noise=5.0, bits=12)
+    radiance = np.full((200, 200), 0.6, np.float32)
+    img = sensor.capture(radiance, np.random.default_rng(1))
+    assert img.dtype == np.uint16
+    gain = sensor.max_dn / sensor.full_well
+    mean_e = 0.6 * 0.5 * 10000
+    assert img.mean() == pytest.approx(mean_e * gain, rel=0.005)
+    assert img.std() == pytest.approx(sensor.noise_dn(0.6), rel=0.02)
+    assert img.std() == pytest.approx(np.sqrt(mean_e + 25) * gain, rel=0.02)
+    # Saturation: past the full well every pixel reads the ADC maximum.
+    assert np.all(sensor.capture(radiance * 10, np.random.default_rng(2)) == sensor.max_dn)
+
+
+def test_low_signal_uses_poisson_statistics():
+    sensor = SensorModel(exposure=1.0, full_well=1000, read_noise=0.0, bits=16)
+    e = 3.0
+    img = sensor.capture(np.full((300, 300), e / 1000, np.float32), np.random.default_rng(3))
+    electrons = img / (sensor.max_dn / sensor.full_well)
+    assert electrons.min() >= 0
+    assert electrons.mean() == pytest.approx(e, rel=0.02)
+    assert electrons.var() == pytest.approx(e, rel=0.05)
+
+
+def test_projector_response():
+    response = ProjectorResponse(gamma=2.2, black_level=0.002)
+    out = response.emitted(np.array([0, 128, 255], np.uint8))
+    np.testing.assert_allclose(out, [0.002, 0.002 + 0.998 * (128 / 255) ** 2.2, 1.0], rtol=1e-6)
+
+
+def test_capture_is_reproducible_and_noise_differs_per_frame():
+    rig = small_rig(0.125)
+    pat = [np.full(rig.projector.size[::-1], 200, np.uint8)] * 2
+    a = VirtualRig(plane_scene(), rig, RenderSettings(seed=5)).capture(pat)
+    b = VirtualRig(plane_scene(), rig, RenderSettings(seed=5)).capture(pat)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert not np.array_equal(a[0], a[1])
+
+
+def test_renderer_rejects_distortion_and_wrong_pattern_size():
+    rig = small_rig(0.125)
+    from dataclasses import replace
+
+    from slscan.triangulate import Device
+
+    distorted = replace(rig, camera=Device(rig.camera.K, [0.1, 0, 0, 0, 0], rig.camera.size))
+    with pytest.raises(SceneError, match="distortion"):
+        VirtualRig(plane_scene(), distorted)
+    vr = VirtualRig(plane_scene(), rig)
+    with pytest.raises(ValueError, match="projector is 1280x800"):
+        vr.radiance(np.zeros((10, 10), np.uint8))
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"objects": []}, "non-empty"),
+        ({"objects": [{"shape": "cone"}]}, "shape must be one of"),
+        ({"objects": [{"shape": "sphere", "center": [0, 0], "radius": 1}]}, "center"),
+        ({"objects": [{"shape": "sphere", "center": [0, 0, 1], "radius": -1}]}, "radius"),
+        ({"objects": [{"shape": "mesh", "path": "missing.ply"}]}, "not found"),
+        ({"objects": [{"shape": "bunny", "albedo": 2}]}, "albedo"),
+        ({"ambient": "bright", "objects": [{"shape": "bunny"}]}, "ambient"),
+    ],
+)
+def test_scene_errors_name_the_field(data, message):
+    with pytest.raises(SceneError, match=message):
+        Scene.from_dict(data)
+
+
+def test_mesh_shape_from_file(tmp_path):
+    """A mesh given by path renders where its geometry says (a PLY quad at 450 mm)."""
+    from slscan.triangulate import write_ply
+
+    quad = np.array([[-100, -100, 450], [100, -100, 450], [100, 100, 450], [-100, 100, 450]])
+    write_ply(tmp_path / "quad.ply", quad, faces=np.array([[0, 1, 2], [0, 2, 3]]))
+    scene = Scene.from_dict(
+        {"objects": [{"shape": "mesh", "path": "quad.ply", "scale": 1.0}]}, base_dir=tmp_path
+    )
+    rig = small_rig(0.125)
+    gt = VirtualRig(scene, rig).ground_truth()
+    # 200 mm wide at 450 mm: 200·fx/450 of the image width; taller than the view.
+    expected = 200 * rig.camera.fx / 450 / rig.camera.width
+    assert gt.hit_mask.mean() == pytest.approx(expected, abs=0.01)
+    assert np.nanmax(np.abs(gt.depth - 450)) < 1e-3

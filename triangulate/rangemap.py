@@ -1,0 +1,170 @@
+"""Range maps: organised ``H×W`` point maps of one view, with normals, colours and a mask."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..decode.correspondence import Correspondence
+from .ply import write_ply
+from .rig import Rig
+from .triangulation import triangulate_ray_plane, triangulate_ray_ray
+
+
+@dataclass
+class RangeMap:
+    """One view's surface, organised on the camera's pixel grid (camera frame, mm).
+
+    Attributes:
+        points: ``H×W×3`` float64, NaN where invalid.
+        normals: ``H×W×3`` unit normals facing the camera, NaN where unknown.
+        colors: ``H×W×3`` uint8 (grey texture from the white frame, or black).
+        mask: ``H×W`` bool.
+        confidence: ``H×W`` float32 decoder confidence (0 where invalid).
+        fx: the camera focal length (px), used to size the pixel footprint for meshing.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+    mask: np.ndarray
+    confidence: np.ndarray
+    fx: float
+
+    @property
+    def depth(self) -> np.ndarray:
+        return self.points[..., 2]
+
+    @property
+    def count(self) -> int:
+        return int(self.mask.sum())
+
+    @classmethod
+    def from_correspondence(
+        cls, rig: Rig, corr: Correspondence, method: str = "auto", max_edge_ratio: float = 8.0
+    ) -> RangeMap:
+        """Triangulate a correspondence through a rig.
+
+        Args:
+            method: ``ray-ray`` (needs u and v), ``ray-plane`` (u only) or ``auto`` (ray-ray
+                when the codec decoded both axes).
+            max_edge_ratio: depth discontinuity threshold for normals and meshing, in pixel
+                footprints (see :func:`grid_faces`).
+        """
+        if method == "auto":
+            method = "ray-ray" if corr.has_u and corr.has_v else "ray-plane"
+        if method == "ray-ray":
+            points = triangulate_ray_ray(rig, corr.u, corr.v, corr.mask)
+        elif method == "ray-plane":
+            if not corr.has_u:
+                raise ValueError("ray-plane triangulation needs projector columns (u)")
+            points = triangulate_ray_plane(rig, corr.u, corr.mask)
+        else:
+            raise ValueError(f"unknown triangulation method {method!r}")
+        mask = np.all(np.isfinite(points), axis=-1)
+        if corr.white is not None:
+            grey = np.clip(np.nan_to_num(corr.white) * 255, 0, 255).astype(np.uint8)
+            colors = np.repeat(grey[..., None], 3, axis=-1)
+        else:
+            colors = np.zeros(points.shape, np.uint8)
+        confidence = np.where(mask, corr.confidence, 0).astype(np.float32)
+        normals = grid_normals(points, mask, rig.camera.fx, max_edge_ratio)
+        return cls(points, normals, colors, mask, confidence, rig.camera.fx)
+
+    def faces(self, max_edge_ratio: float = 8.0) -> np.ndarray:
+        """Triangles of the pixel grid that do not bridge depth discontinuities, ``F×3``
+        indices into :meth:`vertex_index` order."""
+        return grid_faces(self.points, self.mask, self.fx, max_edge_ratio)
+
+    def save_ply(self, path: str | Path, mesh: bool = False, max_edge_ratio: float = 8.0) -> None:
+        """Binary PLY: vertices with normals, colours and confidence; ``mesh`` adds faces."""
+        index = np.full(self.mask.shape, -1, dtype=np.int64)
+        index[self.mask] = np.arange(self.count)
+        faces = None
+        if mesh:
+            f = self.faces(max_edge_ratio)
+            faces = index.ravel()[f]
+        write_ply(
+            path,
+            self.points[self.mask],
+            normals=self.normals[self.mask],
+            colors=self.colors[self.mask],
+            scalars={"confidence": self.confidence[self.mask]},
+            faces=faces,
+        )
+
+
+def _edge_ok(
+    points: np.ndarray, mask: np.ndarray, a: tuple, b: tuple, fx: float, ratio: float
+) -> np.ndarray:
+    """Whether neighbours a and b (slices) are both valid and closer than ``ratio`` pixel
+    footprints (footprint = z / fx)."""
+    pa, pb = points[a], points[b]
+    ok = mask[a] & mask[b]
+    dist = np.linalg.norm(np.nan_to_num(pa - pb), axis=-1)
+    z = np.nan_to_num(np.minimum(pa[..., 2], pb[..., 2]))
+    return ok & (dist <= ratio * z / fx)
+
+
+def grid_faces(
+    points: np.ndarray, mask: np.ndarray, fx: float, max_edge_ratio: float = 8.0
+) -> np.ndarray:
+    """Two triangles per 2×2 pixel cell whose edges are all shorter than ``max_edge_ratio``
+    pixel footprints (``z / fx`` mm), so depth discontinuities are not bridged.
+
+    Returns:
+        ``F×3`` int64 flat pixel indices (row-major), counter-clockwise seen from the camera.
+    """
+    H, W = mask.shape
+    idx = np.arange(H * W).reshape(H, W)
+    tl, tr = (slice(0, -1), slice(0, -1)), (slice(0, -1), slice(1, None))
+    bl, br = (slice(1, None), slice(0, -1)), (slice(1, None), slice(1, None))
+    r = max_edge_ratio
+    e_top = _edge_ok(points, mask, tl, tr, fx, r)
+    e_left = _edge_ok(points, mask, tl, bl, fx, r)
+    e_diag = _edge_ok(points, mask, tr, bl, fx, r)
+    e_bottom = _edge_ok(points, mask, bl, br, fx, r)
+    e_right = _edge_ok(points, mask, tr, br, fx, r)
+    # Image y points down, so (tl, bl, tr) is counter-clockwise as seen by the camera.
+    first = e_top & e_left & e_diag
+    second = e_diag & e_bottom & e_right
+    f1 = np.stack([idx[tl][first], idx[bl][first], idx[tr][first]], axis=-1)
+    f2 = np.stack([idx[tr][second], idx[bl][second], idx[br][second]], axis=-1)
+    return np.concatenate([f1, f2]).astype(np.int64)
+
+
+def grid_normals(
+    points: np.ndarray, mask: np.ndarray, fx: float, max_edge_ratio: float = 8.0
+) -> np.ndarray:
+    """Per-pixel normals from the cross product of central differences along x and y (one-sided
+    at borders and discontinuities), oriented towards the camera; NaN where undefined."""
+    P = np.nan_to_num(points)
+
+    def tangent(axis: int) -> tuple[np.ndarray, np.ndarray]:
+        fwd = np.zeros_like(P)
+        bwd = np.zeros_like(P)
+        ok_f = np.zeros(mask.shape, bool)
+        ok_b = np.zeros(mask.shape, bool)
+        a = [slice(None)] * 2
+        b = [slice(None)] * 2
+        a[axis], b[axis] = slice(0, -1), slice(1, None)
+        a, b = tuple(a), tuple(b)
+        edge = _edge_ok(points, mask, a, b, fx, max_edge_ratio)
+        fwd[a] = P[b] - P[a]
+        ok_f[a] = edge
+        bwd[b] = P[b] - P[a]
+        ok_b[b] = edge
+        t = np.where(ok_f[..., None], fwd, 0) + np.where(ok_b[..., None], bwd, 0)
+        return t, ok_f | ok_b
+
+    tx, okx = tangent(1)
+    ty, oky = tangent(0)
+    n = np.cross(ty, tx)  # (down × right) points towards the camera for a facing surface
+    norm = np.linalg.norm(n, axis=-1)
+    ok = mask & okx & oky & (norm > 0)
+    n = np.where(ok[..., None], n / np.where(norm > 0, norm, 1)[..., None], np.nan)
+    flip = np.sum(np.nan_to_num(n) * P, axis=-1) > 0
+    n[flip] *= -1
+    return n
