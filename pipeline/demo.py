@@ -16,7 +16,7 @@ from ..simulate.variant import mitsuba
 from ..triangulate.rig import default_rig
 from .evaluation import depth_error, score_correspondence, score_depth
 from .jobs import load_ground_truth, reconstruct, simulate_capture
-from .pictures import save_map, save_montage
+from .pictures import save_map, save_montage, save_row
 
 
 def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int = 0) -> dict:
@@ -64,7 +64,7 @@ def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int 
     zscore = score_depth(rangemap, gt)
 
     names = codec.pattern_names()
-    picks = [0, 1, 2, 3, 8, 20, 22, 23, 30, 42]
+    picks = [i for i in (0, 1, 2, 3, 8, 20, 22, 23, 30, 42) if i < codec.frame_count]
     save_montage(
         out / "captures.png",
         [capture.frames[i] for i in picks],
@@ -89,6 +89,10 @@ def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int 
         1.0,
         cv2.COLORMAP_JET,
     )
+    frame = out / "frame_col_bit03.png"
+    bit = names.index("col_bit03")
+    save_montage(frame, [capture.frames[bit]], [names[bit]], columns=1, width=rig.camera.width)
+    save_row(out / "overview.png", [frame, out / "decoded_u.png", out / "depth_error.png"])
 
     summary = {
         "mitsuba_variant": mi.variant(),
@@ -118,6 +122,6 @@ def format_summary(summary: dict, out: Path) -> str:
             f"  time: render {t['render_s']:.1f} s, decode+triangulate "
             f"{t['decode_triangulate_s']:.2f} s, PLY {t['ply_s']:.2f} s",
             f"  wrote {out}/scan.ply, scan_mesh.ply, captures.png, decoded_u.png, decoded_v.png, "
-            "depth.png, depth_error.png, summary.json",
+            "depth.png, depth_error.png, overview.png, summary.json",
         ]
     )

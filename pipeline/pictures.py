@@ -124,3 +124,20 @@ def save_montage(
         tiles.append(np.zeros_like(tiles[0]))
     rows = [np.hstack(tiles[i : i + columns]) for i in range(0, len(tiles), columns)]
     cv2.imwrite(str(path), np.vstack(rows))
+
+
+def save_row(path: str | Path, images: Sequence[str | Path], width: int = 420) -> None:
+    """Write PNG files side by side, each scaled to ``width`` pixels wide (same height)."""
+    tiles = []
+    for p in images:
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        h = round(img.shape[0] * width / img.shape[1])
+        tiles.append(cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA))
+    height = max(t.shape[0] for t in tiles)
+    tiles = [
+        cv2.copyMakeBorder(
+            t, 0, height - t.shape[0], 0, 4, cv2.BORDER_CONSTANT, value=(255, 255, 255)
+        )
+        for t in tiles
+    ]
+    cv2.imwrite(str(path), np.hstack(tiles))

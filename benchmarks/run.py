@@ -1,0 +1,50 @@
+"""Run the benchmarks and write ``benchmarks/RESULTS.md`` (``make bench``).
+
+Usage: ``python benchmarks/run.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import bench_render  # noqa: E402
+from harness import fill_ratios, markdown  # noqa: E402
+
+BENCHMARKS = {"render": bench_render}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller settings")
+    parser.add_argument("--only", choices=sorted(BENCHMARKS), nargs="*")
+    args = parser.parse_args()
+    shutil.rmtree(HERE / "out", ignore_errors=True)
+    rows = []
+    for name in args.only or BENCHMARKS:
+        print(f"benchmark {name} ...", file=sys.stderr, flush=True)
+        rows += BENCHMARKS[name].run(quick=args.quick)
+    fill_ratios(rows)
+    header = (
+        "# slscan benchmarks\n\n"
+        f"Measured {time.strftime('%Y-%m-%d')} on {platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}; medians of repeated runs; `python benchmarks/"
+        f"run.py{' --quick' if args.quick else ''}`. Ratios divide a row's time by the named "
+        "row's time (above 1: slower)."
+    )
+    text = markdown(rows, header)
+    (HERE / "RESULTS.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,253 @@
+"""Capture folders, the command line end to end, and clear errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+from conftest import roi_rig, small_rig
+from slscan.acquisition import CaptureError, CaptureWriter, read_capture
+from slscan.decode import Correspondence, GrayCode
+from slscan.pipeline import jobs
+from slscan.pipeline.cli import build_parser, main
+from slscan.simulate import RenderSettings, plane_scene
+from slscan.triangulate import Rig, read_ply
+
+SCENE = {
+    "ambient": 0.02,
+    "objects": [
+        {
+            "shape": "plane",
+            "point": [0, 0, 560],
+            "normal": [0, 0, -1],
+            "size": [800, 800],
+            "albedo": 0.6,
+        },
+        {"shape": "sphere", "center": [0, 0, 500], "radius": 30, "albedo": 0.8},
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def cli_capture(tmp_path_factory):
+    """A capture folder written by `slscan simulate` with a small rig."""
+    root = tmp_path_factory.mktemp("cli")
+    rig_path = root / "rig.yml"
+    roi_rig(160, 128).save(rig_path)
+    scene_path = root / "scene.json"
+    scene_path.write_text(json.dumps(SCENE))
+    out = root / "capture"
+    code = main(
+        [
+            "simulate",
+            "--scene",
+            str(scene_path),
+            "--rig",
+            str(rig_path),
+            "--codec",
+            "gray",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    return out
+
+
+def _copy(capture, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(capture, dst)
+    return dst
+
+
+def test_simulate_writes_a_capture_folder(cli_capture):
+    manifest = json.loads((cli_capture / "capture.json").read_text())
+    assert manifest["format"] == "slscan-capture" and manifest["format_version"] == 1
+    assert manifest["codec"]["name"] == "gray"
+    assert manifest["codec"]["params"]["width"] == 1280
+    assert manifest["complete"] is True
+    assert len(manifest["frames"]) == 44
+    assert manifest["frames"][0]["pattern"] == "white"
+    assert all(f["timestamp"] is not None for f in manifest["frames"])
+    assert manifest["rig"] == "rig.yml" and manifest["ground_truth"] == "ground_truth.npz"
+    capture = read_capture(cli_capture)
+    assert capture.size == (160, 128) and capture.frames[0].dtype == np.uint8
+    with np.load(cli_capture / "ground_truth.npz") as gt:
+        for key in (
+            "u",
+            "v",
+            "depth",
+            "points",
+            "world_points",
+            "normals",
+            "hit_mask",
+            "lit_mask",
+            "pose",
+        ):
+            assert key in gt
+        assert gt["u"].shape == (128, 160)
+
+
+def test_decode_and_reconstruct_from_the_command_line(cli_capture, tmp_path):
+    corr_path = tmp_path / "corr.npz"
+    assert main(["decode", str(cli_capture), "--out", str(corr_path), "--pictures"]) == 0
+    corr = Correspondence.load(corr_path)
+    assert corr.mask.mean() > 0.9
+    assert (tmp_path / "corr_u.png").is_file() and (tmp_path / "corr_confidence.png").is_file()
+    ply = tmp_path / "scan.ply"
+    assert main(["reconstruct", str(cli_capture), "--out", str(ply)]) == 0
+    cloud = read_ply(ply)
+    assert len(cloud.points) == int(corr.mask.sum())
+    assert cloud.normals is not None and "confidence" in cloud.scalars
+    mesh = tmp_path / "mesh.ply"
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(cli_capture),
+                "--rig",
+                str(cli_capture / "rig.yml"),
+                "--out",
+                str(mesh),
+                "--mesh",
+            ]
+        )
+        == 0
+    )
+    assert len(read_ply(mesh).faces) > len(cloud.points)
+
+
+def test_patterns_command_writes_pngs(tmp_path):
+    out = tmp_path / "pats"
+    assert main(["patterns", "gray", "--projector", "64x32", "--out", str(out)]) == 0
+    files = sorted(out.glob("*.png"))
+    assert len(files) == GrayCode(64, 32).frame_count == 2 + 2 * (6 + 5)
+    img = cv2.imread(str(files[2]), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (32, 64) and set(np.unique(img)) == {0, 255}
+
+
+@pytest.mark.parametrize(
+    "command", ["rig", "patterns", "simulate", "decode", "reconstruct", "demo"]
+)
+def test_every_subcommand_has_help(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args([command, "--help"])
+    assert exc.value.code == 0
+    assert "usage: slscan" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------- bad input
+def _error(capsys, argv) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("slscan: error: ") and "\n" not in err
+    return err
+
+
+def test_missing_frame(cli_capture, tmp_path, capsys):
+    cap = _copy(cli_capture, tmp_path)
+    (cap / "frame_017.png").unlink()
+    err = _error(capsys, ["decode", str(cap), "--out", str(tmp_path / "c.npz")])
+    assert "frame 17 (col_bit03_inv) is missing: frame_017.png" in err
+
+
+def test_mixed_frame_sizes(cli_capture, tmp_path, capsys):
+    cap = _copy(cli_capture, tmp_path)
+    cv2.imwrite(str(cap / "frame_005.png"), np.zeros((10, 20), np.uint8))
+    err = _error(capsys, ["decode", str(cap), "--out", str(tmp_path / "c.npz")])
+    assert "frame 5 (col_bit09_inv) (frame_005.png) is 20x10 but frame 0 is 160x128" in err
+
+
+def test_unreadable_frame(cli_capture, tmp_path, capsys):
+    cap = _copy(cli_capture, tmp_path)
+    (cap / "frame_003.png").write_bytes(b"not a png")
+    err = _error(capsys, ["decode", str(cap), "--out", str(tmp_path / "c.npz")])
+    assert "frame 3 (col_bit10_inv) cannot be read as an image" in err
+
+
+def test_all_black_capture(cli_capture, tmp_path, capsys):
+    cap = _copy(cli_capture, tmp_path)
+    for png in cap.glob("frame_*.png"):
+        cv2.imwrite(str(png), np.zeros((128, 160), np.uint8))
+    err = _error(capsys, ["reconstruct", str(cap), "--out", str(tmp_path / "s.ply")])
+    assert "the capture is black" in err
+
+
+def test_rig_resolution_mismatch(cli_capture, tmp_path, capsys):
+    other = tmp_path / "other.yml"
+    small_rig(0.25).save(other)
+    err = _error(
+        capsys,
+        ["reconstruct", str(cli_capture), "--rig", str(other), "--out", str(tmp_path / "s.ply")],
+    )
+    assert "is for a 320x256 camera but the frames" in err and "are 160x128" in err
+
+
+def test_unknown_codec_and_wrong_frame_count(cli_capture, tmp_path, capsys):
+    cap = _copy(cli_capture, tmp_path)
+    manifest = json.loads((cap / "capture.json").read_text())
+    manifest["codec"]["name"] = "zebra"
+    (cap / "capture.json").write_text(json.dumps(manifest))
+    err = _error(capsys, ["decode", str(cap), "--out", str(tmp_path / "c.npz")])
+    assert "unknown codec 'zebra'" in err
+    manifest["codec"]["name"] = "gray"
+    manifest["frames"] = manifest["frames"][:40]
+    (cap / "capture.json").write_text(json.dumps(manifest))
+    err = _error(capsys, ["decode", str(cap), "--out", str(tmp_path / "c.npz")])
+    assert "expected 44 frames for this codec, got 40" in err
+
+
+def test_not_a_capture_and_missing_rig(tmp_path, capsys):
+    err = _error(capsys, ["decode", str(tmp_path), "--out", str(tmp_path / "c.npz")])
+    assert "is not a capture folder: no capture.json" in err
+    err = _error(
+        capsys, ["simulate", "--scene", str(tmp_path / "none.json"), "--out", str(tmp_path / "x")]
+    )
+    assert "scene file not found" in err
+
+
+# ---------------------------------------------------------------------- crash safety
+def test_interrupted_capture_keeps_frames_and_resumes(tmp_path):
+    rig = small_rig(0.125)
+    codec = GrayCode(*rig.projector.size)
+    settings = RenderSettings(seed=3)
+    reference = jobs.simulate_capture(plane_scene(), rig, codec, tmp_path / "ref", settings)
+
+    class Crash(RuntimeError):
+        pass
+
+    original = CaptureWriter.write_frame
+    calls = {"n": 0}
+
+    def crashing_write(self, index, image, timestamp=None):
+        if calls["n"] == 20:
+            raise Crash("power cut")
+        calls["n"] += 1
+        original(self, index, image, timestamp)
+
+    out = tmp_path / "cap"
+    CaptureWriter.write_frame = crashing_write
+    try:
+        with pytest.raises(Crash):
+            jobs.simulate_capture(plane_scene(), rig, codec, out, settings)
+    finally:
+        CaptureWriter.write_frame = original
+    manifest = json.loads((out / "capture.json").read_text())
+    written = [f for f in manifest["frames"] if f["timestamp"] is not None]
+    assert len(written) == 20 and manifest["complete"] is False
+    assert all((out / f["file"]).is_file() for f in written)
+    assert not list(out.glob(".*.part"))  # no half-written files left behind
+    with pytest.raises(CaptureError, match=r"frame 20 \(col_bit01\) is missing.*resume"):
+        read_capture(out)
+    with pytest.raises(CaptureError, match="already holds a capture"):
+        jobs.simulate_capture(plane_scene(), rig, codec, out, settings)
+    # Resuming renders only the missing frames; the result equals an uninterrupted capture.
+    before = (out / "frame_000.png").stat().st_mtime_ns
+    jobs.simulate_capture(plane_scene(), rig, codec, out, settings, resume=True)
+    assert (out / "frame_000.png").stat().st_mtime_ns == before
+    a, b = read_capture(reference), read_capture(out)
+    assert all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames, strict=True))
+    assert Rig.load(out / "rig.yml").camera.size == (160, 128)

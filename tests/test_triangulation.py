@@ -1,0 +1,190 @@
+"""Lens model, triangulation against ground truth, range maps, meshes and PLY files."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from conftest import small_rig
+from slscan.decode import Correspondence
+from slscan.simulate import Scene, VirtualRig
+from slscan.triangulate import (
+    Device,
+    RangeMap,
+    Rig,
+    TriangulationError,
+    default_rig,
+    read_ply,
+    triangulate_ray_plane,
+    triangulate_ray_ray,
+    write_ply,
+)
+from slscan.triangulate.lens import distort, pixel_grid, project, undistort
+
+DIST_CAM = np.array([-0.12, 0.08, 0.0005, -0.0003, -0.01])
+DIST_PROJ = np.array([0.05, -0.02, -0.0004, 0.0002, 0.0])
+
+
+def _distorted_rig() -> Rig:
+    rig = small_rig(0.25)
+    cam = Device(rig.camera.K, DIST_CAM, rig.camera.size)
+    proj = Device(rig.projector.K, DIST_PROJ, rig.projector.size)
+    return Rig(cam, proj, rig.R, rig.t)
+
+
+def test_projection_matches_opencv():
+    rig = _distorted_rig()
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-80, -60, 400], [80, 60, 600], (500, 3))
+    ours = project(pts @ rig.R.T + rig.t, rig.projector)
+    rvec = cv2.Rodrigues(rig.R)[0]
+    cv, _ = cv2.projectPoints(pts, rvec, rig.t, rig.projector.K, rig.projector.dist)
+    np.testing.assert_allclose(ours, cv.reshape(-1, 2), atol=1e-6)
+
+
+def test_undistort_inverts_distort_beyond_opencv_precision():
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-0.3, 0.3, (1000, 2))
+    back = undistort(distort(xy, DIST_CAM), DIST_CAM)
+    assert np.abs(back - xy).max() < 1e-12
+
+
+def _synthetic_correspondence(rig: Rig, points: np.ndarray) -> Correspondence:
+    uv = project(points @ rig.R.T + rig.t, rig.projector)
+    mask = np.ones(points.shape[:2], bool)
+    return Correspondence(uv[..., 0], uv[..., 1], mask, np.ones(points.shape[:2], np.float32))
+
+
+def _surface_points(rig: Rig) -> np.ndarray:
+    """3-D points seen by each (distorted) camera pixel on a wavy surface z = f(x, y)."""
+    from slscan.triangulate.lens import camera_rays
+
+    rays = camera_rays(rig.camera)
+    # Intersect z = 500 + 20 sin(x/30): solve per ray by fixed-point iteration.
+    s = 500 / rays[..., 2]
+    for _ in range(50):
+        p = s[..., None] * rays
+        s = (500 + 20 * np.sin(p[..., 0] / 30)) / rays[..., 2]
+    return s[..., None] * rays
+
+
+@pytest.mark.parametrize("distorted", [False, True], ids=["pinhole", "k1-both-devices"])
+def test_triangulating_exact_correspondences_is_exact(distorted):
+    rig = _distorted_rig() if distorted else small_rig(0.25)
+    truth = _surface_points(rig)
+    corr = _synthetic_correspondence(rig, truth)
+    for pts in (
+        triangulate_ray_ray(rig, corr.u, corr.v, corr.mask),
+        triangulate_ray_plane(rig, corr.u, corr.mask),
+    ):
+        err = np.linalg.norm(pts - truth, axis=-1)
+        assert np.nanmax(err) < 1e-3
+        assert np.isfinite(err).all()
+
+
+def test_triangulating_ground_truth_correspondences_of_a_render():
+    """Ground-truth (u, v) of a Mitsuba-rendered bunny triangulate back onto the ground-truth
+    points within 0.001 mm, by ray-ray and by ray-plane."""
+    from test_simulator import BUNNY_GREY
+
+    rig = small_rig(0.25)
+    gt = VirtualRig(BUNNY_GREY, rig).ground_truth()
+    lit = gt.lit_mask
+    for pts in (triangulate_ray_ray(rig, gt.u, gt.v, lit), triangulate_ray_plane(rig, gt.u, lit)):
+        err = np.linalg.norm(pts - gt.points, axis=-1)[lit]
+        assert np.all(np.isfinite(err))
+        assert err.max() < 1e-3
+
+
+def test_triangulation_errors():
+    rig = small_rig(0.25)
+    empty = np.zeros((256, 320), bool)
+    nan = np.full((256, 320), np.nan)
+    with pytest.raises(TriangulationError, match="no valid correspondences"):
+        triangulate_ray_ray(rig, nan, nan, empty)
+    with pytest.raises(TriangulationError, match="320x256"):
+        triangulate_ray_plane(rig, np.zeros((10, 10)), np.ones((10, 10), bool))
+    same_place = Rig(rig.camera, rig.projector, np.eye(3), np.zeros(3))
+    with pytest.raises(TriangulationError, match="baseline"):
+        triangulate_ray_plane(same_place, np.zeros((256, 320)), ~empty)
+
+
+def _box_on_plane_rangemap() -> tuple[RangeMap, np.ndarray]:
+    rig = small_rig(0.25)
+    scene = Scene.from_dict(
+        {
+            "objects": [
+                {
+                    "shape": "plane",
+                    "point": [0, 0, 600],
+                    "normal": [0, 0, -1],
+                    "size": [2000, 2000],
+                },
+                {"shape": "box", "center": [0, 0, 480], "size": [60, 60, 40]},
+            ]
+        }
+    )
+    gt = VirtualRig(scene, rig).ground_truth()
+    corr = Correspondence(gt.u, gt.v, gt.lit_mask, gt.lit_mask.astype(np.float32))
+    return RangeMap.from_correspondence(rig, corr), gt.depth
+
+
+def test_mesh_does_not_bridge_depth_discontinuities_and_normals_face_camera():
+    rm, _ = _box_on_plane_rangemap()
+    faces = rm.faces()
+    assert len(faces) > 0.8 * 2 * rm.count
+    z = rm.depth.ravel()[faces]
+    # The box front (z = 460) and the board (z = 600) are never joined by a triangle.
+    assert np.all(np.ptp(z, axis=1) < 5.0)
+    n = rm.normals[rm.mask & (np.abs(rm.depth - 600) < 1e-6)]
+    n = n[np.all(np.isfinite(n), axis=1)]
+    np.testing.assert_allclose(np.median(n, axis=0), [0, 0, -1], atol=1e-6)
+    assert np.mean(n[:, 2] < -0.999) > 0.99
+    # Triangles wind counter-clockwise as seen by the camera: normals towards it.
+    p = rm.points.reshape(-1, 3)[faces]
+    fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    assert np.all(np.einsum("ij,ij->i", fn, p[:, 0]) < 0)
+
+
+def test_ply_files_open_in_pymeshlab(tmp_path):
+    import pymeshlab
+
+    rm, _ = _box_on_plane_rangemap()
+    cloud, mesh = tmp_path / "cloud.ply", tmp_path / "mesh.ply"
+    rm.save_ply(cloud)
+    rm.save_ply(mesh, mesh=True)
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(str(cloud))
+    assert ms.current_mesh().vertex_number() == rm.count
+    assert ms.current_mesh().has_vertex_color()
+    ms.load_new_mesh(str(mesh))
+    assert ms.current_mesh().face_number() == len(rm.faces())
+    verts = ms.current_mesh().vertex_matrix()
+    np.testing.assert_allclose(verts, rm.points[rm.mask], atol=1e-4)
+
+
+def test_ply_round_trip_binary_and_ascii(tmp_path):
+    rng = np.random.default_rng(2)
+    pts = rng.normal(size=(50, 3))
+    nrm = rng.normal(size=(50, 3))
+    col = rng.integers(0, 255, (50, 3)).astype(np.uint8)
+    faces = rng.integers(0, 50, (20, 3))
+    path = tmp_path / "a.ply"
+    write_ply(path, pts, nrm, col, {"confidence": np.arange(50.0)}, faces)
+    back = read_ply(path)
+    np.testing.assert_allclose(back.points, pts, atol=1e-6)
+    np.testing.assert_allclose(back.normals, nrm, atol=1e-6)
+    assert np.array_equal(back.colors, col) and np.array_equal(back.faces, faces)
+    assert np.array_equal(back.scalars["confidence"], np.arange(50.0))
+    ascii_path = tmp_path / "b.ply"
+    ascii_path.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n"
+        "property float y\nproperty float z\nend_header\n1 2 3\n4 5 6\n"
+    )
+    np.testing.assert_allclose(read_ply(ascii_path).points, [[1, 2, 3], [4, 5, 6]])
+
+
+def test_default_rig_pixel_grid_helper():
+    rig = default_rig()
+    grid = pixel_grid(*rig.camera.size)
+    assert grid.shape == (1024, 1280, 2) and grid[3, 7].tolist() == [7.0, 3.0]
