@@ -10,15 +10,17 @@ from typing import Any
 from .correspondence import Correspondence
 from .frames import FrameError
 from .gray import GrayCode
+from .phase_shift import PhaseShift
 
-CODECS: dict[str, type] = {"gray": GrayCode}
+Codec = GrayCode | PhaseShift
+CODECS: dict[str, type] = {"gray": GrayCode, "phase": PhaseShift}
 
 
 class CodecError(ValueError):
     """An unknown codec name or invalid codec parameters."""
 
 
-def make_codec(name: str, **params: Any) -> GrayCode:
+def make_codec(name: str, **params: Any) -> Codec:
     """The codec called ``name`` with ``params`` (as stored in a capture manifest)."""
     cls = CODECS.get(name)
     if cls is None:
@@ -31,4 +33,13 @@ def make_codec(name: str, **params: Any) -> GrayCode:
         raise CodecError(f"invalid parameters for codec {name!r}: {exc}") from None
 
 
-__all__ = ["CODECS", "CodecError", "Correspondence", "FrameError", "GrayCode", "make_codec"]
+__all__ = [
+    "CODECS",
+    "Codec",
+    "CodecError",
+    "Correspondence",
+    "FrameError",
+    "GrayCode",
+    "PhaseShift",
+    "make_codec",
+]

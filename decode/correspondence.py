@@ -22,6 +22,9 @@ class Correspondence:
             white-black contrast). 0 where invalid.
         white, black: ``H×W`` float32 fully lit and unlit images in [0, 1] (texture, shadow
             evidence); None when the codec has none.
+        sigma_u, sigma_v: ``H×W`` float32 predicted standard deviation of ``u`` and ``v`` in
+            projector pixels, from the capture's own noise (NaN where invalid or not
+            encoded); None when the codec does not predict it.
     """
 
     u: np.ndarray
@@ -30,6 +33,8 @@ class Correspondence:
     confidence: np.ndarray
     white: np.ndarray | None = None
     black: np.ndarray | None = None
+    sigma_u: np.ndarray | None = None
+    sigma_v: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -47,10 +52,10 @@ class Correspondence:
         """Write an ``.npz`` with arrays ``u``, ``v``, ``mask``, ``confidence`` (and ``white``,
         ``black`` when present)."""
         arrays = {"u": self.u, "v": self.v, "mask": self.mask, "confidence": self.confidence}
-        if self.white is not None:
-            arrays["white"] = self.white
-        if self.black is not None:
-            arrays["black"] = self.black
+        for name in ("white", "black", "sigma_u", "sigma_v"):
+            value = getattr(self, name)
+            if value is not None:
+                arrays[name] = value
         np.savez_compressed(path, **arrays)
 
     @classmethod
@@ -69,4 +74,17 @@ class Correspondence:
                 confidence=z["confidence"],
                 white=z["white"] if "white" in z else None,
                 black=z["black"] if "black" in z else None,
+                sigma_u=z["sigma_u"] if "sigma_u" in z else None,
+                sigma_v=z["sigma_v"] if "sigma_v" in z else None,
             )
+
+
+SIGMA_REF = 0.1  # projector px: the σ at which confidence_from_sigma gives 0.5
+
+
+def confidence_from_sigma(sigma_u: np.ndarray, sigma_v: np.ndarray | None = None) -> np.ndarray:
+    """Confidence in [0, 1] from predicted σ (projector px): ``0.1 / (0.1 + σ)`` with σ the
+    larger of the axes; 1 for a perfect pixel, 0.5 at σ = 0.1 px, 0 where σ is NaN."""
+    sigma = sigma_u if sigma_v is None else np.fmax(sigma_u, sigma_v)
+    conf = SIGMA_REF / (SIGMA_REF + sigma)
+    return np.nan_to_num(conf, nan=0.0).astype(np.float32)

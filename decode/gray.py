@@ -23,8 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .correspondence import Correspondence
+from .correspondence import Correspondence, confidence_from_sigma
 from .frames import FrameError, to_float_stack
+from .noise import noise_from_pairs
+from .subpixel import refine_from_edges
 
 AXES = ("both", "columns", "rows")
 
@@ -59,6 +61,8 @@ class GrayCode:
             to count as lit by the projector.
         edge_margin: a bit whose |pattern − inverse| is below this fraction of the pixel's
             white−black contrast is partial (a stripe edge inside the pixel, or mixed light).
+        subpixel: interpolate sub-pixel coordinates between stripe edges (default), or
+            return the integer projector pixel.
     """
 
     width: int
@@ -66,6 +70,7 @@ class GrayCode:
     axes: str = "both"
     min_contrast: float = 0.02
     edge_margin: float = 0.3
+    subpixel: bool = True
 
     name = "gray"
 
@@ -98,6 +103,7 @@ class GrayCode:
             "axes": self.axes,
             "min_contrast": self.min_contrast,
             "edge_margin": self.edge_margin,
+            "subpixel": self.subpixel,
         }
 
     def pattern_names(self) -> list[str]:
@@ -133,9 +139,11 @@ class GrayCode:
     def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
         """Decode a capture (frames in :meth:`pattern_names` order, uint8/uint16/float).
 
-        Returns integer-valued ``u``/``v`` (the centre of the decoded projector pixel) and
-        ``confidence``: the weakest bit's margin, in [0, 1] (near 0 for a pixel on a stripe
-        edge, 1 for a pixel well inside a stripe).
+        With ``subpixel`` (the default), ``u``/``v`` are interpolated between stripe edges
+        located by the pattern − inverse zero crossings (:mod:`slscan.decode.subpixel`);
+        otherwise they are the integer centre of the decoded projector pixel. ``sigma_u`` and
+        ``sigma_v`` predict their standard deviation (1/√12 px for integers); ``confidence``
+        is :func:`~slscan.decode.correspondence.confidence_from_sigma` of them.
 
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with projector contrast.
@@ -152,25 +160,25 @@ class GrayCode:
             )
         inv_contrast = np.where(lit, 1.0 / np.where(lit, contrast, 1.0), 0.0).astype(np.float32)
         mask = lit.copy()
-        confidence = np.ones_like(contrast)
-        results = []
+        noise = noise_from_pairs(stack[2:], white, black) if self.subpixel else None
+        levels = 0.5 * (white + black)
+        decoded = []
         k = 2
         for bits, size in ((self.column_bits, self.width), (self.row_bits, self.height)):
             if bits == 0:
-                results.append(np.full(contrast.shape, np.nan, np.float32))
+                decoded.append(None)
                 continue
             code = np.zeros(contrast.shape, dtype=np.int32)
             partial = np.zeros(contrast.shape, dtype=np.int8)
             partial_bit = np.zeros(contrast.shape, dtype=np.int32)  # 1 << b of a partial bit
-            for b in range(bits - 1, -1, -1):
-                diff = stack[k] - stack[k + 1]
-                k += 2
+            diffs = stack[k : k + 2 * bits : 2] - stack[k + 1 : k + 2 * bits : 2]
+            k += 2 * bits
+            for i, diff in enumerate(diffs):
+                b = bits - 1 - i
                 code |= (diff > 0).astype(np.int32) << b
-                margin = np.abs(diff) * inv_contrast
-                weak = margin < self.edge_margin
+                weak = np.abs(diff) * inv_contrast < self.edge_margin
                 partial += weak
                 partial_bit |= weak.astype(np.int32) << b
-                np.minimum(confidence, margin, out=confidence)
             value = gray_decode(code, bits)
             # The partial bit must be the one Gray code flips between value and value ± 1.
             to_next = gray_encode(value + 1) ^ code
@@ -179,10 +187,37 @@ class GrayCode:
                 (partial == 1) & ((partial_bit == to_next) | (partial_bit == to_prev))
             )
             mask &= edge_ok & (value < size)
-            results.append(value.astype(np.float32))
+            decoded.append((value, diffs, bits))
+        results, sigmas = [], []
+        for axis, item in enumerate(decoded):
+            if item is None:
+                results.append(np.full(contrast.shape, np.nan, np.float32))
+                sigmas.append(np.full(contrast.shape, np.nan, np.float32))
+                continue
+            value, diffs, bits = item
+            if self.subpixel:
+                refined, _, sigma = refine_from_edges(
+                    value, mask, diffs, bits, axis=1 - axis, noise=noise, levels=levels
+                )
+            else:
+                refined = value.astype(np.float32)
+                sigma = np.full(contrast.shape, np.sqrt(1 / 12), np.float32)
+            results.append(refined)
+            sigmas.append(sigma)
         u, v = results
-        u[~mask] = np.nan
-        v[~mask] = np.nan
-        confidence = np.clip(confidence, 0, 1)
-        confidence[~mask] = 0
-        return Correspondence(u=u, v=v, mask=mask, confidence=confidence, white=white, black=black)
+        su, sv = sigmas
+        for arr in (u, v, su, sv):
+            arr[~mask] = np.nan
+        confidence = confidence_from_sigma(
+            np.where(np.isnan(su), sv, su), np.where(np.isnan(sv), su, sv)
+        )
+        return Correspondence(
+            u=u,
+            v=v,
+            mask=mask,
+            confidence=confidence,
+            white=white,
+            black=black,
+            sigma_u=su,
+            sigma_v=sv,
+        )

@@ -10,9 +10,8 @@ from pathlib import Path
 import cv2
 
 from ..acquisition.capture_folder import CaptureError, read_capture
-from ..decode import CodecError
+from ..decode import CODECS, Codec, CodecError, make_codec
 from ..decode.frames import FrameError
-from ..decode.gray import GrayCode
 from ..simulate.radiometry import ProjectorResponse, SensorModel
 from ..simulate.renderer import RenderSettings
 from ..simulate.scene import Scene, SceneError
@@ -47,40 +46,84 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _gray_options(p: argparse.ArgumentParser) -> None:
+def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
+    """Options of the named codec families (they do not clash, so simulate takes them all)."""
     p.add_argument(
         "--axes",
         choices=["both", "columns", "rows"],
         default="both",
         help="which projector axes to encode (default both)",
     )
-    p.add_argument(
-        "--min-contrast",
-        type=float,
-        default=0.02,
-        help="minimum white-black contrast, fraction of full scale (default 0.02)",
-    )
-    p.add_argument(
-        "--edge-margin",
-        type=float,
-        default=0.3,
-        help="pattern/inverse margin, as a fraction of the pixel's contrast, below "
-        "which a bit counts as a stripe edge (at most one per axis; default "
-        "0.3)",
-    )
-
-
-def _make_gray(args: argparse.Namespace, size: tuple[int, int]) -> GrayCode:
-    try:
-        return GrayCode(
-            size[0],
-            size[1],
-            axes=args.axes,
-            min_contrast=args.min_contrast,
-            edge_margin=args.edge_margin,
+    if "gray" in families:
+        g = p.add_argument_group("gray options")
+        g.add_argument(
+            "--min-contrast",
+            type=float,
+            default=0.02,
+            help="minimum white-black contrast, fraction of full scale (default 0.02)",
         )
-    except ValueError as exc:
-        raise CodecError(str(exc)) from None
+        g.add_argument(
+            "--edge-margin",
+            type=float,
+            default=0.3,
+            help="pattern/inverse margin, as a fraction of the pixel's contrast, "
+            "below which a bit counts as a stripe edge (at most one per axis; "
+            "default 0.3)",
+        )
+        g.add_argument(
+            "--integer",
+            action="store_true",
+            help="integer projector pixels instead of sub-pixel stripe-edge interpolation",
+        )
+    if "phase" in families:
+        g = p.add_argument_group("phase options")
+        g.add_argument("--steps", type=int, default=8, help="phase steps N >= 3 (default 8)")
+        g.add_argument(
+            "--period",
+            type=float,
+            default=16.0,
+            help="fringe period in projector pixels (default 16; P1 for heterodyne)",
+        )
+        g.add_argument(
+            "--unwrapping",
+            choices=["gray", "heterodyne"],
+            default="gray",
+            help="temporal unwrapping: complementary Gray code or three-frequency "
+            "heterodyne (default gray)",
+        )
+        g.add_argument(
+            "--precompensate-gamma",
+            type=float,
+            default=1.0,
+            metavar="GAMMA",
+            help="projector gamma the fringes are pre-compensated for (default 1: none)",
+        )
+        g.add_argument(
+            "--min-modulation",
+            type=float,
+            default=0.01,
+            help="minimum fringe amplitude, fraction of full scale (default 0.01)",
+        )
+
+
+def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) -> Codec:
+    if family == "gray":
+        params = {
+            "axes": args.axes,
+            "min_contrast": args.min_contrast,
+            "edge_margin": args.edge_margin,
+            "subpixel": not args.integer,
+        }
+    else:
+        params = {
+            "axes": args.axes,
+            "steps": args.steps,
+            "period": args.period,
+            "unwrapping": args.unwrapping,
+            "gamma": args.precompensate_gamma,
+            "min_modulation": args.min_modulation,
+        }
+    return make_codec(family, width=size[0], height=size[1], **params)
 
 
 # ---------------------------------------------------------------------- subcommands
@@ -89,13 +132,16 @@ def cmd_rig_default(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
-def cmd_patterns_gray(args: argparse.Namespace) -> None:
-    codec = _make_gray(args, args.projector)
+def cmd_patterns(args: argparse.Namespace) -> None:
+    codec = _make_codec(args.family, args, args.projector)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for i, (name, img) in enumerate(zip(codec.pattern_names(), codec.patterns(), strict=True)):
         cv2.imwrite(str(out / f"pattern_{i:03d}_{name}.png"), img)
-    print(f"wrote {codec.frame_count} Gray-code patterns for {codec.width}x{codec.height} to {out}")
+    print(
+        f"wrote {codec.frame_count} {args.family} patterns for {codec.width}x{codec.height} "
+        f"to {out}"
+    )
 
 
 def cmd_simulate(args: argparse.Namespace) -> None:
@@ -103,12 +149,13 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 
     rig = Rig.load(args.rig) if args.rig else default_rig()
     scene = Scene.load(args.scene)
-    codec = _make_gray(args, rig.projector.size)
+    codec = _make_codec(args.codec, args, rig.projector.size)
     settings = RenderSettings(
         light=args.light,
         method=args.method,
         samples_per_axis=args.samples,
         global_spp=args.spp,
+        projector_filter=args.projector_filter,
         seed=args.seed,
         projector=ProjectorResponse(gamma=args.gamma, black_level=args.black_level),
         sensor=SensorModel(
@@ -177,21 +224,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     p_pat = sub.add_parser("patterns", help="write a codec's projector patterns as PNG")
     pat_sub = p_pat.add_subparsers(dest="family", required=True, metavar="FAMILY")
-    p = pat_sub.add_parser("gray", help="Gray code with inverse patterns")
-    p.add_argument(
-        "--projector",
-        type=_size,
-        default=(1280, 800),
-        help="projector resolution WIDTHxHEIGHT (default 1280x800)",
-    )
-    p.add_argument("--out", required=True, help="output folder")
-    _gray_options(p)
-    p.set_defaults(func=cmd_patterns_gray)
+    family_help = {
+        "gray": "Gray code with inverse patterns (sub-pixel decoding by default)",
+        "phase": "sinusoidal N-step phase shift with Gray-code or heterodyne unwrapping",
+    }
+    for family in CODECS:
+        p = pat_sub.add_parser(family, help=family_help[family])
+        p.add_argument(
+            "--projector",
+            type=_size,
+            default=(1280, 800),
+            help="projector resolution WIDTHxHEIGHT (default 1280x800)",
+        )
+        p.add_argument("--out", required=True, help="output folder")
+        _codec_options(p, [family])
+        p.set_defaults(func=cmd_patterns)
 
     p = sub.add_parser("simulate", help="render a capture folder through the virtual rig")
     p.add_argument("--scene", required=True, help="scene description (JSON, see README)")
     p.add_argument("--rig", help="rig file (default: the built-in rig)")
-    p.add_argument("--codec", choices=["gray"], default="gray", help="pattern family")
+    p.add_argument(
+        "--codec", choices=sorted(CODECS), default="gray", help="pattern family (its options below)"
+    )
     p.add_argument("--out", required=True, help="capture folder to write")
     p.add_argument(
         "--resume",
@@ -236,8 +290,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--bits", type=int, default=8, choices=[8, 10, 12, 14, 16], help="ADC bit depth (default 8)"
     )
+    p.add_argument(
+        "--projector-filter",
+        choices=["nearest", "bilinear"],
+        default="nearest",
+        help="projector pixels: ideal sharp (nearest, default) or blended over one "
+        "pixel like a real lens (bilinear; use it for phase shifting)",
+    )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    _gray_options(p)
+    _codec_options(p, list(CODECS))
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("decode", help="decode a capture folder to a correspondence .npz")

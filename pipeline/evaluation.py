@@ -16,9 +16,13 @@ class DecodeScore:
     """Decoder accuracy on the projector-lit pixels of a simulated capture.
 
     ``exact``: fraction of lit pixels decoded to the ground-truth integer column (and row);
-    ``off_by_more_than_one``: fraction of lit pixels more than one projector pixel off;
-    ``coverage``: fraction of lit pixels decoded; ``false_positive``: decoded pixels outside
-    the lit mask, as a fraction of lit pixels; errors in projector pixels.
+    ``off_by_more_than_one``: fraction of lit pixels more than one projector pixel off the
+    ground-truth integer; ``coverage``: fraction of lit pixels decoded; ``false_positive``:
+    decoded pixels outside the lit mask, as a fraction of lit pixels. Sub-pixel statistics
+    (projector pixels, against the continuous truth) over decoded lit pixels that are not
+    mixed (footprint across a depth discontinuity): ``rms_u``, ``rms_v``, ``p99_u``, and
+    ``gross``: the fraction with an error above 1 px; ``gross_mixed``: the same among the
+    decoded mixed pixels, whose pixel-centre truth is ambiguous.
     """
 
     lit_pixels: int
@@ -28,6 +32,9 @@ class DecodeScore:
     false_positive: float
     rms_u: float
     rms_v: float
+    p99_u: float
+    gross: float
+    gross_mixed: float
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -39,9 +46,12 @@ def score_correspondence(corr: Correspondence, gt: GroundTruth) -> DecodeScore:
     if n_lit == 0:
         raise ValueError("the ground truth has no projector-lit pixels")
     dec = corr.mask & lit
+    clean = dec & ~gt.mixed_mask
+    mixed = dec & gt.mixed_mask
     exact = dec.copy()
     far = np.zeros_like(dec)
-    rms = []
+    gross = np.zeros_like(dec)
+    rms, p99 = [], float("nan")
     for axis, truth in (("u", gt.u), ("v", gt.v)):
         value = getattr(corr, axis)
         if not np.any(np.isfinite(value)):
@@ -50,7 +60,11 @@ def score_correspondence(corr: Correspondence, gt: GroundTruth) -> DecodeScore:
         err = value - truth
         exact &= np.floor(truth + 0.5) == value
         far |= dec & (np.abs(value - np.floor(truth + 0.5)) > 1)
-        rms.append(float(np.sqrt(np.mean(err[dec] ** 2))) if dec.any() else float("nan"))
+        gross |= dec & (np.abs(err) > 1)
+        e = err[clean]
+        rms.append(float(np.sqrt(np.mean(e**2))) if e.size else float("nan"))
+        if axis == "u" and e.size:
+            p99 = float(np.percentile(np.abs(e), 99))
     return DecodeScore(
         lit_pixels=n_lit,
         coverage=float(dec.sum() / n_lit),
@@ -59,6 +73,9 @@ def score_correspondence(corr: Correspondence, gt: GroundTruth) -> DecodeScore:
         false_positive=float((corr.mask & ~lit).sum() / n_lit),
         rms_u=rms[0],
         rms_v=rms[1],
+        p99_u=p99,
+        gross=float((gross & clean).sum() / max(clean.sum(), 1)),
+        gross_mixed=float((gross & mixed).sum() / max(mixed.sum(), 1)),
     )
 
 

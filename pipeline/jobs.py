@@ -5,9 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..acquisition.capture_folder import Capture, CaptureError, CaptureWriter, read_capture
-from ..decode import CodecError, Correspondence, make_codec
+from ..decode import Codec, CodecError, Correspondence, make_codec
 from ..decode.frames import FrameError
-from ..decode.gray import GrayCode
 from ..simulate.ground_truth import GroundTruth
 from ..simulate.renderer import RenderSettings, VirtualRig
 from ..simulate.scene import Scene
@@ -22,7 +21,7 @@ GROUND_TRUTH_FILE = "ground_truth.npz"
 def simulate_capture(
     scene: Scene,
     rig: Rig,
-    codec: GrayCode,
+    codec: Codec,
     out: str | Path,
     settings: RenderSettings | None = None,
     show_progress: bool = False,
@@ -75,7 +74,7 @@ def simulate_capture(
     return out
 
 
-def codec_for(capture: Capture) -> GrayCode:
+def codec_for(capture: Capture) -> Codec:
     return make_codec(capture.codec_name, **capture.codec_params)
 
 

@@ -24,6 +24,9 @@ class GroundTruth:
         lit_mask: that surface point is inside the projector frustum, faces it, and is not in
             its shadow.
         pose: 4×4 camera-to-world transform of this view (identity for a single view).
+        mixed_mask: the pixel's footprint straddles a depth discontinuity (its sub-samples
+            lie on surfaces more than 3 mm apart, or partly miss): a mixed pixel, whose light
+            comes from two surfaces.
     """
 
     u: np.ndarray
@@ -34,6 +37,11 @@ class GroundTruth:
     hit_mask: np.ndarray
     lit_mask: np.ndarray
     pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+    mixed_mask: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.mixed_mask is None:
+            self.mixed_mask = np.zeros_like(self.hit_mask)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -60,6 +68,7 @@ class GroundTruth:
             "normals": self.normals.astype(np.float32),
             "hit_mask": self.hit_mask,
             "lit_mask": self.lit_mask,
+            "mixed_mask": self.mixed_mask,
             "pose": self.pose,
         }
         with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
@@ -77,6 +86,7 @@ class GroundTruth:
                 points=z["points"].astype(np.float64),
                 normals=z["normals"].astype(np.float64),
                 hit_mask=z["hit_mask"],
+                mixed_mask=z["mixed_mask"] if "mixed_mask" in z else None,
                 lit_mask=z["lit_mask"],
                 pose=z["pose"],
             )

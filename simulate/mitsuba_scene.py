@@ -226,8 +226,15 @@ def pad_pattern(texture: np.ndarray) -> np.ndarray:
     return out
 
 
-def projector_dict(mi: ModuleType, rig: Rig, scale: float) -> dict[str, Any]:
-    """Off-axis projector emitter through ``rig`` (initially black)."""
+def projector_dict(
+    mi: ModuleType, rig: Rig, scale: float, texel_filter: str = "bilinear"
+) -> dict[str, Any]:
+    """Off-axis projector emitter through ``rig`` (initially black).
+
+    ``texel_filter``: ``nearest`` is an ideal pixelated projector (sharp-edged, piecewise
+    constant image); ``bilinear`` blends neighbouring pixels over one pixel, as the optics of a
+    real, focused projector do.
+    """
     fov, to_uv = projector_to_uv(rig.projector)
     W, H = rig.projector.size
     return {
@@ -240,7 +247,7 @@ def projector_dict(mi: ModuleType, rig: Rig, scale: float) -> dict[str, Any]:
             "type": "bitmap",
             "bitmap": mi.Bitmap(np.zeros((H + 2, W + 2, 3), dtype=np.float32)),
             "raw": True,
-            "filter_type": "nearest",
+            "filter_type": texel_filter,
             "wrap_mode": "clamp",
             "to_uv": mi.ScalarTransform3f(to_uv.tolist()),
         },
@@ -248,7 +255,12 @@ def projector_dict(mi: ModuleType, rig: Rig, scale: float) -> dict[str, Any]:
 
 
 def scene_dict(
-    mi: ModuleType, scene: Scene, rig: Rig, projector_scale: float, light: str = "projector"
+    mi: ModuleType,
+    scene: Scene,
+    rig: Rig,
+    projector_scale: float,
+    light: str = "projector",
+    texel_filter: str = "bilinear",
 ) -> dict[str, Any]:
     """The Mitsuba scene: the objects lit by one emitter, ``light`` = ``projector`` (the rig's
     projector, initially black) or ``ambient`` (the uniform environment light).
@@ -262,7 +274,7 @@ def scene_dict(
     for i, obj in enumerate(scene.objects):
         d[f"object_{i:02d}_{obj.shape}"] = shape_dict(mi, obj)
     if light == "projector":
-        d[PROJECTOR_ID] = projector_dict(mi, rig, projector_scale)
+        d[PROJECTOR_ID] = projector_dict(mi, rig, projector_scale, texel_filter)
     elif light == "ambient":
         d[AMBIENT_ID] = {
             "type": "constant",

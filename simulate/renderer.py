@@ -33,6 +33,7 @@ from .variant import mitsuba
 Progress = Callable[[int, int], None]
 
 LIGHT_MODES = ("direct", "global")
+MIXED_DEPTH_MM = 3.0
 METHODS = ("transport", "mitsuba")
 
 
@@ -48,6 +49,10 @@ class RenderSettings:
             pixel centre is one of them) in direct light; integrates the pixel footprint.
         global_spp: samples per pixel for global-illumination renders.
         max_depth: Mitsuba path depth for global illumination (2 is direct light).
+        projector_filter: ``nearest`` (default: an ideal pixelated projector with sharp pixel
+            edges, as Mitsuba's projector with nearest texels) or ``bilinear`` (neighbouring
+            projector pixels blend over one pixel, like the blur of a real lens; phase-shift
+            codecs need it, or any blur, to leave the piecewise-constant staircase).
         ambient_spp: samples per pixel of the ambient-light image.
         reference_distance: mm at which a white surface facing the projector under full
             white has radiance 1.0 (defaults to the projector-to-scene working distance 500).
@@ -60,6 +65,7 @@ class RenderSettings:
     samples_per_axis: int = 3
     global_spp: int = 64
     max_depth: int = 6
+    projector_filter: str = "nearest"
     ambient_spp: int = 4
     reference_distance: float = 500.0
     projector: ProjectorResponse = field(default_factory=ProjectorResponse)
@@ -75,6 +81,8 @@ class RenderSettings:
             raise ValueError("samples_per_axis must be odd (1, 3, 5, ...)")
         if self.max_depth < 2:
             raise ValueError("max_depth must be >= 2")
+        if self.projector_filter not in ("bilinear", "nearest"):
+            raise ValueError("projector_filter must be 'bilinear' or 'nearest'")
 
 
 class VirtualRig:
@@ -95,7 +103,9 @@ class VirtualRig:
         self.settings = settings or RenderSettings()
         self.mi = mitsuba()
         scale = self.settings.reference_distance**2
-        self._mi_scene = self.mi.load_dict(scene_dict(self.mi, scene, rig, scale))
+        self._mi_scene = self.mi.load_dict(
+            scene_dict(self.mi, scene, rig, scale, texel_filter=self.settings.projector_filter)
+        )
         self._params = self.mi.traverse(self._mi_scene)
         self._texture_key = f"{PROJECTOR_ID}.irradiance.data"
         self._ground_truth: GroundTruth | None = None
@@ -156,28 +166,69 @@ class VirtualRig:
         Kt = proj.K @ self.rig.t
         rows, cols, vals = [], [], []
         centre = len(offsets) // 2
+        z_min = np.full((H, W), np.inf)
+        z_max = np.full((H, W), -np.inf)
         for k, offset in enumerate(offsets):
             out = self._render(sensor_dict(self.mi, cam, offset), integrator)
+            z = np.where(np.any(out[..., 3:6] != 0, axis=-1), out[..., 5], np.inf)
+            np.minimum(z_min, z, out=z_min)
+            np.maximum(z_max, z, out=z_max)
             weight = out[..., 0:3].mean(axis=-1).ravel()
             lit = np.flatnonzero(weight > 0)
             points = self._on_exact_rays(out[..., 3:6].reshape(-1, 3)[lit], lit, offset)
             uvw = points @ KR.T + Kt
-            col = np.floor(uvw[:, 0] / uvw[:, 2] + 0.5)
-            row = np.floor(uvw[:, 1] / uvw[:, 2] + 0.5)
-            ok = (col >= 0) & (col < Wp) & (row >= 0) & (row < Hp)
-            rows.append(lit[ok])
-            cols.append((row[ok] * Wp + col[ok]).astype(np.int64))
-            vals.append(weight[lit[ok]] / len(offsets))
+            u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+            for pix, tex, w in self._texel_weights(u, v):
+                rows.append(lit[pix])
+                cols.append(tex)
+                vals.append(weight[lit[pix]] * w / len(offsets))
             if k == centre:
                 self._mitsuba_points = out[..., 3:6].copy()
                 self._ground_truth = self._make_ground_truth(out, weight > 0)
             if progress is not None:
                 progress(k + 1, len(offsets))
+        # Footprints whose samples lie more than MIXED_DEPTH_MM apart in depth (or partly miss)
+        # straddle a depth discontinuity: their pixel-centre truth is ambiguous.
+        with np.errstate(invalid="ignore"):  # inf − inf where every sample misses
+            spread = z_max - z_min
+        self._ground_truth.mixed_mask = self._ground_truth.hit_mask & (spread > MIXED_DEPTH_MM)
         self._transport = sp.csr_matrix(
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
             shape=(n_pix, Wp * Hp),
             dtype=np.float32,
         )
+
+    def _texel_weights(
+        self, u: np.ndarray, v: np.ndarray
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """For sample points at projector coordinates (u, v): (sample index, texel index,
+        weight) triples of the texture lookup, with weights normalised over the texels inside
+        the image (the white render already carries the fall-off into the black border)."""
+        Wp, Hp = self.rig.projector.size
+        if self.settings.projector_filter == "nearest":
+            col, row = np.floor(u + 0.5), np.floor(v + 0.5)
+            ok = np.flatnonzero((col >= 0) & (col < Wp) & (row >= 0) & (row < Hp))
+            tex = (row[ok] * Wp + col[ok]).astype(np.int64)
+            return [(ok, tex, np.ones(len(ok)))]
+        c0, r0 = np.floor(u), np.floor(v)
+        fu, fv = u - c0, v - r0
+        corners = [
+            (0, 0, (1 - fu) * (1 - fv)),
+            (1, 0, fu * (1 - fv)),
+            (0, 1, (1 - fu) * fv),
+            (1, 1, fu * fv),
+        ]
+        inside = [
+            (c0 + dc >= 0) & (c0 + dc < Wp) & (r0 + dr >= 0) & (r0 + dr < Hp)
+            for dc, dr, _ in corners
+        ]
+        total = sum(np.where(ins, w, 0.0) for ins, (_, _, w) in zip(inside, corners, strict=True))
+        out = []
+        for ins, (dc, dr, w) in zip(inside, corners, strict=True):
+            ok = np.flatnonzero(ins & (w > 0))
+            tex = ((r0[ok] + dr) * Wp + (c0[ok] + dc)).astype(np.int64)
+            out.append((ok, tex, w[ok] / total[ok]))
+        return out
 
     def _on_exact_rays(
         self, raw: np.ndarray, pixels: np.ndarray, offset: tuple[float, float]

@@ -44,8 +44,8 @@ class SimulatedGray:
     corr: Correspondence
 
 
-def _simulate(scene, rig: Rig) -> SimulatedGray:
-    codec = GrayCode(*rig.projector.size)
+def _simulate(scene, rig: Rig, subpixel: bool = False) -> SimulatedGray:
+    codec = GrayCode(*rig.projector.size, subpixel=subpixel)
     vr = VirtualRig(scene, rig)
     frames = vr.capture(codec.patterns())
     return SimulatedGray(rig, codec, frames, vr.ground_truth(), codec.decode(frames))

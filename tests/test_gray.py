@@ -47,7 +47,10 @@ def test_decode_ideal_frames_8_and_16_bit(dtype):
     cols, rows = np.meshgrid(np.arange(100), np.arange(60))
     assert corr.mask.all()
     assert np.array_equal(corr.u, cols) and np.array_equal(corr.v, rows)
-    assert corr.confidence.min() == pytest.approx(1.0, abs=1e-6)
+    # Noise-free frames: interior pixels (an edge on both sides) are certain; the image border
+    # has no outer edge and keeps the integer uncertainty 1/√12 px.
+    assert corr.confidence[1:-1, 1:-1].min() > 0.99
+    assert corr.sigma_u[0, 0] == pytest.approx(np.sqrt(1 / 12))
 
 
 def test_decode_columns_only():
@@ -75,7 +78,7 @@ def test_partial_bits_allowed_only_at_a_stripe_edge():
     blur_bit(2, 7, 1)
     corr = codec.decode(frames)
     assert corr.mask[0, 5] and abs(corr.u[0, 5] - 5) <= 1
-    assert corr.confidence[0, 5] == pytest.approx(0.0, abs=1e-6)
+    assert corr.sigma_u[0, 5] == pytest.approx(np.sqrt(1 / 12))  # no clean edge to its right
     assert not corr.mask[1, 5] and not corr.mask[2, 7] and np.isnan(corr.u[2, 7])
     assert corr.mask.sum() == corr.mask.size - 2
 

@@ -112,7 +112,8 @@ def test_ground_truth_depth_normals_and_shadow():
     assert np.all(np.isnan(gt.u[shadow]))
 
 
-def test_transport_renderer_matches_full_mitsuba_renders():
+@pytest.mark.parametrize("texel_filter", ["nearest", "bilinear"])
+def test_transport_renderer_matches_full_mitsuba_renders(texel_filter):
     """The light-transport renderer equals a full Mitsuba render of the same frame with the
     same pixel samples (3×3, direct light), here with a glossy coating too."""
     rig = small_rig(0.25)
@@ -141,13 +142,18 @@ def test_transport_renderer_matches_full_mitsuba_renders():
     from slscan.decode import GrayCode
 
     patterns = GrayCode(*rig.projector.size).patterns()
-    fast = VirtualRig(scene, rig, RenderSettings(method="transport"))
-    full = VirtualRig(scene, rig, RenderSettings(method="mitsuba"))
+    fast = VirtualRig(scene, rig, RenderSettings(method="transport", projector_filter=texel_filter))
+    full = VirtualRig(scene, rig, RenderSettings(method="mitsuba", projector_filter=texel_filter))
+    # Mitsuba interpolates texels at float32 positions (~1e-4 px at u ≈ 1000): allow 2e-4 of
+    # the pixel's full-white radiance.
+    white = fast.radiance(patterns[0])
     for k in (0, 6, 21, 40):
         a = fast.radiance(patterns[k], k)
         b = full.radiance(patterns[k], k)
-        close = np.abs(a - b) <= 1e-4 * np.maximum(b, 1e-3) + 1e-6
+        close = np.abs(a - b) <= 2e-4 * white + 1e-7
         assert close.mean() >= 0.999, f"frame {k}: {close.mean():.5f} of pixels agree"
+        # Where they differ, at most one of the 9 sub-samples saw the neighbouring texel.
+        assert np.all(np.abs(a - b) <= white / 9 + 1e-5)
 
 
 def test_global_illumination_adds_interreflections():

@@ -1,0 +1,103 @@
+"""Camera noise estimated from the capture itself, for per-pixel uncertainty.
+
+A linear camera's temporal noise variance grows linearly with the signal (shot noise plus read
+noise): ``σ²(I) = a + b·I``. Each codec has redundancy that exposes the noise (the residual of a
+sinusoid fit, or pattern + inverse − white − black); :func:`fit_noise_model` regresses those
+residuals against intensity over the whole image, so the model is robust although each pixel
+holds only a few residual samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Temporal noise of one frame: ``σ²(I) = a + b·I`` (I and σ in normalised [0, 1] units)."""
+
+    a: float
+    b: float
+
+    def variance(self, intensity: np.ndarray) -> np.ndarray:
+        """Predicted noise variance at ``intensity``."""
+        return (self.a + self.b * np.maximum(intensity, 0)).astype(np.float32)
+
+    def sigma(self, intensity: np.ndarray) -> np.ndarray:
+        """Predicted noise standard deviation at ``intensity`` (same units)."""
+        return np.sqrt(self.variance(intensity))
+
+
+def fit_noise_model(
+    intensity: np.ndarray,
+    residual_sq: np.ndarray,
+    dof: int,
+    scale: float = 1.0,
+    max_samples: int = 200_000,
+    seed: int = 0,
+) -> NoiseModel:
+    """Fit ``σ² = a + b·I`` to per-pixel squared residuals.
+
+    Args:
+        intensity: per-pixel mean intensity (any shape, flattened).
+        residual_sq: per-pixel sum of squared residuals, distributed as
+            ``scale · σ²(I) · χ²(dof)``.
+        dof: degrees of freedom of that sum; scale: its variance factor.
+
+    The fit uses 1 %-trimmed means of intensity bins (robust to stripe edges and mixed pixels,
+    and unbiased for quantised low signals, unlike medians), corrected by the trimmed mean of
+    χ²(dof). Where the intensities span less
+    than 10 % of full scale the slope is not identifiable and a constant is fitted.
+    """
+    x = np.asarray(intensity, dtype=np.float64).ravel()
+    y = np.asarray(residual_sq, dtype=np.float64).ravel()
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    # Mean of the lowest 99 % of a χ²(dof) sample, relative to σ²: x·f_k(x) = k·f_{k+2}(x).
+    keep = 0.99
+    trim_factor = scale * dof * float(chi2.cdf(chi2.ppf(keep, dof), dof + 2)) / keep
+
+    def level(values: np.ndarray) -> float:
+        cut = np.quantile(values, keep)
+        return float(values[values <= cut].mean() / trim_factor)
+
+    if x.size < 100:
+        return NoiseModel(level(y) if x.size else 1e-6, 0.0)
+    if x.size > max_samples:
+        idx = np.random.default_rng(seed).choice(x.size, max_samples, replace=False)
+        x, y = x[idx], y[idx]
+    edges = np.quantile(x, np.linspace(0, 1, 21))
+    bins = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, 19)
+    xm, ym = [], []
+    for k in range(20):
+        sel = bins == k
+        if sel.sum() >= 20:
+            xm.append(np.median(x[sel]))
+            ym.append(level(y[sel]))
+    constant = NoiseModel(max(level(y), 1e-12), 0.0)
+    if len(xm) < 2 or np.ptp(xm) < 0.1:
+        return constant
+    b, a = np.polyfit(np.asarray(xm), np.asarray(ym), 1)
+    if a < 0 or b < 0:
+        return constant
+    return NoiseModel(float(a), float(b))
+
+
+def noise_from_pairs(
+    pairs: np.ndarray, white: np.ndarray, black: np.ndarray, max_pairs: int = 3
+) -> NoiseModel:
+    """Noise model from binary pattern/inverse pairs (``2k × H × W``, pattern first) and the
+    white and black frames: where a pair is clearly on or off, its bright frame differs from
+    ``white`` and its dark frame from ``black`` by noise alone (variance 2σ² at the white and
+    at the black level), which pins both ends of ``σ²(I)``."""
+    contrast = white - black
+    levels, residuals = [], []
+    for p, q in zip(pairs[0 : 2 * max_pairs : 2], pairs[1 : 2 * max_pairs : 2], strict=True):
+        clear = np.abs(p - q) > 0.5 * contrast
+        bright, dark = np.maximum(p, q), np.minimum(p, q)
+        levels += [white[clear], black[clear]]
+        residuals += [(bright - white)[clear] ** 2, (dark - black)[clear] ** 2]
+    return fit_noise_model(np.concatenate(levels), np.concatenate(residuals), dof=1, scale=2.0)

@@ -1,0 +1,288 @@
+"""Sinusoidal N-step phase shifting with temporal unwrapping.
+
+Pattern k of N along an axis: ``I_k(x) = 1/2 + 1/2 cos(2π (x + 0.5)/P − 2π k/N)`` for projector
+pixel x and period P (pixels), optionally pre-compensated for a projector gamma. The camera
+sees ``A + B cos(φ − δ_k)``; the wrapped phase is ``φ = atan2(Σ I_k sin δ_k, Σ I_k cos δ_k)``
+and the modulation ``B = (2/N) |Σ I_k e^{iδ_k}|``.
+
+Absolute phase, by temporal unwrapping:
+
+* ``gray``: a Gray code of half periods with inverse patterns and the complementary rule of
+  :mod:`slscan.decode.temporal`, so period edges do not jump.
+* ``heterodyne``: three periods P1 < P2 < P3 (multi-frequency heterodyne). The beat of P1 and P2
+  spans the whole axis (absolute), the beat of P1 and P3 is intermediate; each level unwraps
+  the next with a ratio of about √(axis / P1).
+
+Harmonics from a non-linear projector response alias into the phase only at orders N ± 1, so
+N ≥ 6 makes a gamma-2.2 projector's error negligible without calibration; with fewer steps pass
+the projector's ``gamma`` to pre-compensate the patterns (see the benchmarks for the effect).
+
+Frame order: ``white``, ``black``, then per axis (columns, then rows): for ``gray`` the Gray
+bits (pattern, inverse; most significant first) followed by the N phase frames; for
+``heterodyne`` the N frames of P1, then P2, then P3.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .correspondence import Correspondence, confidence_from_sigma
+from .frames import FrameError, to_float_stack
+from .noise import NoiseModel, fit_noise_model, noise_from_pairs
+from .temporal import PeriodCode
+
+UNWRAPPINGS = ("gray", "heterodyne")
+AXES = ("both", "columns", "rows")
+TWO_PI = 2 * np.pi
+
+
+def sinusoid_patterns(size: int, period: float, steps: int, gamma: float = 1.0) -> list[np.ndarray]:
+    """The N phase-shifted rows (uint8, length ``size``) for one period."""
+    x = np.arange(size, dtype=np.float64)
+    rows = []
+    for k in range(steps):
+        value = 0.5 + 0.5 * np.cos(TWO_PI * (x + 0.5) / period - TWO_PI * k / steps)
+        rows.append(np.rint(255 * value ** (1.0 / gamma)).astype(np.uint8))
+    return rows
+
+
+@dataclass
+class WrappedPhase:
+    """Per-pixel fit of ``A + B cos(φ − δ_k)`` to N frames (all ``H×W`` float32)."""
+
+    phase: np.ndarray  # in [0, 2π)
+    offset: np.ndarray  # A
+    modulation: np.ndarray  # B
+    residual_sq: np.ndarray  # Σ_k (I_k − fit)²
+    saturated: np.ndarray  # any frame at full scale
+
+
+def wrapped_phase(frames: np.ndarray) -> WrappedPhase:
+    """Least-squares phase of ``N × H × W`` frames with shifts ``2πk/N`` (N ≥ 3)."""
+    n = frames.shape[0]
+    delta = TWO_PI * np.arange(n) / n
+    s = np.tensordot(np.sin(delta).astype(np.float32), frames, axes=1)
+    c = np.tensordot(np.cos(delta).astype(np.float32), frames, axes=1)
+    phase = np.mod(np.arctan2(s, c), TWO_PI).astype(np.float32)
+    offset = frames.mean(axis=0)
+    mod = (2.0 / n) * np.hypot(s, c)
+    fit_c, fit_s = (2.0 / n) * c, (2.0 / n) * s
+    resid = np.zeros_like(offset)
+    for k in range(n):
+        r = frames[k] - offset - fit_c * np.cos(delta[k]) - fit_s * np.sin(delta[k])
+        resid += r * r
+    saturated = np.any(frames >= 0.999, axis=0)
+    return WrappedPhase(phase, offset, mod.astype(np.float32), resid, saturated)
+
+
+def heterodyne_periods(p1: float, axis_size: int) -> tuple[float, float, float]:
+    """Periods (P1, P2, P3) whose beats are ``axis_size`` (absolute) and ``√(axis_size·P1)``."""
+    beat_a = float(axis_size)
+    beat_b = float(np.sqrt(axis_size * p1))
+    return p1, p1 * beat_a / (beat_a - p1), p1 * beat_b / (beat_b - p1)
+
+
+@dataclass(frozen=True)
+class PhaseShift:
+    """N-step phase-shift codec with Gray-code or heterodyne unwrapping.
+
+    Attributes:
+        width, height: projector resolution.
+        steps: phase steps N ≥ 3.
+        period: fringe period in projector pixels (P1 for heterodyne).
+        unwrapping: ``gray`` or ``heterodyne``.
+        axes: ``both``, ``columns`` or ``rows``.
+        gamma: projector gamma the patterns are pre-compensated for (1.0: none).
+        min_modulation: minimum fringe amplitude B as a fraction of full scale.
+    """
+
+    width: int
+    height: int
+    steps: int = 8
+    period: float = 16.0
+    unwrapping: str = "gray"
+    axes: str = "both"
+    gamma: float = 1.0
+    min_modulation: float = 0.01
+
+    name = "phase"
+
+    def __post_init__(self) -> None:
+        if self.width < 2 or self.height < 2:
+            raise ValueError(f"projector size must be at least 2x2, got {self.width}x{self.height}")
+        if self.steps < 3:
+            raise ValueError(f"phase shifting needs at least 3 steps, got {self.steps}")
+        if self.unwrapping not in UNWRAPPINGS:
+            raise ValueError(f"unwrapping must be one of {UNWRAPPINGS}, got {self.unwrapping!r}")
+        if self.axes not in AXES:
+            raise ValueError(f"axes must be one of {AXES}, got {self.axes!r}")
+        if not 2 <= self.period <= min(self.width, self.height) / 2:
+            raise ValueError(f"period must lie in [2, {min(self.width, self.height) / 2}] px")
+        if self.gamma <= 0 or not 0 < self.min_modulation < 0.5:
+            raise ValueError("gamma must be > 0 and min_modulation in (0, 0.5)")
+
+    def params(self) -> dict:
+        return {
+            "width": self.width,
+            "height": self.height,
+            "steps": self.steps,
+            "period": self.period,
+            "unwrapping": self.unwrapping,
+            "axes": self.axes,
+            "gamma": self.gamma,
+            "min_modulation": self.min_modulation,
+        }
+
+    def _axes(self) -> list[tuple[str, int]]:
+        out = []
+        if self.axes in ("both", "columns"):
+            out.append(("col", self.width))
+        if self.axes in ("both", "rows"):
+            out.append(("row", self.height))
+        return out
+
+    def _periods(self, size: int) -> tuple[float, ...]:
+        if self.unwrapping == "gray":
+            return (self.period,)
+        return heterodyne_periods(self.period, max(self.width, self.height))
+
+    def _axis_rows(self, size: int) -> tuple[list[str], list[np.ndarray]]:
+        names, rows = [], []
+        if self.unwrapping == "gray":
+            code = PeriodCode(size, self.period)
+            for i, stripe in enumerate(code.stripes()):
+                b = code.bits - 1 - i
+                names += [f"gray{b:02d}", f"gray{b:02d}_inv"]
+                rows += [stripe, 255 - stripe]
+        for j, p in enumerate(self._periods(size)):
+            for k, row in enumerate(sinusoid_patterns(size, p, self.steps, self.gamma)):
+                names.append(f"phase{j}_step{k}")
+                rows.append(row)
+        return names, rows
+
+    @property
+    def frame_count(self) -> int:
+        return len(self.pattern_names())
+
+    def pattern_names(self) -> list[str]:
+        names = ["white", "black"]
+        for axis, size in self._axes():
+            names += [f"{axis}_{n}" for n in self._axis_rows(size)[0]]
+        return names
+
+    def patterns(self) -> list[np.ndarray]:
+        """Projector images (uint8 ``height×width``) in frame order."""
+        H, W = self.height, self.width
+        out = [np.full((H, W), 255, np.uint8), np.zeros((H, W), np.uint8)]
+        for axis, size in self._axes():
+            for row in self._axis_rows(size)[1]:
+                img = np.broadcast_to(row[None, :] if axis == "col" else row[:, None], (H, W))
+                out.append(np.ascontiguousarray(img))
+        return out
+
+    # ------------------------------------------------------------------ decoder
+    def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+        """Decode to sub-pixel ``u``/``v``; ``sigma_u``/``sigma_v`` are the predicted standard
+        deviations ``(P/2π)·√(2/N)·σ_I/B`` with σ_I from the capture's own noise
+        (see :meth:`_noise`).
+
+        Raises:
+            FrameError: wrong frame count or sizes, or no pixel with fringe modulation.
+        """
+        stack = to_float_stack(frames, self.frame_count)
+        white, black = stack[0], stack[1]
+        shape = white.shape
+        mask = np.ones(shape, bool)
+        results = {"col": None, "row": None}
+        sigmas = {"col": None, "row": None}
+        k = 2
+        any_modulated = False
+        for axis, size in self._axes():
+            gray_pairs = None
+            if self.unwrapping == "gray":
+                code = PeriodCode(size, self.period)
+                gray_pairs = stack[k : k + 2 * code.bits]
+                k += 2 * code.bits
+            phase_frames = []
+            for _ in self._periods(size):
+                phase_frames.append(stack[k : k + self.steps])
+                k += self.steps
+            fits = [wrapped_phase(f) for f in phase_frames]
+            ok = np.ones(shape, bool)
+            for fit in fits:
+                ok &= (fit.modulation >= self.min_modulation) & ~fit.saturated
+            any_modulated |= bool(np.any(ok))
+            if self.unwrapping == "gray":
+                half = code.decode(gray_pairs[0::2] - gray_pairs[1::2])
+                x, consistent = code.unwrap(fits[0].phase / TWO_PI, half)
+            else:
+                x, consistent = self._unwrap_heterodyne(fits, size)
+            ok &= consistent & (x > -0.5) & (x < size - 0.5)
+            noise = self._noise(fits, gray_pairs, white, black)
+            p1 = self._periods(size)[0]
+            sigma = self._phase_sigma(phase_frames[0], fits[0], noise) * (p1 / TWO_PI)
+            mask &= ok
+            results[axis] = x.astype(np.float32)
+            sigmas[axis] = sigma.astype(np.float32)
+        if not any_modulated:
+            raise FrameError(
+                f"no pixel has fringe modulation above {self.min_modulation:.0%} of full scale "
+                "(or all are saturated): the capture is black, saturated, or not of this codec"
+            )
+        nan = np.full(shape, np.nan, np.float32)
+        u = results["col"] if results["col"] is not None else nan.copy()
+        v = results["row"] if results["row"] is not None else nan.copy()
+        su = sigmas["col"] if sigmas["col"] is not None else nan.copy()
+        sv = sigmas["row"] if sigmas["row"] is not None else nan.copy()
+        for a in (u, v, su, sv):
+            a[~mask] = np.nan
+        conf = confidence_from_sigma(np.where(np.isnan(su), sv, su), np.where(np.isnan(sv), su, sv))
+        return Correspondence(u, v, mask, conf, white=white, black=black, sigma_u=su, sigma_v=sv)
+
+    def _unwrap_heterodyne(
+        self, fits: list[WrappedPhase], size: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        p1, p2, p3 = self._periods(size)
+        phi1, phi2, phi3 = (f.phase.astype(np.float64) for f in fits)
+        beat_a = p1 * p2 / (p2 - p1)  # covers the axis: its phase is absolute
+        beat_b = p1 * p3 / (p3 - p1)
+        phi_a = np.mod(phi1 - phi2, TWO_PI)
+        phi_b = np.mod(phi1 - phi3, TWO_PI)
+        k_b = np.rint((phi_a * beat_a / beat_b - phi_b) / TWO_PI)
+        abs_b = phi_b + TWO_PI * k_b
+        k_1 = np.rint((abs_b * beat_b / p1 - phi1) / TWO_PI)
+        abs_1 = phi1 + TWO_PI * k_1
+        x = abs_1 * p1 / TWO_PI - 0.5
+        # Consistency: each level's prediction within a quarter period of the next.
+        err_b = np.abs(phi_a * beat_a / beat_b - abs_b)
+        err_1 = np.abs(abs_b * beat_b / p1 - abs_1)
+        return x, (err_b < np.pi / 2) & (err_1 < np.pi / 2)
+
+    def _phase_sigma(self, frames: np.ndarray, fit: WrappedPhase, noise: NoiseModel) -> np.ndarray:
+        """Predicted σ of the wrapped phase (rad): the phase estimate is
+        ``φ + (2/(N B)) Σ n_k sin(φ − δ_k)``, so ``σ² = 4/(N² B²) Σ σ²(I_k) sin²(φ − δ_k)``
+        (exact for any pattern distortion, unlike the textbook √(2/N)·σ_I/B)."""
+        n = self.steps
+        acc = np.zeros_like(fit.phase)
+        for k in range(n):
+            acc += noise.variance(frames[k]) * np.sin(fit.phase - TWO_PI * k / n) ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.sqrt(acc) * (2.0 / n) / fit.modulation
+
+    def _noise(
+        self,
+        fits: list[WrappedPhase],
+        pairs: np.ndarray | None,
+        white: np.ndarray,
+        black: np.ndarray,
+    ) -> NoiseModel:
+        """Camera noise from redundancy that no pattern distortion (gamma) disturbs: the Gray
+        pairs against the white and black frames, or for heterodyne the offsets of two
+        frequencies (A1 − A2, variance 2σ²/N)."""
+        if pairs is not None:
+            return noise_from_pairs(pairs, white, black)
+        d = fits[0].offset - fits[1].offset
+        return fit_noise_model(fits[0].offset, d**2, dof=1, scale=2.0 / self.steps)

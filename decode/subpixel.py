@@ -1,0 +1,108 @@
+"""Sub-pixel projector coordinates from binary stripe edges.
+
+Between two neighbouring camera pixels that decode to adjacent projector columns c and c+1,
+the Gray code changes exactly one bit, and that bit's pattern − inverse difference changes
+sign at the stripe edge, which lies at projector coordinate c + 0.5. Interpolating the zero
+crossing locates the edge to a fraction of a camera pixel; each pixel then gets its projector
+coordinate by linear interpolation between the edges on either side of it along the camera
+row (for columns) or column (for rows).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .noise import NoiseModel
+
+
+def _trailing_zeros(x: np.ndarray, bits: int) -> np.ndarray:
+    tz = np.zeros(x.shape, dtype=np.int64)
+    found = np.zeros(x.shape, dtype=bool)
+    for b in range(bits):
+        hit = ~found & (((x >> b) & 1) == 1)
+        tz[hit] = b
+        found |= hit
+    return tz
+
+
+def refine_from_edges(
+    value: np.ndarray,
+    mask: np.ndarray,
+    diffs: np.ndarray,
+    bits: int,
+    axis: int,
+    noise: NoiseModel,
+    levels: np.ndarray,
+    max_span: float = 12.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-pixel coordinates along one projector axis.
+
+    Args:
+        value: ``H×W`` integer projector coordinate per pixel (any value where ``mask`` is off).
+        mask: pixels with a valid integer decode.
+        diffs: ``bits×H×W`` pattern − inverse differences, most significant bit first.
+        axis: image axis along which the coordinate varies: 1 (along rows) for projector
+            columns, 0 for rows.
+        noise: camera noise model; levels: ``H×W`` mean intensity of a pattern/inverse pair.
+        max_span: largest distance (camera pixels) between the two edges around a pixel.
+
+    Returns:
+        refined coordinate (``value`` where no refinement was possible), a mask of refined
+        pixels, and the predicted standard deviation of the refined coordinate (projector px).
+    """
+    if axis == 0:
+        out = refine_from_edges(
+            value.T, mask.T, diffs.transpose(0, 2, 1), bits, 1, noise, levels.T, max_span
+        )
+        return tuple(a.T for a in out)  # type: ignore[return-value]
+    H, W = value.shape
+    val = value.astype(np.int64)
+    a, b = val[:, :-1], val[:, 1:]
+    pair = mask[:, :-1] & mask[:, 1:] & (np.abs(a - b) == 1)
+    hi = np.maximum(a, b)
+    # Gray code flips bit ctz(c + 1) between c and c + 1; diffs are stored MSB first.
+    plane = bits - 1 - _trailing_zeros(np.where(pair, hi, 1), bits)
+    rows = np.arange(H)[:, None]
+    cols = np.arange(W - 1)[None, :]
+    flat = diffs.reshape(bits, -1)
+    d0 = flat[plane, rows * W + cols]
+    d1 = flat[plane, rows * W + cols + 1]
+    pair &= d0 * d1 < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = d0 / (d0 - d1)
+    crossing = cols + np.where(pair, frac, 0.0)
+    boundary = hi - 0.5
+    # Noise of the crossing: d0 and d1 each carry the noise of a pattern/inverse difference.
+    var_d = 2.0 * noise.variance(levels)
+    frac = np.where(pair, frac, 0.5)
+    step = np.where(pair, np.abs(d0 - d1), np.inf)
+    sigma_x = np.sqrt(var_d[:, :-1] * (1 - frac) ** 2 + var_d[:, 1:] * frac**2) / step
+
+    # Nearest valid edge left of each pixel (pair index ≤ x − 1) and right (pair index ≥ x).
+    idx = np.where(pair, cols, -1)
+    left = np.full((H, W), -1, dtype=np.int64)
+    left[:, 1:] = np.maximum.accumulate(idx, axis=1)
+    big = W + 1
+    ridx = np.where(pair, cols, big)
+    right = np.full((H, W), big, dtype=np.int64)
+    right[:, :-1] = np.minimum.accumulate(ridx[:, ::-1], axis=1)[:, ::-1]
+    ok = mask & (left >= 0) & (right < big)
+    li = np.clip(left, 0, W - 2)
+    ri = np.clip(right, 0, W - 2)
+    xl = np.take_along_axis(crossing, li, axis=1)
+    xr = np.take_along_axis(crossing, ri, axis=1)
+    bl = np.take_along_axis(boundary, li, axis=1)
+    br = np.take_along_axis(boundary, ri, axis=1)
+    x = np.arange(W)[None, :]
+    span = xr - xl
+    ok &= (np.abs(br - bl) == 1) & (span > 0) & (span <= max_span)
+    ok &= val == np.minimum(bl, br) + 0.5
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = (x - xl) / span
+        refined = bl + w * (br - bl)
+        sl = np.take_along_axis(sigma_x, li, axis=1)
+        sr = np.take_along_axis(sigma_x, ri, axis=1)
+        sigma = np.sqrt(((1 - w) * sl) ** 2 + (w * sr) ** 2) / span
+    refined = np.where(ok, refined, val).astype(np.float32)
+    sigma = np.where(ok, sigma, np.sqrt(1 / 12)).astype(np.float32)
+    return refined, ok, sigma
