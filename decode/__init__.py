@@ -11,9 +11,10 @@ from .correspondence import Correspondence
 from .frames import FrameError
 from .gray import GrayCode
 from .phase_shift import PhaseShift
+from .triangular import Triangular
 
-Codec = GrayCode | PhaseShift
-CODECS: dict[str, type] = {"gray": GrayCode, "phase": PhaseShift}
+Codec = GrayCode | PhaseShift | Triangular
+CODECS: dict[str, type] = {"gray": GrayCode, "phase": PhaseShift, "triangular": Triangular}
 
 
 class CodecError(ValueError):

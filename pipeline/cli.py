@@ -75,9 +75,24 @@ def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
             action="store_true",
             help="integer projector pixels instead of sub-pixel stripe-edge interpolation",
         )
+    if "phase" in families or "triangular" in families:
+        g = p.add_argument_group("phase and triangular options")
+        g.add_argument(
+            "--steps",
+            type=int,
+            default=None,
+            help="phase steps: N >= 3 for phase (default 8); 2, 3, 4 or 6 for "
+            "triangular (default 6)",
+        )
+        g.add_argument(
+            "--precompensate-gamma",
+            type=float,
+            default=1.0,
+            metavar="GAMMA",
+            help="projector gamma the patterns are pre-compensated for (default 1: none)",
+        )
     if "phase" in families:
         g = p.add_argument_group("phase options")
-        g.add_argument("--steps", type=int, default=8, help="phase steps N >= 3 (default 8)")
         g.add_argument(
             "--period",
             type=float,
@@ -92,17 +107,25 @@ def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
             "heterodyne (default gray)",
         )
         g.add_argument(
-            "--precompensate-gamma",
-            type=float,
-            default=1.0,
-            metavar="GAMMA",
-            help="projector gamma the fringes are pre-compensated for (default 1: none)",
-        )
-        g.add_argument(
             "--min-modulation",
             type=float,
             default=0.01,
             help="minimum fringe amplitude, fraction of full scale (default 0.01)",
+        )
+    if "triangular" in families:
+        g = p.add_argument_group("triangular options")
+        g.add_argument(
+            "--pitch",
+            type=float,
+            default=16.0,
+            help="triangle pitch in projector pixels (default 16)",
+        )
+        g.add_argument(
+            "--max-misfit",
+            type=float,
+            default=0.08,
+            help="largest RMS misfit to the triangle model, fraction of the "
+            "contrast (default 0.08)",
         )
 
 
@@ -114,14 +137,22 @@ def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) ->
             "edge_margin": args.edge_margin,
             "subpixel": not args.integer,
         }
-    else:
+    elif family == "phase":
         params = {
             "axes": args.axes,
-            "steps": args.steps,
+            "steps": args.steps or 8,
             "period": args.period,
             "unwrapping": args.unwrapping,
             "gamma": args.precompensate_gamma,
             "min_modulation": args.min_modulation,
+        }
+    else:
+        params = {
+            "axes": args.axes,
+            "steps": args.steps or 6,
+            "pitch": args.pitch,
+            "gamma": args.precompensate_gamma,
+            "max_misfit": args.max_misfit,
         }
     return make_codec(family, width=size[0], height=size[1], **params)
 
@@ -227,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     family_help = {
         "gray": "Gray code with inverse patterns (sub-pixel decoding by default)",
         "phase": "sinusoidal N-step phase shift with Gray-code or heterodyne unwrapping",
+        "triangular": "triangular phase shift by intensity ratio (2/3/4/6 steps), Gray-code "
+        "unwrapping",
     }
     for family in CODECS:
         p = pat_sub.add_parser(family, help=family_help[family])

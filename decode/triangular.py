@@ -1,0 +1,229 @@
+"""Triangular-pattern phase shifting by intensity ratio (Jia, Kofman & English, 2007).
+
+Pattern i of N (N = 2, 3, 4 or 6) along an axis is a triangle wave of pitch T shifted by
+``i·T/N``: ``t_i(x) = tri((x + 0.5)/T − i/N)`` with ``tri(s) = 1 − |1 − 2·frac(s)|`` (0 at the
+start of a pitch, 1 in its middle). After normalising each camera sample by the white and
+black frames, ``y_i = (I_i − I_black)/(I_white − I_black)``:
+
+* The pitch splits into 2N regions (region number R = 1 … 2N) inside which every pattern is
+  linear in the position, rising or falling. The *intensity ratio* ``r = 2N·s`` (s the position
+  within the pitch, in [0, 1)) ramps from 0 to 2N over the pitch: ``r = (R − 1) + r0`` with the
+  in-region ratio r0 in [0, 1]. This decoder finds R and r0 together, by the least-squares fit
+  of each region's linear model to all N samples (the region with the smallest residual wins),
+  which reduces to the paper's closed-form ratios for ideal patterns and uses every sample.
+* N = 2 gives one rising and one falling region per pitch that intensities alone cannot tell
+  apart; the half-pitch Gray code tells them (and makes the result continuous across edges).
+* Temporal unwrapping across pitches: the same complementary half-period Gray code as the
+  phase-shift codec (:mod:`slscan.decode.temporal`), so the result is an absolute projector
+  coordinate.
+
+The ratio assumes a linear projector-camera response: pass the projector's ``gamma`` to
+pre-compensate the patterns (from ``slscan calibrate-response`` on a real rig, or the
+simulator's gamma).
+
+Frame order: ``white``, ``black``, then per axis (columns, then rows) the Gray bits (pattern,
+inverse; most significant first) followed by the N triangular patterns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .correspondence import Correspondence, confidence_from_sigma
+from .frames import FrameError, to_float_stack
+from .noise import noise_from_pairs
+from .temporal import PeriodCode
+
+STEPS = (2, 3, 4, 6)
+AXES = ("both", "columns", "rows")
+
+
+def triangle(s: np.ndarray) -> np.ndarray:
+    """Triangle wave with period 1: 0 at integers, 1 at half-integers."""
+    return 1.0 - np.abs(1.0 - 2.0 * np.mod(s, 1.0))
+
+
+def region_models(steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per region ρ (2N of them) and pattern i, ``t_i(s) = a[ρ, i] + b[ρ, i]·s`` on
+    ``s ∈ [ρ/2N, (ρ+1)/2N)``."""
+    n_reg = 2 * steps
+    a = np.zeros((n_reg, steps))
+    b = np.zeros((n_reg, steps))
+    for rho in range(n_reg):
+        mid = (rho + 0.5) / n_reg
+        for i in range(steps):
+            phase = np.mod(mid - i / steps, 1.0)
+            slope = 2.0 if phase < 0.5 else -2.0
+            b[rho, i] = slope
+            a[rho, i] = triangle(mid - i / steps) - slope * mid
+    return a, b
+
+
+@dataclass(frozen=True)
+class Triangular:
+    """Triangular phase-shift codec with intensity-ratio wrapping and Gray-code unwrapping.
+
+    Attributes:
+        width, height: projector resolution.
+        steps: 2, 3, 4 or 6 shifted triangular patterns per axis.
+        pitch: triangle period in projector pixels.
+        axes: ``both``, ``columns`` or ``rows``.
+        gamma: projector gamma the patterns are pre-compensated for (1.0: none).
+        min_contrast: minimum white − black contrast, fraction of full scale.
+        max_misfit: largest RMS misfit of the samples to the triangle model, as a fraction of
+            the contrast (mixed or saturated pixels fail it).
+    """
+
+    width: int
+    height: int
+    steps: int = 6
+    pitch: float = 16.0
+    axes: str = "both"
+    gamma: float = 1.0
+    min_contrast: float = 0.02
+    max_misfit: float = 0.08
+
+    name = "triangular"
+
+    def __post_init__(self) -> None:
+        if self.width < 2 or self.height < 2:
+            raise ValueError(f"projector size must be at least 2x2, got {self.width}x{self.height}")
+        if self.steps not in STEPS:
+            raise ValueError(f"steps must be one of {STEPS}, got {self.steps}")
+        if not 4 <= self.pitch <= min(self.width, self.height) / 2:
+            raise ValueError(f"pitch must lie in [4, {min(self.width, self.height) / 2}] px")
+        if self.axes not in AXES:
+            raise ValueError(f"axes must be one of {AXES}, got {self.axes!r}")
+        if self.gamma <= 0 or not 0 < self.min_contrast < 1:
+            raise ValueError("gamma must be > 0 and min_contrast in (0, 1)")
+
+    def params(self) -> dict:
+        return {
+            "width": self.width,
+            "height": self.height,
+            "steps": self.steps,
+            "pitch": self.pitch,
+            "axes": self.axes,
+            "gamma": self.gamma,
+            "min_contrast": self.min_contrast,
+            "max_misfit": self.max_misfit,
+        }
+
+    def _axes(self) -> list[tuple[str, int]]:
+        out = []
+        if self.axes in ("both", "columns"):
+            out.append(("col", self.width))
+        if self.axes in ("both", "rows"):
+            out.append(("row", self.height))
+        return out
+
+    def _axis_rows(self, size: int) -> tuple[list[str], list[np.ndarray]]:
+        code = PeriodCode(size, self.pitch)
+        names, rows = [], []
+        for i, stripe in enumerate(code.stripes()):
+            b = code.bits - 1 - i
+            names += [f"gray{b:02d}", f"gray{b:02d}_inv"]
+            rows += [stripe, 255 - stripe]
+        s = (np.arange(size) + 0.5) / self.pitch
+        for i in range(self.steps):
+            value = triangle(s - i / self.steps) ** (1.0 / self.gamma)
+            names.append(f"tri{i}")
+            rows.append(np.rint(255 * value).astype(np.uint8))
+        return names, rows
+
+    @property
+    def frame_count(self) -> int:
+        return len(self.pattern_names())
+
+    def pattern_names(self) -> list[str]:
+        names = ["white", "black"]
+        for axis, size in self._axes():
+            names += [f"{axis}_{n}" for n in self._axis_rows(size)[0]]
+        return names
+
+    def patterns(self) -> list[np.ndarray]:
+        """Projector images (uint8 ``height×width``) in frame order."""
+        H, W = self.height, self.width
+        out = [np.full((H, W), 255, np.uint8), np.zeros((H, W), np.uint8)]
+        for axis, size in self._axes():
+            for row in self._axis_rows(size)[1]:
+                img = np.broadcast_to(row[None, :] if axis == "col" else row[:, None], (H, W))
+                out.append(np.ascontiguousarray(img))
+        return out
+
+    # ------------------------------------------------------------------ decoder
+    def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+        """Decode to sub-pixel ``u``/``v`` with predicted ``sigma_u``/``sigma_v``.
+
+        Raises:
+            FrameError: wrong frame count or sizes, or no pixel with projector contrast.
+        """
+        stack = to_float_stack(frames, self.frame_count)
+        white, black = stack[0], stack[1]
+        contrast = white - black
+        lit = contrast >= self.min_contrast
+        if not np.any(lit):
+            raise FrameError(
+                f"no pixel has white-black contrast above {self.min_contrast:.0%} of full scale "
+                "(the capture is black or the projector was not seen)"
+            )
+        inv_c = np.where(lit, 1.0 / np.where(lit, contrast, 1.0), 0.0).astype(np.float32)
+        noise = noise_from_pairs(stack[2:], white, black)
+        mask = lit & (white < 0.999)
+        out = {"col": None, "row": None}
+        k = 2
+        for axis, size in self._axes():
+            code = PeriodCode(size, self.pitch)
+            pairs = stack[k : k + 2 * code.bits]
+            k += 2 * code.bits
+            tri = stack[k : k + self.steps]
+            k += self.steps
+            half = code.decode(pairs[0::2] - pairs[1::2])
+            y = (tri - black) * inv_c
+            frac, misfit = self._ratio(y, half)
+            if self.steps == 2:
+                # Regions come from the Gray code's half periods: continuous, no unwrap jumps.
+                x = ((half >> 1) + frac) * self.pitch - 0.5
+                consistent = np.ones_like(mask)
+            else:
+                x, consistent = code.unwrap(frac, half)
+            var_y = sum(noise.variance(t) for t in tri) * inv_c**2 + noise.variance(black) * (
+                self.steps * inv_c**2
+            )
+            scale = 4.0 * self.steps**2 if self.steps > 2 else 16.0
+            sigma = self.pitch * np.sqrt(var_y / scale)
+            ok = consistent & (misfit <= self.max_misfit) & ~np.any(tri >= 0.999, axis=0)
+            mask &= ok & (x > -0.5) & (x < size - 0.5)
+            out[axis] = (x.astype(np.float32), sigma.astype(np.float32))
+        nan = np.full(white.shape, np.nan, np.float32)
+        u, su = out["col"] if out["col"] is not None else (nan.copy(), nan.copy())
+        v, sv = out["row"] if out["row"] is not None else (nan.copy(), nan.copy())
+        for a in (u, v, su, sv):
+            a[~mask] = np.nan
+        conf = confidence_from_sigma(np.where(np.isnan(su), sv, su), np.where(np.isnan(sv), su, sv))
+        return Correspondence(u, v, mask, conf, white=white, black=black, sigma_u=su, sigma_v=sv)
+
+    def _ratio(self, y: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position within the pitch, s = r / 2N in [0, 1), and the RMS model misfit."""
+        n = self.steps
+        if n == 2:
+            t = np.clip(0.5 * (y[0] - y[1] + 1.0), 0.0, 1.0)
+            s = np.where((half & 1) == 0, 0.5 * t, 1.0 - 0.5 * t)
+            misfit = np.abs(y[0] + y[1] - 1.0) / 2
+            return s, misfit
+        a, b = region_models(n)
+        n_reg = 2 * n
+        best_s = np.zeros(y.shape[1:], np.float32)
+        best_r = np.full(y.shape[1:], np.inf, np.float32)
+        for rho in range(n_reg):
+            lo, hi = rho / n_reg, (rho + 1) / n_reg
+            num = sum(b[rho, i] * (y[i] - a[rho, i]) for i in range(n))
+            s = np.clip(num / np.sum(b[rho] ** 2), lo, hi)
+            resid = sum((y[i] - a[rho, i] - b[rho, i] * s) ** 2 for i in range(n))
+            better = resid < best_r
+            best_s = np.where(better, s, best_s)
+            best_r = np.where(better, resid, best_r)
+        return np.mod(best_s, 1.0), np.sqrt(best_r / n)
