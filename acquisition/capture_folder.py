@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -229,4 +230,72 @@ def read_capture(folder: str | Path) -> Capture:
                 f"frame 0 is {w0}x{h0}; all frames must have the same size"
             )
         frames.append(img)
+    return Capture(folder, manifest, frames)
+
+
+LAYOUTS = ("slscan", "opencv-graycode")
+
+
+def _natural_key(path: Path) -> list:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+
+def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int]) -> Capture:
+    """Read a plain folder of frames written by another tool, as a :class:`Capture`.
+
+    Layouts:
+        ``opencv-graycode``: OpenCV ``structured_light.GrayCodePattern(W, H)`` order (column
+        bits then row bits, most significant first, each pattern followed by its inverse),
+        then an all-white and an all-black frame, as kamino410/procam-calibration captures.
+        Frames are sorted by name with numbers in numeric order.
+
+    Raises:
+        CaptureError: an unknown layout, a wrong number of frames, or unreadable frames.
+    """
+    from ..decode.gray import n_bits
+
+    folder = Path(folder)
+    if layout not in LAYOUTS or layout == "slscan":
+        if layout == "slscan":
+            return read_capture(folder)
+        raise CaptureError(f"unknown layout {layout!r}; known: {', '.join(LAYOUTS)}")
+    if not folder.is_dir():
+        raise CaptureError(f"capture folder not found: {folder}")
+    files = sorted(
+        (
+            p
+            for p in folder.iterdir()
+            if p.suffix.lower() in (".png", ".bmp", ".tif", ".tiff", ".jpg")
+        ),
+        key=_natural_key,
+    )
+    width, height = projector
+    n_patterns = 2 * (n_bits(width) + n_bits(height))
+    if len(files) != n_patterns + 2:
+        raise CaptureError(
+            f"{folder}: layout opencv-graycode for a {width}x{height} projector needs "
+            f"{n_patterns} patterns + white + black = {n_patterns + 2} images, found "
+            f"{len(files)}"
+        )
+    order = [files[-2], files[-1], *files[:n_patterns]]
+    frames = []
+    for path in order:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise CaptureError(f"{folder}: cannot read {path.name} as an image")
+        if img.ndim == 3:
+            img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+        if frames and img.shape[:2] != frames[0].shape[:2]:
+            raise CaptureError(f"{folder}: {path.name} has a different size from {order[0].name}")
+        frames.append(img)
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "codec": {"name": "gray", "params": {"width": width, "height": height}},
+        "frames": [{"file": p.name, "pattern": None, "timestamp": None} for p in order],
+        "camera": {"source": f"layout {layout}"},
+        "rig": None,
+        "ground_truth": None,
+        "complete": True,
+    }
     return Capture(folder, manifest, frames)

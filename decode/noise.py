@@ -87,15 +87,23 @@ def fit_noise_model(
 
 
 def noise_from_pairs(
-    pairs: np.ndarray, white: np.ndarray, black: np.ndarray, max_pairs: int = 3
+    pairs: np.ndarray,
+    white: np.ndarray,
+    black: np.ndarray,
+    max_pairs: int = 3,
+    stride: int = 4,
 ) -> NoiseModel:
     """Noise model from binary pattern/inverse pairs (``2k × H × W``, pattern first) and the
     white and black frames: where a pair is clearly on or off, its bright frame differs from
     ``white`` and its dark frame from ``black`` by noise alone (variance 2σ² at the white and
-    at the black level), which pins both ends of ``σ²(I)``."""
+    at the black level), which pins both ends of ``σ²(I)``. Every ``stride``-th pixel along
+    each axis is enough for the fit."""
+    sub = (slice(None, None, stride), slice(None, None, stride))
+    pairs = pairs[: 2 * max_pairs][(slice(None), *sub)]
+    white, black = white[sub], black[sub]
     contrast = white - black
     levels, residuals = [], []
-    for p, q in zip(pairs[0 : 2 * max_pairs : 2], pairs[1 : 2 * max_pairs : 2], strict=True):
+    for p, q in zip(pairs[0::2], pairs[1::2], strict=True):
         clear = np.abs(p - q) > 0.5 * contrast
         bright, dark = np.maximum(p, q), np.minimum(p, q)
         levels += [white[clear], black[clear]]

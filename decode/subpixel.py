@@ -16,13 +16,12 @@ from .noise import NoiseModel
 
 
 def _trailing_zeros(x: np.ndarray, bits: int) -> np.ndarray:
-    tz = np.zeros(x.shape, dtype=np.int64)
-    found = np.zeros(x.shape, dtype=bool)
-    for b in range(bits):
-        hit = ~found & (((x >> b) & 1) == 1)
-        tz[hit] = b
-        found |= hit
-    return tz
+    """Number of trailing zero bits of each value in [1, 2**bits) (by table lookup)."""
+    values = np.arange(1 << bits)
+    table = np.zeros(1 << bits, dtype=np.int16)
+    for b in range(bits):  # ascending: the largest power of two dividing v wins
+        table[(values >> b << b) == values] = b
+    return table[np.clip(x, 0, (1 << bits) - 1)]
 
 
 def refine_from_edges(

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import cv2
 
-from ..acquisition.capture_folder import CaptureError, read_capture
+from ..acquisition.capture_folder import LAYOUTS, CaptureError, read_capture, read_frame_folder
 from ..decode import CODECS, Codec, CodecError, make_codec
 from ..decode.frames import FrameError
 from ..simulate.radiometry import ProjectorResponse, SensorModel
@@ -202,11 +202,30 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     print(f"wrote capture {out} ({codec.frame_count} frames, ground truth, rig)")
 
 
+def _read(args: argparse.Namespace):
+    if args.layout == "slscan":
+        return read_capture(args.capture)
+    if args.projector is None:
+        raise CaptureError(f"--layout {args.layout} needs --projector WIDTHxHEIGHT")
+    return read_frame_folder(args.capture, args.layout, args.projector)
+
+
+def _layout_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--layout",
+        choices=list(LAYOUTS),
+        default="slscan",
+        help="capture folder layout: slscan (capture.json) or a plain folder of "
+        "frames in OpenCV GrayCodePattern order then white and black",
+    )
+    p.add_argument("--projector", type=_size, help="projector WIDTHxHEIGHT (plain layouts)")
+
+
 def cmd_decode(args: argparse.Namespace) -> None:
     from .jobs import decode_capture
     from .pictures import save_map
 
-    capture = read_capture(args.capture)
+    capture = _read(args)
     corr = decode_capture(capture)
     corr.save(args.out)
     print(
@@ -225,7 +244,7 @@ def cmd_decode(args: argparse.Namespace) -> None:
 def cmd_reconstruct(args: argparse.Namespace) -> None:
     from .jobs import reconstruct
 
-    rangemap, _, _ = reconstruct(args.capture, args.rig, args.method)
+    rangemap, _, _ = reconstruct(_read(args), args.rig, args.method)
     rangemap.save_ply(args.out, mesh=args.mesh)
     kind = "mesh" if args.mesh else "point cloud"
     print(f"wrote {kind} {args.out} with {rangemap.count} points")
@@ -338,12 +357,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("capture", help="capture folder")
     p.add_argument("--out", required=True, help="output .npz (u, v, mask, confidence)")
     p.add_argument("--pictures", action="store_true", help="also write PNGs of the maps")
+    _layout_options(p)
     p.set_defaults(func=cmd_decode)
 
     p = sub.add_parser("reconstruct", help="decode and triangulate a capture to PLY")
     p.add_argument("capture", help="capture folder")
     p.add_argument("--rig", help="rig file (default: the capture's rig.yml)")
     p.add_argument("--out", required=True, help="output .ply")
+    _layout_options(p)
     p.add_argument(
         "--mesh",
         action="store_true",

@@ -96,7 +96,9 @@ def load_rig(capture: Capture, rig_path: str | Path | None = None) -> Rig:
     path = Path(rig_path) if rig_path is not None else capture.rig_path
     if path is None:
         raise RigFileError(f"capture {capture.folder} has no rig file: pass --rig FILE")
-    rig = Rig.load(path)
+    params = capture.codec_params
+    projector = (params["width"], params["height"]) if "width" in params else None
+    rig = Rig.load(path, projector_size=projector)
     w, h = capture.size
     if rig.camera.size != (w, h):
         raise RigFileError(
@@ -107,10 +109,10 @@ def load_rig(capture: Capture, rig_path: str | Path | None = None) -> Rig:
 
 
 def reconstruct(
-    folder: str | Path, rig_path: str | Path | None = None, method: str = "auto"
+    folder: str | Path | Capture, rig_path: str | Path | None = None, method: str = "auto"
 ) -> tuple[RangeMap, Correspondence, Capture]:
-    """Decode and triangulate one capture folder."""
-    capture = read_capture(folder)
+    """Decode and triangulate one capture (a folder, or a capture already read)."""
+    capture = folder if isinstance(folder, Capture) else read_capture(folder)
     rig = load_rig(capture, rig_path)
     codec = codec_for(capture)
     if (codec.width, codec.height) != rig.projector.size:

@@ -157,7 +157,7 @@ class Rig:
     def load(cls, path: str | Path, projector_size: tuple[int, int] | None = None) -> Rig:
         """Read a rig written by :meth:`save`, by ``cv2.FileStorage`` with the same keys, or the
         kamino410/procam-calibration ``calibration_result.xml`` (which lacks the projector size:
-        pass ``projector_size``).
+        pass ``projector_size``, used only where the file has none).
 
         Raises:
             RigFileError: naming the file and the missing or malformed field.
@@ -184,7 +184,9 @@ class Rig:
             proj = Device(
                 _matrix(fs, path, "projector_matrix", (3, 3)),
                 _matrix(fs, path, "projector_distortion", None, optional=True),
-                projector_size or _size(fs, path, "projector_size"),
+                _size(fs, path, "projector_size")
+                if projector_size is None or not fs.getNode("projector_size").empty()
+                else projector_size,
             )
             R = _matrix(fs, path, "R", (3, 3))
             t = _matrix(fs, path, "T", (3, 1))
