@@ -16,10 +16,13 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+import bench_accuracy  # noqa: E402
+import bench_decode  # noqa: E402
 import bench_render  # noqa: E402
 from harness import fill_ratios, markdown  # noqa: E402
 
-BENCHMARKS = {"render": bench_render}
+# Timing benchmarks return rows of a shared table; accuracy benchmarks return Markdown lines.
+BENCHMARKS = {"render": bench_render, "decode": bench_decode, "accuracy": bench_accuracy}
 
 
 def main() -> int:
@@ -28,10 +31,14 @@ def main() -> int:
     parser.add_argument("--only", choices=sorted(BENCHMARKS), nargs="*")
     args = parser.parse_args()
     shutil.rmtree(HERE / "out", ignore_errors=True)
-    rows = []
+    rows, sections = [], []
     for name in args.only or BENCHMARKS:
         print(f"benchmark {name} ...", file=sys.stderr, flush=True)
-        rows += BENCHMARKS[name].run(quick=args.quick)
+        result = BENCHMARKS[name].run(quick=args.quick)
+        if result and isinstance(result[0], str):
+            sections.append("\n".join(result) + "\n")
+        else:
+            rows += result
     fill_ratios(rows)
     header = (
         "# slscan benchmarks\n\n"
@@ -40,7 +47,7 @@ def main() -> int:
         f"run.py{' --quick' if args.quick else ''}`. Ratios divide a row's time by the named "
         "row's time (above 1: slower)."
     )
-    text = markdown(rows, header)
+    text = markdown(rows, header) + "".join("\n" + sec for sec in sections)
     (HERE / "RESULTS.md").write_text(text)
     print(text)
     return 0

@@ -14,7 +14,14 @@ from .phase_shift import PhaseShift
 from .triangular import Triangular
 
 Codec = GrayCode | PhaseShift | Triangular
-CODECS: dict[str, type] = {"gray": GrayCode, "phase": PhaseShift, "triangular": Triangular}
+# xor02 / xor04 are Gray codecs with code="xor02" / "xor04" (their names on the command line).
+CODECS: dict[str, type] = {
+    "gray": GrayCode,
+    "xor02": GrayCode,
+    "xor04": GrayCode,
+    "phase": PhaseShift,
+    "triangular": Triangular,
+}
 
 
 class CodecError(ValueError):

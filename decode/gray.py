@@ -29,6 +29,8 @@ from .noise import noise_from_pairs
 from .subpixel import refine_from_edges
 
 AXES = ("both", "columns", "rows")
+CODES = ("gray", "xor02", "xor04")
+XOR_BASE_MARGIN = 0.3
 
 
 def n_bits(size: int) -> int:
@@ -63,6 +65,9 @@ class GrayCode:
             white−black contrast is partial (a stripe edge inside the pixel, or mixed light).
         subpixel: interpolate sub-pixel coordinates between stripe edges (default), or
             return the integer projector pixel.
+        code: ``gray``, or the XOR-02 / XOR-04 codes of Gupta et al. (CVPR 2011) for scenes
+            with strong interreflections (no wide stripes; the command line names them
+            ``xor02`` and ``xor04``).
     """
 
     width: int
@@ -71,6 +76,7 @@ class GrayCode:
     min_contrast: float = 0.02
     edge_margin: float = 0.3
     subpixel: bool = True
+    code: str = "gray"
 
     name = "gray"
 
@@ -79,6 +85,8 @@ class GrayCode:
             raise ValueError(f"projector size must be at least 2x2, got {self.width}x{self.height}")
         if self.axes not in AXES:
             raise ValueError(f"axes must be one of {AXES}, got {self.axes!r}")
+        if self.code not in CODES:
+            raise ValueError(f"code must be one of {CODES}, got {self.code!r}")
         if not 0 < self.min_contrast < 1 or not 0 <= self.edge_margin < 1:
             raise ValueError("min_contrast must lie in (0, 1) and edge_margin in [0, 1)")
 
@@ -104,6 +112,7 @@ class GrayCode:
             "min_contrast": self.min_contrast,
             "edge_margin": self.edge_margin,
             "subpixel": self.subpixel,
+            "code": self.code,
         }
 
     def pattern_names(self) -> list[str]:
@@ -114,6 +123,22 @@ class GrayCode:
         return names
 
     # ------------------------------------------------------------------ generator
+    def _base_bit(self, bits: int) -> int | None:
+        """The bit plane XOR codes combine with: stripes 2 px wide (XOR-02) or 4 px (XOR-04)."""
+        base = {"gray": None, "xor02": 0, "xor04": 1}[self.code]
+        return None if base is None or base >= bits - 1 else base
+
+    def _projected_codes(self, values: np.ndarray, bits: int) -> np.ndarray:
+        """Bit planes as projected: Gray, or Gray with every plane but the base XORed with the
+        base plane (Gupta et al. 2011), which turns the wide, interreflection-prone stripes
+        into fine ones."""
+        gray = gray_encode(values)
+        base = self._base_bit(bits)
+        if base is None:
+            return gray
+        others = ((1 << bits) - 1) & ~(1 << base)
+        return gray ^ (((gray >> base) & 1) * others)
+
     def patterns(self) -> list[np.ndarray]:
         """The projector images, uint8 ``height×width``, in frame order."""
         out = [
@@ -124,7 +149,7 @@ class GrayCode:
             (self.column_bits, self.width, True),
             (self.row_bits, self.height, False),
         ):
-            codes = gray_encode(np.arange(size))
+            codes = self._projected_codes(np.arange(size), bits)
             for b in range(bits - 1, -1, -1):
                 stripe = (((codes >> b) & 1) * 255).astype(np.uint8)
                 img = (
@@ -179,6 +204,18 @@ class GrayCode:
                 weak = np.abs(diff) * inv_contrast < self.edge_margin
                 partial += weak
                 partial_bit |= weak.astype(np.int32) << b
+            base = self._base_bit(bits)
+            if base is not None:  # XOR codes: undo the XOR with the observed base plane
+                others = ((1 << bits) - 1) & ~(1 << base)
+                code ^= ((code >> base) & 1) * others
+                # At a base-plane edge every XORed plane flips with it: one partial Gray bit
+                # (the base). Right on that edge all planes are grey and carry no information,
+                # so the base plane must keep a margin of XOR_BASE_MARGIN.
+                base_margin = np.abs(diffs[bits - 1 - base]) * inv_contrast
+                mask &= base_margin >= XOR_BASE_MARGIN
+                base_weak = (partial_bit >> base) & 1 == 1
+                partial_bit = np.where(base_weak, 1 << base, partial_bit)
+                partial = np.where(base_weak, 1, partial).astype(np.int8)
             value = gray_decode(code, bits)
             # The partial bit must be the one Gray code flips between value and value ± 1.
             to_next = gray_encode(value + 1) ^ code

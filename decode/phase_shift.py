@@ -97,6 +97,8 @@ class PhaseShift:
         axes: ``both``, ``columns`` or ``rows``.
         gamma: projector gamma the patterns are pre-compensated for (1.0: none).
         min_modulation: minimum fringe amplitude B as a fraction of full scale.
+        max_sigma: pixels whose predicted σ of u or v exceeds this (projector px) are
+            invalid: at 0.25 px a 1 px error is a 4σ event.
     """
 
     width: int
@@ -107,6 +109,7 @@ class PhaseShift:
     axes: str = "both"
     gamma: float = 1.0
     min_modulation: float = 0.01
+    max_sigma: float = 0.25
 
     name = "phase"
 
@@ -134,6 +137,7 @@ class PhaseShift:
             "axes": self.axes,
             "gamma": self.gamma,
             "min_modulation": self.min_modulation,
+            "max_sigma": self.max_sigma,
         }
 
     def _axes(self) -> list[tuple[str, int]]:
@@ -224,7 +228,7 @@ class PhaseShift:
             noise = self._noise(fits, gray_pairs, white, black)
             p1 = self._periods(size)[0]
             sigma = self._phase_sigma(phase_frames[0], fits[0], noise) * (p1 / TWO_PI)
-            mask &= ok
+            mask &= ok & (sigma <= self.max_sigma)
             results[axis] = x.astype(np.float32)
             sigmas[axis] = sigma.astype(np.float32)
         if not any_modulated:

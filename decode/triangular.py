@@ -73,8 +73,10 @@ class Triangular:
         axes: ``both``, ``columns`` or ``rows``.
         gamma: projector gamma the patterns are pre-compensated for (1.0: none).
         min_contrast: minimum white − black contrast, fraction of full scale.
-        max_misfit: largest RMS misfit of the samples to the triangle model, as a fraction of
-            the contrast (mixed or saturated pixels fail it).
+        max_misfit: largest RMS misfit of the samples to the triangle model beyond noise, as a
+            fraction of the contrast (mixed or saturated pixels fail it).
+        max_sigma: pixels whose predicted σ of u or v exceeds this (projector px) are
+            invalid: at 0.25 px a 1 px error is a 4σ event.
     """
 
     width: int
@@ -85,6 +87,7 @@ class Triangular:
     gamma: float = 1.0
     min_contrast: float = 0.02
     max_misfit: float = 0.08
+    max_sigma: float = 0.25
 
     name = "triangular"
 
@@ -110,6 +113,7 @@ class Triangular:
             "gamma": self.gamma,
             "min_contrast": self.min_contrast,
             "max_misfit": self.max_misfit,
+            "max_sigma": self.max_sigma,
         }
 
     def _axes(self) -> list[tuple[str, int]]:
@@ -195,8 +199,10 @@ class Triangular:
             )
             scale = 4.0 * self.steps**2 if self.steps > 2 else 16.0
             sigma = self.pitch * np.sqrt(var_y / scale)
-            ok = consistent & (misfit <= self.max_misfit) & ~np.any(tri >= 0.999, axis=0)
-            mask &= ok & (x > -0.5) & (x < size - 0.5)
+            # Misfit beyond noise: the model error allowed plus 3σ of the per-sample noise.
+            allowed = self.max_misfit + 3.0 * np.sqrt(var_y / self.steps)
+            ok = consistent & (misfit <= allowed) & ~np.any(tri >= 0.999, axis=0)
+            mask &= ok & (x > -0.5) & (x < size - 0.5) & (sigma <= self.max_sigma)
             out[axis] = (x.astype(np.float32), sigma.astype(np.float32))
         nan = np.full(white.shape, np.nan, np.float32)
         u, su = out["col"] if out["col"] is not None else (nan.copy(), nan.copy())

@@ -54,8 +54,8 @@ def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
         default="both",
         help="which projector axes to encode (default both)",
     )
-    if "gray" in families:
-        g = p.add_argument_group("gray options")
+    if {"gray", "xor02", "xor04"} & set(families):
+        g = p.add_argument_group("gray / xor options")
         g.add_argument(
             "--min-contrast",
             type=float,
@@ -130,8 +130,9 @@ def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
 
 
 def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) -> Codec:
-    if family == "gray":
+    if family in ("gray", "xor02", "xor04"):
         params = {
+            "code": family,
             "axes": args.axes,
             "min_contrast": args.min_contrast,
             "edge_margin": args.edge_margin,
@@ -276,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     pat_sub = p_pat.add_subparsers(dest="family", required=True, metavar="FAMILY")
     family_help = {
         "gray": "Gray code with inverse patterns (sub-pixel decoding by default)",
+        "xor02": "XOR-02 code (Gupta et al. 2011): Gray code XORed with its 2-pixel stripes, "
+        "for interreflections",
+        "xor04": "XOR-04 code (Gupta et al. 2011): Gray code XORed with its 4-pixel stripes",
         "phase": "sinusoidal N-step phase shift with Gray-code or heterodyne unwrapping",
         "triangular": "triangular phase shift by intensity ratio (2/3/4/6 steps), Gray-code "
         "unwrapping",

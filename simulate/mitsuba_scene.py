@@ -185,7 +185,10 @@ def sensor_dict(
             "pixel_format": "rgb",
             "rfilter": {"type": "box"},
         },
-        "sampler": {"type": "stratified", "sample_count": spp, "jitter": jitter},
+        # Deterministic n×n grids for direct light; random samples (any count) otherwise.
+        "sampler": {"type": "independent", "sample_count": spp}
+        if jitter
+        else {"type": "stratified", "sample_count": spp, "jitter": False},
     }
 
 

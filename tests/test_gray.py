@@ -118,3 +118,31 @@ def test_gray_on_sphere_at_default_noise(gray_sphere):
     assert abs(radius - 25.0) <= 0.1
     assert np.sqrt(np.mean(residuals**2)) <= 0.35
     np.testing.assert_allclose(centre, [0, 0, 500], atol=0.2)
+
+
+@pytest.mark.parametrize("code", ["xor02", "xor04"])
+def test_xor_codes_decode_exactly_and_have_no_wide_stripes(code):
+    codec = GrayCode(128, 64, code=code)
+    pats = codec.patterns()
+    frames = [p.astype(np.float32) / 255 * 0.8 + 0.1 for p in pats]
+    corr = codec.decode(frames)
+    cols, rows = np.meshgrid(np.arange(128), np.arange(64))
+    assert corr.mask.all() and np.array_equal(corr.u, cols) and np.array_equal(corr.v, rows)
+    # Every column pattern alternates at least every 4 (XOR-02) or 8 (XOR-04) pixels.
+    longest = max(
+        np.diff(np.flatnonzero(np.diff(p[0].astype(int)) != 0)).max()
+        for p in pats[2 : 2 + 2 * codec.column_bits]
+    )
+    assert longest <= (4 if code == "xor02" else 8)
+
+
+def test_xor_code_on_a_simulated_plane():
+    from conftest import roi_rig
+    from slscan.simulate import VirtualRig, plane_scene
+
+    rig = roi_rig(160, 128)
+    vr = VirtualRig(plane_scene(), rig)
+    codec = GrayCode(*rig.projector.size, code="xor04")
+    score = score_correspondence(codec.decode(vr.capture(codec.patterns())), vr.ground_truth())
+    # Pixels right on a base-plane edge are grey in every plane and are rejected.
+    assert score.coverage > 0.85 and score.gross == 0.0 and score.rms_u < 0.15

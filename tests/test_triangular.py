@@ -63,7 +63,7 @@ def test_fewer_steps_work_with_more_noise(sphere, steps):
     rig, vr = sphere
     codec = Triangular(*rig.projector.size, steps=steps, gamma=2.2)
     score = score_correspondence(codec.decode(vr.capture(codec.patterns())), vr.ground_truth())
-    assert score.coverage > 0.98 and score.gross <= 0.002 and score.rms_u < 0.2
+    assert score.coverage > 0.95 and score.gross <= 0.0005 and score.rms_u < 0.2
 
 
 def test_cli_simulate_and_reconstruct_triangular(tmp_path, capsys):
