@@ -56,7 +56,7 @@ class WrappedPhase:
     phase: np.ndarray  # in [0, 2π)
     offset: np.ndarray  # A
     modulation: np.ndarray  # B
-    residual_sq: np.ndarray  # Σ_k (I_k − fit)²
+    sin2_weighted: np.ndarray  # Σ_k I_k sin²(φ − δ_k)
     saturated: np.ndarray  # any frame at full scale
 
 
@@ -64,18 +64,16 @@ def wrapped_phase(frames: np.ndarray) -> WrappedPhase:
     """Least-squares phase of ``N × H × W`` frames with shifts ``2πk/N`` (N ≥ 3)."""
     n = frames.shape[0]
     delta = TWO_PI * np.arange(n) / n
-    s = np.tensordot(np.sin(delta).astype(np.float32), frames, axes=1)
-    c = np.tensordot(np.cos(delta).astype(np.float32), frames, axes=1)
+    basis = np.stack(
+        [np.sin(delta), np.cos(delta), np.sin(2 * delta), np.cos(2 * delta), np.full(n, 1.0 / n)]
+    ).astype(np.float32)
+    s, c, s2, c2, offset = np.tensordot(basis, frames, axes=1)
     phase = np.mod(np.arctan2(s, c), TWO_PI).astype(np.float32)
-    offset = frames.mean(axis=0)
-    mod = (2.0 / n) * np.hypot(s, c)
-    fit_c, fit_s = (2.0 / n) * c, (2.0 / n) * s
-    resid = np.zeros_like(offset)
-    for k in range(n):
-        r = frames[k] - offset - fit_c * np.cos(delta[k]) - fit_s * np.sin(delta[k])
-        resid += r * r
-    saturated = np.any(frames >= 0.999, axis=0)
-    return WrappedPhase(phase, offset, mod.astype(np.float32), resid, saturated)
+    mod = ((2.0 / n) * np.hypot(s, c)).astype(np.float32)
+    # Σ_k I_k sin²(φ − δ_k) = (N·A − Σ_k I_k cos(2φ − 2δ_k)) / 2, for the noise prediction.
+    weighted = 0.5 * (n * offset - (np.cos(2 * phase) * c2 + np.sin(2 * phase) * s2))
+    saturated = frames.max(axis=0) >= 0.999
+    return WrappedPhase(phase, offset, mod, weighted.astype(np.float32), saturated)
 
 
 def heterodyne_periods(p1: float, axis_size: int) -> tuple[float, float, float]:
@@ -227,7 +225,7 @@ class PhaseShift:
             ok &= consistent & (x > -0.5) & (x < size - 0.5)
             noise = self._noise(fits, gray_pairs, white, black)
             p1 = self._periods(size)[0]
-            sigma = self._phase_sigma(phase_frames[0], fits[0], noise) * (p1 / TWO_PI)
+            sigma = self._phase_sigma(fits[0], noise) * (p1 / TWO_PI)
             mask &= ok & (sigma <= self.max_sigma)
             results[axis] = x.astype(np.float32)
             sigmas[axis] = sigma.astype(np.float32)
@@ -265,14 +263,13 @@ class PhaseShift:
         err_1 = np.abs(abs_b * beat_b / p1 - abs_1)
         return x, (err_b < np.pi / 2) & (err_1 < np.pi / 2)
 
-    def _phase_sigma(self, frames: np.ndarray, fit: WrappedPhase, noise: NoiseModel) -> np.ndarray:
+    def _phase_sigma(self, fit: WrappedPhase, noise: NoiseModel) -> np.ndarray:
         """Predicted σ of the wrapped phase (rad): the phase estimate is
         ``φ + (2/(N B)) Σ n_k sin(φ − δ_k)``, so ``σ² = 4/(N² B²) Σ σ²(I_k) sin²(φ − δ_k)``
-        (exact for any pattern distortion, unlike the textbook √(2/N)·σ_I/B)."""
+        (exact for any pattern distortion, unlike the textbook √(2/N)·σ_I/B); with
+        ``σ²(I) = a + b·I`` the sum is ``a·N/2 + b·Σ I_k sin²(φ − δ_k)``."""
         n = self.steps
-        acc = np.zeros_like(fit.phase)
-        for k in range(n):
-            acc += noise.variance(frames[k]) * np.sin(fit.phase - TWO_PI * k / n) ** 2
+        acc = noise.a * n / 2 + noise.b * np.maximum(fit.sin2_weighted, 0)
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.sqrt(acc) * (2.0 / n) / fit.modulation
 

@@ -55,53 +55,47 @@ def refine_from_edges(
         )
         return tuple(a.T for a in out)  # type: ignore[return-value]
     H, W = value.shape
-    val = value.astype(np.int64)
+    val = value.astype(np.int32)
     a, b = val[:, :-1], val[:, 1:]
     pair = mask[:, :-1] & mask[:, 1:] & (np.abs(a - b) == 1)
     hi = np.maximum(a, b)
     # Gray code flips bit ctz(c + 1) between c and c + 1; diffs are stored MSB first.
     plane = bits - 1 - _trailing_zeros(np.where(pair, hi, 1), bits)
-    rows = np.arange(H)[:, None]
-    cols = np.arange(W - 1)[None, :]
+    pix = np.arange(H * W, dtype=np.int64).reshape(H, W)[:, :-1]
     flat = diffs.reshape(bits, -1)
-    d0 = flat[plane, rows * W + cols]
-    d1 = flat[plane, rows * W + cols + 1]
+    d0 = flat[plane, pix]
+    d1 = flat[plane, pix + 1]
     pair &= d0 * d1 < 0
     with np.errstate(divide="ignore", invalid="ignore"):
-        frac = d0 / (d0 - d1)
-    crossing = cols + np.where(pair, frac, 0.0)
-    boundary = hi - 0.5
-    # Noise of the crossing: d0 and d1 each carry the noise of a pattern/inverse difference.
+        frac = np.where(pair, d0 / (d0 - d1), np.float32(0.5))
+    # Per edge: position (camera px), projector boundary value, and its noise (d0 and d1
+    # each carry the noise of a pattern/inverse difference).
     var_d = 2.0 * noise.variance(levels)
-    frac = np.where(pair, frac, 0.5)
-    step = np.where(pair, np.abs(d0 - d1), np.inf)
-    sigma_x = np.sqrt(var_d[:, :-1] * (1 - frac) ** 2 + var_d[:, 1:] * frac**2) / step
+    step = np.where(pair, np.abs(d0 - d1), np.float32(np.inf))
+    edges = np.empty((3, H, W - 1), np.float32)
+    edges[0] = np.arange(W - 1, dtype=np.float32) + frac
+    edges[1] = hi - np.float32(0.5)
+    edges[2] = np.sqrt(var_d[:, :-1] * (1 - frac) ** 2 + var_d[:, 1:] * frac**2) / step
 
     # Nearest valid edge left of each pixel (pair index ≤ x − 1) and right (pair index ≥ x).
-    idx = np.where(pair, cols, -1)
-    left = np.full((H, W), -1, dtype=np.int64)
-    left[:, 1:] = np.maximum.accumulate(idx, axis=1)
+    cols = np.arange(W - 1, dtype=np.int32)[None, :]
+    left = np.full((H, W), -1, dtype=np.int32)
+    left[:, 1:] = np.maximum.accumulate(np.where(pair, cols, -1), axis=1)
     big = W + 1
-    ridx = np.where(pair, cols, big)
-    right = np.full((H, W), big, dtype=np.int64)
-    right[:, :-1] = np.minimum.accumulate(ridx[:, ::-1], axis=1)[:, ::-1]
+    right = np.full((H, W), big, dtype=np.int32)
+    right[:, :-1] = np.minimum.accumulate(np.where(pair, cols, big)[:, ::-1], axis=1)[:, ::-1]
     ok = mask & (left >= 0) & (right < big)
-    li = np.clip(left, 0, W - 2)
-    ri = np.clip(right, 0, W - 2)
-    xl = np.take_along_axis(crossing, li, axis=1)
-    xr = np.take_along_axis(crossing, ri, axis=1)
-    bl = np.take_along_axis(boundary, li, axis=1)
-    br = np.take_along_axis(boundary, ri, axis=1)
-    x = np.arange(W)[None, :]
+    row0 = (np.arange(H, dtype=np.int64) * (W - 1))[:, None]
+    flat_edges = edges.reshape(3, -1)
+    xl, bl, sl = flat_edges[:, row0 + np.clip(left, 0, W - 2)]
+    xr, br, sr = flat_edges[:, row0 + np.clip(right, 0, W - 2)]
     span = xr - xl
     ok &= (np.abs(br - bl) == 1) & (span > 0) & (span <= max_span)
     ok &= val == np.minimum(bl, br) + 0.5
     with np.errstate(divide="ignore", invalid="ignore"):
-        w = (x - xl) / span
+        w = (np.arange(W, dtype=np.float32)[None, :] - xl) / span
         refined = bl + w * (br - bl)
-        sl = np.take_along_axis(sigma_x, li, axis=1)
-        sr = np.take_along_axis(sigma_x, ri, axis=1)
         sigma = np.sqrt(((1 - w) * sl) ** 2 + (w * sr) ** 2) / span
     refined = np.where(ok, refined, val).astype(np.float32)
-    sigma = np.where(ok, sigma, np.sqrt(1 / 12)).astype(np.float32)
+    sigma = np.where(ok, sigma, np.float32(np.sqrt(1 / 12))).astype(np.float32)
     return refined, ok, sigma

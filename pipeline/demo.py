@@ -115,10 +115,12 @@ def format_summary(summary: dict, out: Path) -> str:
             f"slscan demo: bunny at 500 mm, camera {summary['camera']}, projector "
             f"{summary['projector']}, {summary['frames']} Gray-code frames "
             f"(Mitsuba {summary['mitsuba_variant']})",
-            f"  decoded {d['coverage']:.2%} of {d['lit_pixels']} projector-lit pixels; "
-            f"exact column and row {d['exact']:.2%}; off by >1 px {d['off_by_more_than_one']:.3%}",
-            f"  depth error vs ground truth over {z['points']} points: RMS {z['rms']:.3f} mm, "
-            f"median |e| {z['median_abs']:.3f} mm, 99th pct {z['p99_abs']:.3f} mm",
+            f"  decoded {d['coverage']:.2%} of {d['lit_pixels']} projector-lit pixels (sub-pixel "
+            f"Gray); column error RMS {d['rms_u']:.3f} px, 99th pct {d['p99_u']:.3f} px, gross "
+            f"(>1 px) {d['gross']:.3%}",
+            f"  depth error vs ground truth over {z['points']} points: median |e| "
+            f"{z['median_abs']:.3f} mm, 99th pct {z['p99_abs']:.3f} mm, RMS {z['rms']:.3f} mm "
+            f"({z['rms_unmixed']:.3f} mm without the mixed pixels at silhouettes)",
             f"  time: render {t['render_s']:.1f} s, decode+triangulate "
             f"{t['decode_triangulate_s']:.2f} s, PLY {t['ply_s']:.2f} s",
             f"  wrote {out}/scan.ply, scan_mesh.ply, captures.png, decoded_u.png, decoded_v.png, "

@@ -81,12 +81,14 @@ def score_correspondence(corr: Correspondence, gt: GroundTruth) -> DecodeScore:
 
 @dataclass(frozen=True)
 class DepthScore:
-    """Depth error (reconstruction − truth, mm) over pixels valid in both."""
+    """Depth error (reconstruction − truth, mm) over pixels valid in both; ``rms_unmixed``
+    leaves out mixed pixels (footprint across a depth discontinuity)."""
 
     points: int
     rms: float
     median_abs: float
     p99_abs: float
+    rms_unmixed: float
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -103,9 +105,14 @@ def score_depth(rangemap: RangeMap, gt: GroundTruth) -> DepthScore:
     err = depth_error(rangemap, gt)
     e = np.abs(err[np.isfinite(err)])
     if e.size == 0:
-        return DepthScore(0, float("nan"), float("nan"), float("nan"))
+        return DepthScore(0, *([float("nan")] * 4))
+    clean = np.abs(err[np.isfinite(err) & ~gt.mixed_mask])
     return DepthScore(
-        int(e.size), float(np.sqrt(np.mean(e**2))), float(np.median(e)), float(np.percentile(e, 99))
+        int(e.size),
+        float(np.sqrt(np.mean(e**2))),
+        float(np.median(e)),
+        float(np.percentile(e, 99)),
+        float(np.sqrt(np.mean(clean**2))) if clean.size else float("nan"),
     )
 
 
