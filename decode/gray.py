@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .correspondence import Correspondence, confidence_from_sigma
-from .frames import FrameError, to_float_stack
+from .frames import to_float_stack
+from .layout import lit_pixels
 from .noise import noise_from_pairs
 from .subpixel import refine_from_edges
 
@@ -175,15 +176,8 @@ class GrayCode:
         """
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
+        lit, inv_contrast = lit_pixels(white, black, self.min_contrast)
         contrast = white - black
-        lit = contrast >= self.min_contrast
-        if not np.any(lit):
-            raise FrameError(
-                f"no pixel has white-black contrast above {self.min_contrast:.0%} of full scale "
-                f"(largest is {float(contrast.max()):.1%}): the capture is black or the "
-                "projector was not seen; check exposure, projector and frame order"
-            )
-        inv_contrast = np.where(lit, 1.0 / np.where(lit, contrast, 1.0), 0.0).astype(np.float32)
         mask = lit.copy()
         noise = noise_from_pairs(stack[2:], white, black) if self.subpixel else None
         levels = 0.5 * (white + black)

@@ -31,6 +31,7 @@ import numpy as np
 
 from .correspondence import Correspondence, confidence_from_sigma
 from .frames import FrameError, to_float_stack
+from .layout import AxisPatterns
 from .noise import NoiseModel, fit_noise_model, noise_from_pairs
 from .temporal import PeriodCode
 
@@ -84,7 +85,7 @@ def heterodyne_periods(p1: float, axis_size: int) -> tuple[float, float, float]:
 
 
 @dataclass(frozen=True)
-class PhaseShift:
+class PhaseShift(AxisPatterns):
     """N-step phase-shift codec with Gray-code or heterodyne unwrapping.
 
     Attributes:
@@ -138,14 +139,6 @@ class PhaseShift:
             "max_sigma": self.max_sigma,
         }
 
-    def _axes(self) -> list[tuple[str, int]]:
-        out = []
-        if self.axes in ("both", "columns"):
-            out.append(("col", self.width))
-        if self.axes in ("both", "rows"):
-            out.append(("row", self.height))
-        return out
-
     def _periods(self, size: int) -> tuple[float, ...]:
         if self.unwrapping == "gray":
             return (self.period,)
@@ -164,26 +157,6 @@ class PhaseShift:
                 names.append(f"phase{j}_step{k}")
                 rows.append(row)
         return names, rows
-
-    @property
-    def frame_count(self) -> int:
-        return len(self.pattern_names())
-
-    def pattern_names(self) -> list[str]:
-        names = ["white", "black"]
-        for axis, size in self._axes():
-            names += [f"{axis}_{n}" for n in self._axis_rows(size)[0]]
-        return names
-
-    def patterns(self) -> list[np.ndarray]:
-        """Projector images (uint8 ``height×width``) in frame order."""
-        H, W = self.height, self.width
-        out = [np.full((H, W), 255, np.uint8), np.zeros((H, W), np.uint8)]
-        for axis, size in self._axes():
-            for row in self._axis_rows(size)[1]:
-                img = np.broadcast_to(row[None, :] if axis == "col" else row[:, None], (H, W))
-                out.append(np.ascontiguousarray(img))
-        return out
 
     # ------------------------------------------------------------------ decoder
     def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:

@@ -33,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .correspondence import Correspondence, confidence_from_sigma
-from .frames import FrameError, to_float_stack
+from .frames import to_float_stack
+from .layout import AxisPatterns, lit_pixels
 from .noise import noise_from_pairs
 from .temporal import PeriodCode
 
@@ -63,7 +64,7 @@ def region_models(steps: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass(frozen=True)
-class Triangular:
+class Triangular(AxisPatterns):
     """Triangular phase-shift codec with intensity-ratio wrapping and Gray-code unwrapping.
 
     Attributes:
@@ -116,14 +117,6 @@ class Triangular:
             "max_sigma": self.max_sigma,
         }
 
-    def _axes(self) -> list[tuple[str, int]]:
-        out = []
-        if self.axes in ("both", "columns"):
-            out.append(("col", self.width))
-        if self.axes in ("both", "rows"):
-            out.append(("row", self.height))
-        return out
-
     def _axis_rows(self, size: int) -> tuple[list[str], list[np.ndarray]]:
         code = PeriodCode(size, self.pitch)
         names, rows = [], []
@@ -138,26 +131,6 @@ class Triangular:
             rows.append(np.rint(255 * value).astype(np.uint8))
         return names, rows
 
-    @property
-    def frame_count(self) -> int:
-        return len(self.pattern_names())
-
-    def pattern_names(self) -> list[str]:
-        names = ["white", "black"]
-        for axis, size in self._axes():
-            names += [f"{axis}_{n}" for n in self._axis_rows(size)[0]]
-        return names
-
-    def patterns(self) -> list[np.ndarray]:
-        """Projector images (uint8 ``height×width``) in frame order."""
-        H, W = self.height, self.width
-        out = [np.full((H, W), 255, np.uint8), np.zeros((H, W), np.uint8)]
-        for axis, size in self._axes():
-            for row in self._axis_rows(size)[1]:
-                img = np.broadcast_to(row[None, :] if axis == "col" else row[:, None], (H, W))
-                out.append(np.ascontiguousarray(img))
-        return out
-
     # ------------------------------------------------------------------ decoder
     def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
         """Decode to sub-pixel ``u``/``v`` with predicted ``sigma_u``/``sigma_v``.
@@ -167,14 +140,7 @@ class Triangular:
         """
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
-        contrast = white - black
-        lit = contrast >= self.min_contrast
-        if not np.any(lit):
-            raise FrameError(
-                f"no pixel has white-black contrast above {self.min_contrast:.0%} of full scale "
-                "(the capture is black or the projector was not seen)"
-            )
-        inv_c = np.where(lit, 1.0 / np.where(lit, contrast, 1.0), 0.0).astype(np.float32)
+        lit, inv_c = lit_pixels(white, black, self.min_contrast)
         noise = noise_from_pairs(stack[2:], white, black)
         mask = lit & (white < 0.999)
         out = {"col": None, "row": None}
