@@ -9,10 +9,19 @@ discontinuity, and separately over those mixed pixels.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
-from slscan.decode import GrayCode, PhaseShift, Triangular
+from slscan.decode import DeBruijn, GrayCode, PhaseShift, Triangular
 from slscan.pipeline.evaluation import fit_sphere, score_correspondence
-from slscan.simulate import RenderSettings, Scene, VirtualRig, plane_scene, sphere_scene
+from slscan.simulate import (
+    RenderSettings,
+    Scene,
+    SensorModel,
+    VirtualRig,
+    plane_scene,
+    sphere_scene,
+)
 from slscan.simulate.scene import default_scene
 from slscan.triangulate import RangeMap, default_rig
 
@@ -73,6 +82,8 @@ def codecs(width: int, height: int):
         ("triangular N=6, gamma comp.", Triangular(width, height, steps=6, gamma=2.2)),
         ("triangular N=3, gamma comp.", Triangular(width, height, steps=3, gamma=2.2)),
         ("triangular N=2, gamma comp.", Triangular(width, height, steps=2, gamma=2.2)),
+        ("De Bruijn k=7 n=3 (one shot, RGB camera)", DeBruijn(width, height)),
+        ("De Bruijn NIR n=8 q=2 150 (one shot)", DeBruijn.nir(width, height)),
     ]
 
 
@@ -89,8 +100,16 @@ def run(quick: bool = False) -> list[str]:
     for scene_name, scene, rig, settings in scenes(quick):
         vr = VirtualRig(scene, rig, settings)
         gt = vr.ground_truth()
+        color_vr = None
         for codec_name, codec in codecs(*rig.projector.size):
-            corr = codec.decode(vr.capture(codec.patterns()))
+            if isinstance(codec, DeBruijn):  # colour stripes need the RGB camera
+                if color_vr is None:
+                    color_vr = VirtualRig(
+                        scene, rig, replace(settings, sensor=SensorModel(color=True))
+                    )
+                corr = codec.decode(color_vr.capture(codec.patterns()))
+            else:
+                corr = codec.decode(vr.capture(codec.patterns()))
             s = score_correspondence(corr, gt)
             radius = form = ""
             if scene_name.startswith("sphere"):

@@ -8,12 +8,13 @@ from __future__ import annotations
 from typing import Any
 
 from .correspondence import Correspondence
+from .debruijn import DeBruijn
 from .frames import FrameError
 from .gray import GrayCode
 from .phase_shift import PhaseShift
 from .triangular import Triangular
 
-Codec = GrayCode | PhaseShift | Triangular
+Codec = GrayCode | PhaseShift | Triangular | DeBruijn
 # xor02 / xor04 are Gray codecs with code="xor02" / "xor04" (their names on the command line).
 CODECS: dict[str, type] = {
     "gray": GrayCode,
@@ -21,6 +22,7 @@ CODECS: dict[str, type] = {
     "xor04": GrayCode,
     "phase": PhaseShift,
     "triangular": Triangular,
+    "debruijn": DeBruijn,
 }
 
 
@@ -46,6 +48,7 @@ __all__ = [
     "Codec",
     "CodecError",
     "Correspondence",
+    "DeBruijn",
     "FrameError",
     "GrayCode",
     "PhaseShift",

@@ -112,6 +112,41 @@ def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
             default=0.01,
             help="minimum fringe amplitude, fraction of full scale (default 0.01)",
         )
+    if "debruijn" in families:
+        g = p.add_argument_group("debruijn options")
+        g.add_argument(
+            "--k",
+            type=int,
+            default=7,
+            help="transition symbols (2..7 RGB, 2..3 two-colour; default 7)",
+        )
+        g.add_argument(
+            "--n",
+            type=int,
+            default=3,
+            help="window: every n consecutive transitions unique (default 3)",
+        )
+        g.add_argument(
+            "--channels",
+            type=int,
+            choices=[2, 3],
+            default=3,
+            help="3: RGB stripes; 2: two colours (red, green)",
+        )
+        g.add_argument(
+            "--symbols", type=int, default=0, help="transitions used (default 0: all k^n)"
+        )
+        g.add_argument(
+            "--stripe",
+            type=int,
+            default=0,
+            help="stripe width in projector px (default 0: narrowest that covers)",
+        )
+        g.add_argument(
+            "--nir",
+            action="store_true",
+            help="the two-colour near-infrared set: n=8, q=2, 150 symbols",
+        )
     if "triangular" in families:
         g = p.add_argument_group("triangular options")
         g.add_argument(
@@ -147,6 +182,17 @@ def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) ->
             "gamma": args.precompensate_gamma,
             "min_modulation": args.min_modulation,
         }
+    elif family == "debruijn":
+        if args.nir:
+            params = {"k": 2, "n": 8, "channels": 2, "symbols": 150, "stripe": args.stripe}
+        else:
+            params = {
+                "k": args.k,
+                "n": args.n,
+                "channels": args.channels,
+                "symbols": args.symbols,
+                "stripe": args.stripe,
+            }
     else:
         params = {
             "axes": args.axes,
@@ -169,7 +215,8 @@ def cmd_patterns(args: argparse.Namespace) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for i, (name, img) in enumerate(zip(codec.pattern_names(), codec.patterns(), strict=True)):
-        cv2.imwrite(str(out / f"pattern_{i:03d}_{name}.png"), img)
+        bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
+        cv2.imwrite(str(out / f"pattern_{i:03d}_{name}.png"), bgr)
     print(
         f"wrote {codec.frame_count} {args.family} patterns for {codec.width}x{codec.height} "
         f"to {out}"
@@ -191,6 +238,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         seed=args.seed,
         projector=ProjectorResponse(gamma=args.gamma, black_level=args.black_level),
         sensor=SensorModel(
+            color=args.color_camera or args.codec == "debruijn",
             exposure=args.exposure,
             read_noise=args.read_noise,
             bits=args.bits,
@@ -281,6 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
         "for interreflections",
         "xor04": "XOR-04 code (Gupta et al. 2011): Gray code XORed with its 4-pixel stripes",
         "phase": "sinusoidal N-step phase shift with Gray-code or heterodyne unwrapping",
+        "debruijn": "one-shot De Bruijn colour stripes, multi-pass dynamic programming "
+        "(Zhang, Curless, Seitz 2002)",
         "triangular": "triangular phase shift by intensity ratio (2/3/4/6 steps), Gray-code "
         "unwrapping",
     }
@@ -352,6 +402,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="nearest",
         help="projector pixels: ideal sharp (nearest, default) or blended over one "
         "pixel like a real lens (bilinear; use it for phase shifting)",
+    )
+    p.add_argument(
+        "--color-camera",
+        action="store_true",
+        help="an RGB camera with channel crosstalk (always for debruijn)",
     )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     _codec_options(p, list(CODECS))

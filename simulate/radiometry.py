@@ -44,6 +44,11 @@ class ProjectorResponse:
         return (self.black_level + (1.0 - self.black_level) * x).astype(np.float32)
 
 
+# Rows: camera R, G, B; columns: projector red, green, blue light (a Bayer camera under an LCD
+# projector: each channel sees some of its neighbours' primaries).
+DEFAULT_CROSSTALK = ((0.85, 0.12, 0.03), (0.10, 0.80, 0.10), (0.03, 0.15, 0.82))
+
+
 @dataclass(frozen=True)
 class SensorModel:
     """An EMVA-1288-style linear camera: photon shot noise, read noise, full well, ADC.
@@ -55,6 +60,10 @@ class SensorModel:
         read_noise: read noise, electrons RMS.
         bits: ADC bit depth (8, 10, 12 or 16); the image is uint8 for 8 bits, else uint16.
         shot_noise: False gives a noiseless sensor apart from quantisation.
+        color: an RGB camera (frames ``H×W×3``) instead of a monochrome one (the mean of the
+            red, green and blue light).
+        crosstalk: 3×3 response of the camera's R, G, B channels (rows) to red, green and blue
+            light (columns): the overlap of the projector primaries and the camera's filters.
         poisson_below: mean signal (electrons) under which shot noise is drawn from the exact
             Poisson distribution; above it from the Gaussian with the same mean and variance
             (skewness < 0.22, and four times faster to draw).
@@ -66,6 +75,8 @@ class SensorModel:
     bits: int = 8
     shot_noise: bool = True
     poisson_below: float = 20.0
+    color: bool = False
+    crosstalk: tuple[tuple[float, float, float], ...] = DEFAULT_CROSSTALK
 
     def __post_init__(self) -> None:
         if self.bits not in (8, 10, 12, 14, 16):
@@ -80,6 +91,13 @@ class SensorModel:
     @property
     def dtype(self) -> type:
         return np.uint8 if self.bits == 8 else np.uint16
+
+    def to_camera(self, rgb_radiance: np.ndarray) -> np.ndarray:
+        """Radiance of red, green, blue light (``H×W×3``) → what the camera channels see: the
+        crosstalk mix for a colour camera (``H×W×3``), the mean for a monochrome one."""
+        if not self.color:
+            return rgb_radiance.mean(axis=-1)
+        return rgb_radiance @ np.asarray(self.crosstalk, dtype=np.float32).T
 
     def electrons(self, radiance: np.ndarray) -> np.ndarray:
         """Mean signal in electrons for a radiance image."""

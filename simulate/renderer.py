@@ -112,6 +112,7 @@ class VirtualRig:
         self._transport: sp.csr_matrix | None = None
         self._ambient: np.ndarray | None = None
         self._mitsuba_points: np.ndarray | None = None
+        self._transport_rgb: list[sp.csr_matrix] | None = None
 
     # ------------------------------------------------------------------ scene state
     @property
@@ -164,7 +165,7 @@ class VirtualRig:
         # [u·w, v·w, w] = K (R X + t).
         KR = proj.K @ self.rig.R
         Kt = proj.K @ self.rig.t
-        rows, cols, vals = [], [], []
+        rows, cols, vals, rgb_vals = [], [], [], []
         centre = len(offsets) // 2
         z_min = np.full((H, W), np.inf)
         z_max = np.full((H, W), -np.inf)
@@ -178,10 +179,13 @@ class VirtualRig:
             points = self._on_exact_rays(out[..., 3:6].reshape(-1, 3)[lit], lit, offset)
             uvw = points @ KR.T + Kt
             u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+            rgb = out[..., 0:3].reshape(-1, 3)
             for pix, tex, w in self._texel_weights(u, v):
                 rows.append(lit[pix])
                 cols.append(tex)
                 vals.append(weight[lit[pix]] * w / len(offsets))
+                if self.settings.sensor.color:
+                    rgb_vals.append(rgb[lit[pix]] * (w / len(offsets))[:, None])
             if k == centre:
                 self._mitsuba_points = out[..., 3:6].copy()
                 self._ground_truth = self._make_ground_truth(out, weight > 0)
@@ -192,11 +196,17 @@ class VirtualRig:
         with np.errstate(invalid="ignore"):  # inf − inf where every sample misses
             spread = z_max - z_min
         self._ground_truth.mixed_mask = self._ground_truth.hit_mask & (spread > MIXED_DEPTH_MM)
+        shape = (n_pix, Wp * Hp)
+        r, c = np.concatenate(rows), np.concatenate(cols)
         self._transport = sp.csr_matrix(
-            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-            shape=(n_pix, Wp * Hp),
-            dtype=np.float32,
+            (np.concatenate(vals), (r, c)), shape=shape, dtype=np.float32
         )
+        if rgb_vals:  # one matrix per projector primary for a colour camera
+            data = np.concatenate(rgb_vals)
+            self._transport_rgb = [
+                sp.csr_matrix((data[:, ch], (r, c)), shape=shape, dtype=np.float32)
+                for ch in range(3)
+            ]
 
     def _texel_weights(
         self, u: np.ndarray, v: np.ndarray
@@ -291,7 +301,7 @@ class VirtualRig:
         if self._ambient is None:
             H, W = self.rig.camera.height, self.rig.camera.width
             if self.scene.ambient == 0:
-                self._ambient = np.zeros((H, W), dtype=np.float32)
+                self._ambient = np.zeros((H, W, 3), dtype=np.float32)
             else:
                 ambient_scene = self.mi.load_dict(
                     scene_dict(self.mi, self.scene, self.rig, 0.0, light="ambient")
@@ -304,17 +314,19 @@ class VirtualRig:
                     seed=self.settings.seed + 7919,
                     scene=ambient_scene,
                 )
-                self._ambient = img.mean(axis=-1)
+                self._ambient = img
         return self._ambient
 
     def _depth(self) -> int:
         return 2 if self.settings.light == "direct" else self.settings.max_depth
 
     def radiance(self, pattern: np.ndarray, index: int = 0) -> np.ndarray:
-        """Noise-free camera radiance (``H×W`` float32) for one projector pattern.
+        """Noise-free camera radiance for one projector pattern: ``H×W`` float32, or
+        ``H×W×3`` for a colour camera (after its crosstalk).
 
         Args:
-            pattern: the projector image ``H_p×W_p`` (uint8/uint16 or float in [0, 1]).
+            pattern: the projector image ``H_p×W_p`` or ``H_p×W_p×3`` (RGB) (uint8/uint16 or
+                float in [0, 1]).
             index: frame number, seeds the Monte-Carlo sampling of full renders.
         """
         proj = self.rig.projector
@@ -324,27 +336,39 @@ class VirtualRig:
                 f"pattern is {pat.shape[1]}x{pat.shape[0]} but the projector is "
                 f"{proj.width}x{proj.height}"
             )
-        if pat.ndim == 3:
+        color = self.settings.sensor.color
+        if pat.ndim == 3 and not color:
             pat = pat.mean(axis=-1).astype(pat.dtype)
+        if pat.ndim == 2 and color:
+            pat = np.repeat(pat[..., None], 3, axis=-1)
         emitted = self.settings.projector.emitted(pat)
         H, W = self.rig.camera.height, self.rig.camera.width
+        sensor = self.settings.sensor
         if self.uses_transport:
             if self._transport is None:
                 self._precompute()
             assert self._transport is not None
+            if color:
+                assert self._transport_rgb is not None
+                rgb = np.stack(
+                    [
+                        (m @ emitted[..., ch].ravel()).reshape(H, W)
+                        for ch, m in enumerate(self._transport_rgb)
+                    ],
+                    axis=-1,
+                )
+                return sensor.to_camera(rgb + self._ambient_image())
             direct = (self._transport @ emitted.ravel()).reshape(H, W)
-            return direct + self._ambient_image()
+            return direct + sensor.to_camera(self._ambient_image())
         self._set_emitted(emitted)
         if self.settings.light == "direct":
             n = self.settings.samples_per_axis
-            sensor = sensor_dict(self.mi, self.rig.camera, spp=n * n, jitter=False)
+            cam = sensor_dict(self.mi, self.rig.camera, spp=n * n, jitter=False)
         else:
-            sensor = sensor_dict(
-                self.mi, self.rig.camera, spp=self.settings.global_spp, jitter=True
-            )
+            cam = sensor_dict(self.mi, self.rig.camera, spp=self.settings.global_spp, jitter=True)
         integrator = {"type": "path", "max_depth": self._depth(), "hide_emitters": True}
-        img = self._render(sensor, integrator, seed=self.settings.seed * 100003 + index)
-        return img.mean(axis=-1) + self._ambient_image()
+        img = self._render(cam, integrator, seed=self.settings.seed * 100003 + index)
+        return sensor.to_camera(img + self._ambient_image())
 
     def capture(
         self, patterns: Sequence[np.ndarray], progress: Progress | None = None

@@ -1,0 +1,342 @@
+"""One-shot De Bruijn colour stripes, decoded by multi-pass dynamic programming
+(Zhang, Curless & Seitz, "Rapid shape acquisition using color structured light and multi-pass
+dynamic programming", 3DPVT 2002).
+
+The pattern is a sequence of vertical stripes of binary RGB colours. Consecutive colours
+differ by a *transition* (the XOR of their channel bits) drawn from a De Bruijn sequence of
+order ``n`` over ``k`` transition symbols, so every run of ``n`` consecutive transitions occurs
+once. The decoder detects colour edges along each camera row (sub-pixel, from the peak of the
+colour gradient), describes each by its signed per-channel change, and matches the row's
+observed edges to the projected ones by dynamic programming: a monotone alignment that
+maximises the summed similarity of matched edges and may skip edges on either side (shadows,
+occlusions, spurious edges). A second pass aligns the edges the first pass left unmatched, for
+surfaces seen out of order. Only runs of at least ``n`` matched edges with consecutive indices
+are kept, which the De Bruijn property makes unambiguous, and a pixel must agree with the row
+above or below it (rows are matched independently). Each matched edge gives an exact
+projector column (a stripe boundary); pixels between two consecutive matched edges interpolate
+linearly. One frame; columns only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .correspondence import Correspondence, confidence_from_sigma
+from .frames import FrameError, full_scale
+
+
+def de_bruijn(k: int, n: int) -> list[int]:
+    """The lexicographically least De Bruijn sequence B(k, n) (length kⁿ, cyclic), by the
+    Fredricksen–Kessler–Maiorana concatenation of Lyndon words."""
+    a = [0] * (k * n)
+    seq: list[int] = []
+
+    def db(t: int, p: int) -> None:
+        if t > n:
+            if n % p == 0:
+                seq.extend(a[1 : p + 1])
+        else:
+            a[t] = a[t - p]
+            db(t + 1, p)
+            for j in range(a[t - p] + 1, k):
+                a[t] = j
+                db(t + 1, t)
+
+    db(1, 1)
+    return seq
+
+
+# Transition symbols: channel masks (bit 2 = red, 1 = green, 0 = blue), strongest first; the
+# two-colour variant uses red and green only (two near-infrared wavelengths on a real rig).
+TRANSITIONS = {3: (0b111, 0b110, 0b011, 0b101, 0b100, 0b010, 0b001), 2: (0b110, 0b100, 0b010)}
+
+
+@dataclass(frozen=True)
+class DeBruijn:
+    """One-shot colour-stripe codec.
+
+    Attributes:
+        width, height: projector resolution.
+        k: transition symbols used (2 … 7 of the non-zero RGB channel masks; 2 … 3 with two
+            channels).
+        n: window: every n consecutive transitions are unique (kⁿ + 1 stripes at most).
+        channels: 3 (RGB) or 2 (red and green: the two-colour near-infrared variant of
+            Akasaka, Sagawa & Yagi; ``DeBruijn.nir(w, h)`` gives their n = 8, q = 2,
+            150-symbol set).
+        symbols: number of transitions used (0: kⁿ, the whole sequence).
+        stripe: stripe width in projector pixels (0: the narrowest that covers the width).
+        min_edge: minimum colour step at an edge, fraction of full scale.
+    """
+
+    width: int
+    height: int
+    k: int = 7
+    n: int = 3
+    channels: int = 3
+    symbols: int = 0
+    stripe: int = 0
+    min_edge: float = 0.04
+
+    name = "debruijn"
+
+    @classmethod
+    def nir(cls, width: int, height: int) -> DeBruijn:
+        """The two-colour near-infrared parameter set: n = 8, q = 2 symbols, 150 symbols."""
+        return cls(width, height, k=2, n=8, channels=2, symbols=150)
+
+    def __post_init__(self) -> None:
+        if self.channels not in TRANSITIONS:
+            raise ValueError(f"channels must be 2 or 3, got {self.channels}")
+        top = len(TRANSITIONS[self.channels])
+        if not 2 <= self.k <= top:
+            raise ValueError(f"k must lie in [2, {top}] with {self.channels} channels")
+        if self.n < 2:
+            raise ValueError(f"the window n must be at least 2, got {self.n}")
+        if not 0 <= self.symbols <= self.k**self.n:
+            raise ValueError(f"symbols must lie in [0, {self.k}^{self.n}]")
+        if self.stripe_width * (self.sequence_length + 1) < self.width:
+            raise ValueError(
+                f"{self.sequence_length + 1} stripes of {self.stripe_width} px "
+                f"cannot cover {self.width} px: raise k, n or the stripe width"
+            )
+
+    @property
+    def sequence_length(self) -> int:
+        return self.symbols or self.k**self.n
+
+    @property
+    def stripe_width(self) -> int:
+        return self.stripe or max(2, int(np.ceil(self.width / (self.sequence_length + 1))))
+
+    @property
+    def frame_count(self) -> int:
+        return 1
+
+    def params(self) -> dict:
+        return {
+            "width": self.width,
+            "height": self.height,
+            "k": self.k,
+            "n": self.n,
+            "channels": self.channels,
+            "symbols": self.symbols,
+            "stripe": self.stripe,
+            "min_edge": self.min_edge,
+        }
+
+    def pattern_names(self) -> list[str]:
+        return ["debruijn"]
+
+    def stripe_colors(self) -> np.ndarray:
+        """Binary RGB colour of each stripe, ``S × 3`` (0/1)."""
+        count = int(np.ceil(self.width / self.stripe_width))
+        seq = de_bruijn(self.k, self.n)
+        colors = np.zeros((count, 3), np.int64)
+        alphabet = TRANSITIONS[self.channels]
+        c = 0b100
+        for s in range(count):
+            colors[s] = [(c >> 2) & 1, (c >> 1) & 1, c & 1]
+            c ^= alphabet[seq[s % self.sequence_length]]
+        return colors
+
+    def edge_vectors(self) -> np.ndarray:
+        """Signed per-channel change at each projected stripe edge, ``(S−1) × 3`` in {−1, 0, 1};
+        edge j lies at projector column ``(j + 1)·stripe − 0.5``."""
+        c = self.stripe_colors()
+        return c[1:] - c[:-1]
+
+    def patterns(self) -> list[np.ndarray]:
+        """The single RGB projector image (uint8 ``height×width×3``)."""
+        col = np.repeat(self.stripe_colors(), self.stripe_width, axis=0)[: self.width]
+        row = (col * 255).astype(np.uint8)
+        return [np.ascontiguousarray(np.broadcast_to(row[None], (self.height, self.width, 3)))]
+
+    # ------------------------------------------------------------------ decoder
+    def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+        """Decode one RGB frame to sub-pixel projector columns ``u`` (``v`` is all NaN).
+
+        Raises:
+            FrameError: not exactly one frame, not colour, or no colour edges.
+        """
+        if len(frames) != 1:
+            raise FrameError(f"expected 1 frame for this codec, got {len(frames)}")
+        img = np.asarray(frames[0])
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise FrameError(f"De Bruijn colour stripes need an RGB frame, got shape {img.shape}")
+        rgb = img.astype(np.float32) / np.float32(full_scale(img.dtype))
+        H, W = rgb.shape[:2]
+        xs, vecs, strength, counts = self._edges(rgb)
+        if counts.max() == 0:
+            raise FrameError(
+                f"no colour edges above {self.min_edge:.0%} of full scale: the "
+                "frame is black, saturated or not of this codec"
+            )
+        expected = self.edge_vectors().astype(np.float32)
+        norm = np.linalg.norm(expected, axis=1, keepdims=True)
+        expected /= np.where(norm > 0, norm, 1)
+        match = np.full(xs.shape, -1, np.int64)
+        for chunk in range(0, H, 64):
+            sl = slice(chunk, min(chunk + 64, H))
+            first = self._align(vecs[sl], counts[sl], expected, np.full(xs[sl].shape, -1))
+            match[sl] = self._align(vecs[sl], counts[sl], expected, first)  # second pass
+        match = self._keep_runs(match, counts)
+        u, sigma = self._interpolate(xs, match, strength, W)
+        # Rows are matched independently; a run matched at a wrong offset disagrees with the
+        # rows above and below, which a correct one agrees with (surfaces are continuous
+        # in at least one vertical direction).
+        tol = 2 * self.stripe_width
+        with np.errstate(invalid="ignore"):
+            up = np.zeros_like(u, bool)
+            down = np.zeros_like(u, bool)
+            up[1:] = np.abs(u[1:] - u[:-1]) <= tol
+            down[:-1] = np.abs(u[:-1] - u[1:]) <= tol
+        u[~(up | down)] = np.nan
+        sigma[~np.isfinite(u)] = np.nan
+        mask = np.isfinite(u)
+        v = np.full((H, W), np.nan, np.float32)
+        conf = confidence_from_sigma(sigma)
+        return Correspondence(
+            u, v, mask, conf, white=rgb.max(axis=2), sigma_u=sigma, sigma_v=v.copy()
+        )
+
+    def _edges(self, rgb: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Per row: sub-pixel edge positions, unit change vectors, step sizes, counts (padded
+        to the row with most edges)."""
+        H = rgb.shape[0]
+        d = rgb[:, 1:] - rgb[:, :-1]  # change between pixel x and x + 1
+        e = np.linalg.norm(d, axis=2)
+        peak = np.zeros_like(e, bool)
+        peak[:, 1:-1] = (e[:, 1:-1] >= e[:, :-2]) & (e[:, 1:-1] > e[:, 2:])
+        # The step across a blurred edge: from one pixel before to one pixel after.
+        wide = np.zeros_like(d)
+        wide[:, 1:-1] = rgb[:, 3:] - rgb[:, :-3]
+        step = np.linalg.norm(wide, axis=2)
+        peak &= step >= self.min_edge
+        counts = peak.sum(axis=1)
+        m = int(counts.max()) if counts.size else 0
+        xs = np.full((H, max(m, 1)), np.nan, np.float32)
+        vecs = np.zeros((H, max(m, 1), 3), np.float32)
+        strength = np.zeros((H, max(m, 1)), np.float32)
+        rows, cols = np.nonzero(peak)
+        slot = np.arange(rows.size) - np.searchsorted(rows, rows)  # index within its row
+        # Parabola through the gradient magnitude around the peak.
+        e0, e1, e2 = e[rows, cols - 1], e[rows, cols], e[rows, cols + 1]
+        den = e0 - 2 * e1 + e2
+        offset = np.where(den < 0, 0.5 * (e0 - e2) / np.where(den < 0, den, -1), 0.0)
+        xs[rows, slot] = cols + 0.5 + np.clip(offset, -0.5, 0.5)
+        w = wide[rows, cols]
+        vecs[rows, slot] = w / np.linalg.norm(w, axis=1, keepdims=True)
+        strength[rows, slot] = step[rows, cols]
+        return xs, vecs, strength, counts
+
+    def _align(
+        self, vecs: np.ndarray, counts: np.ndarray, expected: np.ndarray, taken: np.ndarray
+    ) -> np.ndarray:
+        """Monotone DP alignment of each row's observed edges to projected edges, for the edges
+        not ``taken`` yet (``taken[r, i] >= 0``: already matched; kept). Returns updated
+        matches (projected index per observed edge, −1 unmatched)."""
+        R, m = vecs.shape[:2]
+        N = expected.shape[0]
+        free = taken < 0
+        used = np.zeros((R, N), bool)
+        rr, ii = np.nonzero(~free)
+        used[rr, taken[rr, ii]] = True
+        # Cosine threshold halfway between a perfect match and the closest other symbol.
+        distinct = np.unique(np.round(expected, 6), axis=0)
+        cos = distinct @ distinct.T
+        np.fill_diagonal(cos, -1.0)
+        threshold = 0.5 * (1.0 + cos.max())
+        # S: best score over edges ≤ i and ≤ j; M: best score with i matched to j. A match
+        # that continues the previous one (i−1 ↔ j−1) earns a bonus, so contiguous runs win
+        # over fragmented alignments with as many matches (small alphabets have many).
+        bonus = np.float32(0.5)
+        S = np.zeros((m + 1, R, N + 1), np.float32)
+        M = np.full((R, N + 1), -np.inf, np.float32)
+        chained = np.zeros((m + 1, R, N + 1), bool)
+        for i in range(m):
+            sim = vecs[:, i, :] @ expected.T - threshold  # > 0: this symbol, no other
+            ok = free[:, i] & (i < counts)
+            sim = np.where(ok[:, None] & ~used & (sim > 0), sim, -np.inf)
+            prev = S[i]
+            chain = M[:, :-1] + bonus
+            fresh = prev[:, :-1]
+            new_m = np.full((R, N + 1), -np.inf, np.float32)
+            new_m[:, 1:] = sim + np.maximum(chain, fresh)
+            chained[i + 1, :, 1:] = chain > fresh
+            M = new_m
+            cur = np.maximum(prev, M)
+            S[i + 1] = np.maximum.accumulate(cur, axis=1)
+        # Backtrack all rows at once from (m, N): a cell equal to its left or upper
+        # neighbour came from there, otherwise it is a match.
+        out = taken.copy()
+        i = np.full(R, m)
+        j = np.full(R, N)
+        rows = np.arange(R)
+        in_chain = np.zeros(R, bool)  # the previous step was a chained match: must match
+        for _ in range(m + N):
+            active = (i > 0) & (j > 0)
+            if not active.any():
+                break
+            s = S[i, rows, j]
+            left = S[i, rows, j - 1]
+            up = S[i - 1, rows, j]
+            go_left = active & ~in_chain & (s == left)
+            go_up = active & ~in_chain & ~go_left & (s == up)
+            take = active & ~go_left & ~go_up
+            out[rows[take], i[take] - 1] = j[take] - 1
+            in_chain = take & chained[i, rows, j]
+            j = np.where(go_left | take, j - 1, j)
+            i = np.where(go_up | take, i - 1, i)
+        return out
+
+    def _keep_runs(self, match: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """Keep matches in runs of at least n consecutive observed edges with consecutive
+        projected indices (or one skipped edge between), which a De Bruijn sequence makes
+        unique; drop the rest."""
+        R, m = match.shape
+        good = match >= 0
+        link = np.zeros((R, m), bool)  # edge i continues the run of edge i − 1
+        link[:, 1:] = good[:, 1:] & good[:, :-1] & (match[:, 1:] - match[:, :-1] == 1)
+        # Run lengths by a forward and a backward pass over the links.
+        fwd = np.zeros((R, m), np.int32)
+        for i in range(m):
+            fwd[:, i] = np.where(good[:, i], np.where(link[:, i], fwd[:, i - 1] + 1, 1), 0)
+        length = fwd.copy()
+        for i in range(m - 2, -1, -1):
+            length[:, i] = np.where(link[:, i + 1], length[:, i + 1], length[:, i])
+        return np.where(length >= self.n + 1, match, -1)
+
+    def _interpolate(
+        self, xs: np.ndarray, match: np.ndarray, strength: np.ndarray, W: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-pixel u between consecutive matched edges (consecutive projected indices)."""
+        R = match.shape[0]
+        u = np.full((R, W), np.nan, np.float32)
+        sigma = np.full((R, W), np.nan, np.float32)
+        sw = self.stripe_width
+        a, b = match[:, :-1], match[:, 1:]
+        pair = (a >= 0) & (b >= 0) & (b - a == 1)
+        rr, ii = np.nonzero(pair)
+        x0, x1 = xs[rr, ii], xs[rr, ii + 1]
+        u0 = (a[rr, ii] + 1) * sw - 0.5
+        # Each camera pixel x with x0 <= x < x1 gets a linear blend of the two edges.
+        lo = np.ceil(x0).astype(np.int64)
+        hi = np.floor(x1).astype(np.int64)
+        n_pix = np.clip(hi - lo + 1, 0, None)
+        total = int(n_pix.sum())
+        if total == 0:
+            return u, sigma
+        seg = np.repeat(np.arange(rr.size), n_pix)
+        x = lo[seg] + np.arange(total) - np.repeat(np.cumsum(n_pix) - n_pix, n_pix)
+        inside = (x >= 0) & (x < W)
+        seg, x = seg[inside], x[inside]
+        frac = (x - x0[seg]) / (x1[seg] - x0[seg])
+        u[rr[seg], x] = u0[seg] + frac * sw
+        # Edge localisation ~0.1 camera px at a full-contrast edge, worse for weak edges.
+        s_edge = 0.1 * 0.5 / np.maximum(np.minimum(strength[rr, ii], strength[rr, ii + 1]), 0.05)
+        px = sw / (x1 - x0)  # projector px per camera px
+        sigma[rr[seg], x] = (s_edge * px)[seg]
+        return u, sigma

@@ -1,0 +1,133 @@
+"""One-shot De Bruijn colour stripes decoded by multi-pass dynamic programming."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import roi_rig
+from slscan.decode import DeBruijn
+from slscan.decode.debruijn import de_bruijn
+from slscan.decode.frames import FrameError
+from slscan.pipeline.cli import main
+from slscan.pipeline.evaluation import fit_sphere, score_correspondence
+from slscan.simulate import RenderSettings, SensorModel, VirtualRig, plane_scene, sphere_scene
+from slscan.triangulate import RangeMap
+
+COLOR = RenderSettings(projector_filter="bilinear", sensor=SensorModel(color=True))
+
+
+@pytest.mark.parametrize(("k", "n"), [(2, 3), (3, 2), (5, 3), (2, 8)])
+def test_de_bruijn_sequence_has_every_window_once(k, n):
+    seq = de_bruijn(k, n)
+    assert len(seq) == k**n
+    windows = {tuple((seq + seq[: n - 1])[i : i + n]) for i in range(len(seq))}
+    assert len(windows) == k**n
+
+
+def test_pattern_edges_are_unique_windows():
+    codec = DeBruijn(1280, 800)
+    edges = codec.edge_vectors()
+    assert codec.stripe_width == 4 and len(edges) == 319
+    assert np.all(np.abs(edges).sum(axis=1) > 0)  # every stripe boundary changes colour
+    windows = {tuple(edges[i : i + 3].ravel()) for i in range(len(edges) - 2)}
+    assert len(windows) == len(edges) - 2
+    img = codec.patterns()[0]
+    assert img.shape == (800, 1280, 3) and set(np.unique(img)) <= {0, 255}
+
+
+@pytest.mark.parametrize("nir", [False, True])
+def test_ideal_frame_decodes_exactly(nir):
+    codec = (
+        DeBruijn(600, 80, k=2, n=8, channels=2, symbols=150, stripe=6) if nir else DeBruijn(600, 80)
+    )
+    frame = (codec.patterns()[0].astype(np.float32) * 0.7 + 20).astype(np.uint8)
+    corr = codec.decode([frame])
+    cols = np.broadcast_to(np.arange(600, dtype=float), (80, 600))
+    assert corr.mask.mean() > 0.95
+    assert np.nanmax(np.abs(corr.u - cols)[corr.mask]) < 1e-3
+    assert np.all(np.isnan(corr.v))
+
+
+def test_plane_and_sphere_with_a_colour_camera():
+    plane_rig = roi_rig(256, 256)
+    vr = VirtualRig(plane_scene(), plane_rig, COLOR)
+    codec = DeBruijn(*plane_rig.projector.size)
+    score = score_correspondence(codec.decode(vr.capture(codec.patterns())), vr.ground_truth())
+    assert score.coverage > 0.9 and score.gross <= 0.005 and score.rms_u < 0.1
+    rig = roi_rig(300, 300)
+    vr = VirtualRig(sphere_scene(), rig, COLOR)
+    corr = codec.decode(vr.capture(codec.patterns()))
+    score = score_correspondence(corr, vr.ground_truth())
+    assert score.coverage > 0.8 and score.gross <= 0.005
+    rm = RangeMap.from_correspondence(rig, corr)
+    sel = rm.mask & (np.linalg.norm(rm.points - [0, 0, 500], axis=-1) < 30)
+    _, radius, res = fit_sphere(rm.points[sel])
+    assert abs(radius - 25) <= 0.1 and np.sqrt(np.mean(res**2)) <= 0.3
+
+
+def test_nir_parameter_set_on_a_plane():
+    rig = roi_rig(320, 200)
+    vr = VirtualRig(plane_scene(), rig, COLOR)
+    codec = DeBruijn.nir(*rig.projector.size)
+    assert (codec.k, codec.n, codec.channels, codec.symbols) == (2, 8, 2, 150)
+    score = score_correspondence(codec.decode(vr.capture(codec.patterns())), vr.ground_truth())
+    assert score.coverage > 0.8 and score.gross <= 0.005
+
+
+def test_bad_input():
+    codec = DeBruijn(320, 100)
+    with pytest.raises(FrameError, match="expected 1 frame"):
+        codec.decode([np.zeros((10, 10, 3), np.uint8)] * 2)
+    with pytest.raises(FrameError, match="need an RGB frame"):
+        codec.decode([np.zeros((10, 10), np.uint8)])
+    with pytest.raises(FrameError, match="no colour edges"):
+        codec.decode([np.full((10, 40, 3), 128, np.uint8)])
+    with pytest.raises(ValueError, match="cannot cover"):
+        DeBruijn(1280, 800, k=2, n=3, stripe=4)
+
+
+def test_cli_one_shot_capture(tmp_path, capsys):
+    rig_path = tmp_path / "rig.yml"
+    roi_rig(160, 120).save(rig_path)
+    scene = tmp_path / "scene.json"
+    scene.write_text(
+        json.dumps(
+            {
+                "objects": [
+                    {
+                        "shape": "plane",
+                        "point": [0, 0, 500],
+                        "normal": [0, 0, -1],
+                        "size": [900, 900],
+                    }
+                ]
+            }
+        )
+    )
+    cap = tmp_path / "cap"
+    assert (
+        main(
+            [
+                "simulate",
+                "--scene",
+                str(scene),
+                "--rig",
+                str(rig_path),
+                "--codec",
+                "debruijn",
+                "--projector-filter",
+                "bilinear",
+                "--out",
+                str(cap),
+            ]
+        )
+        == 0
+    )
+    manifest = json.loads((cap / "capture.json").read_text())
+    assert manifest["codec"]["name"] == "debruijn" and len(manifest["frames"]) == 1
+    assert (
+        main(["reconstruct", str(cap), "--out", str(tmp_path / "s.ply"), "--method", "ray-plane"])
+        == 0
+    )
