@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from .correspondence import Correspondence, confidence_from_sigma
 from .frames import FrameError, full_scale
@@ -69,6 +70,8 @@ class DeBruijn:
         symbols: number of transitions used (0: kⁿ, the whole sequence).
         stripe: stripe width in projector pixels (0: the narrowest that covers the width).
         min_edge: minimum colour step at an edge, fraction of full scale.
+        window: camera pixels along a row over which each channel's local range (the
+            surface's colour) is measured; a few stripes wide.
     """
 
     width: int
@@ -79,6 +82,7 @@ class DeBruijn:
     symbols: int = 0
     stripe: int = 0
     min_edge: float = 0.04
+    window: int = 81
 
     name = "debruijn"
 
@@ -125,6 +129,7 @@ class DeBruijn:
             "symbols": self.symbols,
             "stripe": self.stripe,
             "min_edge": self.min_edge,
+            "window": self.window,
         }
 
     def pattern_names(self) -> list[str]:
@@ -227,7 +232,13 @@ class DeBruijn:
         den = e0 - 2 * e1 + e2
         offset = np.where(den < 0, 0.5 * (e0 - e2) / np.where(den < 0, den, -1), 0.0)
         xs[rows, slot] = cols + 0.5 + np.clip(offset, -0.5, 0.5)
-        w = wide[rows, cols]
+        # Coloured surfaces scale each channel's step by their albedo: divide by the local
+        # range of each channel along the row (every channel is on and off within a few
+        # stripes), so the change vector compares with the projected one.
+        span = np.float32(0.05) + (
+            maximum_filter1d(rgb, self.window, axis=1) - minimum_filter1d(rgb, self.window, axis=1)
+        )
+        w = wide[rows, cols] / span[rows, cols + 1]
         vecs[rows, slot] = w / np.linalg.norm(w, axis=1, keepdims=True)
         strength[rows, slot] = step[rows, cols]
         return xs, vecs, strength, counts

@@ -66,6 +66,8 @@ class GrayCode:
             white−black contrast is partial (a stripe edge inside the pixel, or mixed light).
         subpixel: interpolate sub-pixel coordinates between stripe edges (default), or
             return the integer projector pixel.
+        robust: the partial-bit rule above (default); False is the plain decoder that takes
+            every bit's sign at face value wherever the contrast suffices.
         code: ``gray``, or the XOR-02 / XOR-04 codes of Gupta et al. (CVPR 2011) for scenes
             with strong interreflections (no wide stripes; the command line names them
             ``xor02`` and ``xor04``).
@@ -78,6 +80,7 @@ class GrayCode:
     edge_margin: float = 0.3
     subpixel: bool = True
     code: str = "gray"
+    robust: bool = True
 
     name = "gray"
 
@@ -114,6 +117,7 @@ class GrayCode:
             "edge_margin": self.edge_margin,
             "subpixel": self.subpixel,
             "code": self.code,
+            "robust": self.robust,
         }
 
     def pattern_names(self) -> list[str]:
@@ -217,7 +221,7 @@ class GrayCode:
             edge_ok = (partial == 0) | (
                 (partial == 1) & ((partial_bit == to_next) | (partial_bit == to_prev))
             )
-            mask &= edge_ok & (value < size)
+            mask &= (edge_ok if self.robust else True) & (value < size)
             decoded.append((value, diffs, bits))
         results, sigmas = [], []
         for axis, item in enumerate(decoded):

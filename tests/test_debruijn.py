@@ -131,3 +131,35 @@ def test_cli_one_shot_capture(tmp_path, capsys):
         main(["reconstruct", str(cap), "--out", str(tmp_path / "s.ply"), "--method", "ray-plane"])
         == 0
     )
+
+
+def test_coloured_albedo():
+    """A reddish sphere before a bluish board: each channel's edge step is scaled by the
+    surface colour; the decoder normalises by each channel's local range."""
+    from slscan.simulate import Scene
+
+    scene = Scene.from_dict(
+        {
+            "ambient": 0.02,
+            "objects": [
+                {
+                    "shape": "sphere",
+                    "center": [0, 0, 500],
+                    "radius": 25,
+                    "albedo": [0.8, 0.35, 0.3],
+                },
+                {
+                    "shape": "plane",
+                    "point": [0, 0, 600],
+                    "normal": [0, 0, -1],
+                    "size": [2000, 2000],
+                    "albedo": [0.25, 0.4, 0.75],
+                },
+            ],
+        }
+    )
+    rig = roi_rig(300, 300)
+    vr = VirtualRig(scene, rig, COLOR)
+    codec = DeBruijn(*rig.projector.size)
+    score = score_correspondence(codec.decode(vr.capture(codec.patterns())), vr.ground_truth())
+    assert score.coverage > 0.75 and score.gross <= 0.005
