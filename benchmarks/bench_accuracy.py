@@ -16,36 +16,15 @@ from slscan.decode import DeBruijn, GrayCode, PhaseShift, Triangular
 from slscan.pipeline.evaluation import fit_sphere, score_correspondence
 from slscan.simulate import (
     RenderSettings,
-    Scene,
     SensorModel,
     VirtualRig,
     plane_scene,
     sphere_scene,
 )
-from slscan.simulate.scene import default_scene
+from slscan.simulate.scene import default_scene, v_groove_scene
 from slscan.triangulate import RangeMap, default_rig
 
-V_GROOVE = Scene.from_dict(
-    {
-        "ambient": 0.02,
-        "objects": [
-            {
-                "shape": "plane",
-                "point": [-30, 0, 530],
-                "normal": [0.7071, 0, -0.7071],
-                "size": [85, 300],
-                "albedo": 0.9,
-            },
-            {
-                "shape": "plane",
-                "point": [30, 0, 530],
-                "normal": [-0.7071, 0, -0.7071],
-                "size": [85, 300],
-                "albedo": 0.9,
-            },
-        ],
-    }
-)
+V_GROOVE = v_groove_scene()
 
 
 def _rig(width: int, height: int):
@@ -59,7 +38,7 @@ def _rig(width: int, height: int):
 def scenes(quick: bool):
     lens = RenderSettings(projector_filter="bilinear")
     gi = RenderSettings(
-        projector_filter="bilinear", light="global", global_spp=16 if quick else 32, max_depth=4
+        projector_filter="bilinear", light="global", global_spp=16 if quick else 64, max_depth=5
     )
     return [
         ("plane", plane_scene(), _rig(200, 200), lens),
@@ -73,8 +52,11 @@ def scenes(quick: bool):
 
 def codecs(width: int, height: int):
     return [
+        ("gray, plain (no robust rule)", GrayCode(width, height, robust=False)),
         ("gray, integer", GrayCode(width, height, subpixel=False)),
         ("gray, sub-pixel", GrayCode(width, height)),
+        ("XOR-04, sub-pixel", GrayCode(width, height, code="xor04")),
+        ("XOR-02, sub-pixel", GrayCode(width, height, code="xor02")),
         ("phase N=8, Gray unwrap", PhaseShift(width, height, steps=8)),
         ("phase N=8, heterodyne", PhaseShift(width, height, steps=8, unwrapping="heterodyne")),
         ("phase N=4, no gamma comp.", PhaseShift(width, height, steps=4)),

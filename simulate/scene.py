@@ -261,3 +261,31 @@ def sphere_scene(radius: float = 25.0, distance: float = 500.0, ambient: float =
             ],
         }
     )
+
+
+def v_groove_scene(opening_deg: float = 60.0, albedo: float = 0.95, ambient: float = 0.02) -> Scene:
+    """A concave groove of two white faces meeting 530 mm away (60° opening by default): each
+    face lights the other strongly, the standard hard case for interreflections."""
+    half = np.radians(opening_deg / 2)
+    n_x, n_z = float(np.cos(half)), -float(np.sin(half))
+    return Scene.from_dict(
+        {
+            "ambient": ambient,
+            "objects": [
+                {
+                    "shape": "plane",
+                    "point": [-30, 0, 530],
+                    "normal": [n_x, 0, n_z],
+                    "size": [120, 300],
+                    "albedo": albedo,
+                },
+                {
+                    "shape": "plane",
+                    "point": [30, 0, 530],
+                    "normal": [-n_x, 0, n_z],
+                    "size": [120, 300],
+                    "albedo": albedo,
+                },
+            ],
+        }
+    )
