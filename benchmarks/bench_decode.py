@@ -108,6 +108,21 @@ def run(quick: bool = False) -> list[Row]:
         )
     )
     rows.append(Row(group, "plain NumPy Gray decoder", t_naive, reps, baseline=base))
+    # The 44-frame capture of the default 1280×800 projector, simulated (the bunny).
+    rig = default_rig()
+    sim_codec = GrayCode(*rig.projector.size)
+    sim_frames = VirtualRig(default_scene(), rig).capture(sim_codec.patterns())
+    t_sim = median_time(lambda: sim_codec.decode(sim_frames), reps)
+    rows.append(
+        Row(
+            group,
+            "slscan gray, sub-pixel, 44 frames (simulated bunny)",
+            t_sim,
+            reps,
+            baseline=base,
+            note="target ≤ 0.25 s",
+        )
+    )
     gp = cv2.structured_light.GrayCodePattern.create(pw, ph)
     pats = frames[2:]
     if not quick:

@@ -184,6 +184,8 @@ class GrayCode:
         contrast = white - black
         mask = lit.copy()
         noise = noise_from_pairs(stack[2:], white, black) if self.subpixel else None
+        threshold = self.edge_margin * contrast
+        popcount = np.array([bin(i).count("1") for i in range(1 << 12)], dtype=np.int8)
         levels = 0.5 * (white + black)
         decoded = []
         k = 2
@@ -191,17 +193,17 @@ class GrayCode:
             if bits == 0:
                 decoded.append(None)
                 continue
+            # Bits most significant first: shift in each bit's sign and whether it is partial.
             code = np.zeros(contrast.shape, dtype=np.int32)
-            partial = np.zeros(contrast.shape, dtype=np.int8)
-            partial_bit = np.zeros(contrast.shape, dtype=np.int32)  # 1 << b of a partial bit
+            partial_bit = np.zeros(contrast.shape, dtype=np.int32)  # the partial bits' mask
             diffs = stack[k : k + 2 * bits : 2] - stack[k + 1 : k + 2 * bits : 2]
             k += 2 * bits
-            for i, diff in enumerate(diffs):
-                b = bits - 1 - i
-                code |= (diff > 0).astype(np.int32) << b
-                weak = np.abs(diff) * inv_contrast < self.edge_margin
-                partial += weak
-                partial_bit |= weak.astype(np.int32) << b
+            for diff in diffs:
+                code <<= 1
+                code |= diff > 0
+                partial_bit <<= 1
+                partial_bit |= np.abs(diff) < threshold
+            partial = popcount[partial_bit]
             base = self._base_bit(bits)
             if base is not None:  # XOR codes: undo the XOR with the observed base plane
                 others = ((1 << bits) - 1) & ~(1 << base)
@@ -211,7 +213,7 @@ class GrayCode:
                 # so the base plane must keep a margin of XOR_BASE_MARGIN.
                 base_margin = np.abs(diffs[bits - 1 - base]) * inv_contrast
                 mask &= base_margin >= XOR_BASE_MARGIN
-                base_weak = (partial_bit >> base) & 1 == 1
+                base_weak = ((partial_bit >> base) & 1) == 1
                 partial_bit = np.where(base_weak, 1 << base, partial_bit)
                 partial = np.where(base_weak, 1, partial).astype(np.int8)
             value = gray_decode(code, bits)

@@ -146,3 +146,18 @@ def test_xor_code_on_a_simulated_plane():
     score = score_correspondence(codec.decode(vr.capture(codec.patterns())), vr.ground_truth())
     # Pixels right on a base-plane edge are grey in every plane and are rejected.
     assert score.coverage > 0.85 and score.gross == 0.0 and score.rms_u < 0.15
+
+
+def test_compiled_edge_kernel_matches_numpy(gray_sphere, monkeypatch):
+    from slscan.decode import subpixel
+
+    if subpixel._kernel is None:
+        pytest.skip("numba not installed")
+    codec = GrayCode(*gray_sphere.rig.projector.size)
+    fast = codec.decode(gray_sphere.frames)
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    slow = codec.decode(gray_sphere.frames)
+    assert np.array_equal(fast.mask, slow.mask)
+    np.testing.assert_allclose(fast.u[fast.mask], slow.u[slow.mask], atol=1e-4)
+    np.testing.assert_allclose(fast.v[fast.mask], slow.v[slow.mask], atol=1e-4)
+    np.testing.assert_allclose(fast.sigma_u[fast.mask], slow.sigma_u[slow.mask], rtol=1e-3)
