@@ -68,7 +68,8 @@ class DeBruijn:
             Akasaka, Sagawa & Yagi; ``DeBruijn.nir(w, h)`` gives their n = 8, q = 2,
             150-symbol set).
         symbols: number of transitions used (0: kⁿ, the whole sequence).
-        stripe: stripe width in projector pixels (0: the narrowest that covers the width).
+        stripe: stripe width in projector pixels (0: the narrowest that covers the width);
+            stripes must look at least 3 camera pixels wide.
         min_edge: minimum colour step at an edge, fraction of full scale.
         window: camera pixels along a row over which each channel's local range (the
             surface's colour) is measured; a few stripes wide.
@@ -106,6 +107,11 @@ class DeBruijn:
                 f"{self.sequence_length + 1} stripes of {self.stripe_width} px "
                 f"cannot cover {self.width} px: raise k, n or the stripe width"
             )
+
+    @property
+    def min_run(self) -> int:
+        """Shortest run of consecutive matches kept: one longer than the window n."""
+        return self.n + 1
 
     @property
     def sequence_length(self) -> int:
@@ -213,13 +219,24 @@ class DeBruijn:
         H = rgb.shape[0]
         d = rgb[:, 1:] - rgb[:, :-1]  # change between pixel x and x + 1
         e = np.linalg.norm(d, axis=2)
+        # Local maxima over ±2 pixels: noise must not split one blurred edge into two (edges
+        # are a stripe, several camera pixels, apart).
         peak = np.zeros_like(e, bool)
         peak[:, 1:-1] = (e[:, 1:-1] >= e[:, :-2]) & (e[:, 1:-1] > e[:, 2:])
+        peak[:, 2:-2] &= (e[:, 2:-2] >= e[:, :-4]) & (e[:, 2:-2] > e[:, 4:])
         # The step across a blurred edge: from one pixel before to one pixel after.
         wide = np.zeros_like(d)
         wide[:, 1:-1] = rgb[:, 3:] - rgb[:, :-3]
         step = np.linalg.norm(wide, axis=2)
-        peak &= step >= self.min_edge
+        # Coloured surfaces scale each channel's step by their albedo: divide by the local
+        # range of each channel along the row (every channel is on and off within a few
+        # stripes), so the change vector compares with the projected one. A real edge swings
+        # at least one channel over most of its range; noise bumps do not.
+        span = np.float32(0.05) + (
+            maximum_filter1d(rgb, self.window, axis=1) - minimum_filter1d(rgb, self.window, axis=1)
+        )
+        relative = np.abs(wide) / span[:, 1:]
+        peak &= (step >= self.min_edge) & (relative.max(axis=2) >= 0.4)
         counts = peak.sum(axis=1)
         m = int(counts.max()) if counts.size else 0
         xs = np.full((H, max(m, 1)), np.nan, np.float32)
@@ -232,13 +249,9 @@ class DeBruijn:
         den = e0 - 2 * e1 + e2
         offset = np.where(den < 0, 0.5 * (e0 - e2) / np.where(den < 0, den, -1), 0.0)
         xs[rows, slot] = cols + 0.5 + np.clip(offset, -0.5, 0.5)
-        # Coloured surfaces scale each channel's step by their albedo: divide by the local
-        # range of each channel along the row (every channel is on and off within a few
-        # stripes), so the change vector compares with the projected one.
-        span = np.float32(0.05) + (
-            maximum_filter1d(rgb, self.window, axis=1) - minimum_filter1d(rgb, self.window, axis=1)
-        )
         w = wide[rows, cols] / span[rows, cols + 1]
+        if self.channels == 2:
+            w[:, 2] = 0.0  # blue carries only crosstalk in the two-colour set
         vecs[rows, slot] = w / np.linalg.norm(w, axis=1, keepdims=True)
         strength[rows, slot] = step[rows, cols]
         return xs, vecs, strength, counts
@@ -318,7 +331,7 @@ class DeBruijn:
         length = fwd.copy()
         for i in range(m - 2, -1, -1):
             length[:, i] = np.where(link[:, i + 1], length[:, i + 1], length[:, i])
-        return np.where(length >= self.n + 1, match, -1)
+        return np.where(length >= self.min_run, match, -1)
 
     def _interpolate(
         self, xs: np.ndarray, match: np.ndarray, strength: np.ndarray, W: int
