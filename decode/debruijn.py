@@ -82,7 +82,7 @@ class DeBruijn:
     channels: int = 3
     symbols: int = 0
     stripe: int = 0
-    min_edge: float = 0.04
+    min_edge: float = 0.015
     window: int = 81
 
     name = "debruijn"
@@ -232,7 +232,7 @@ class DeBruijn:
         # range of each channel along the row (every channel is on and off within a few
         # stripes), so the change vector compares with the projected one. A real edge swings
         # at least one channel over most of its range; noise bumps do not.
-        span = np.float32(0.05) + (
+        span = np.float32(0.01) + (
             maximum_filter1d(rgb, self.window, axis=1) - minimum_filter1d(rgb, self.window, axis=1)
         )
         relative = np.abs(wide) / span[:, 1:]

@@ -185,7 +185,8 @@ class GrayCode:
         mask = lit.copy()
         noise = noise_from_pairs(stack[2:], white, black) if self.subpixel else None
         threshold = self.edge_margin * contrast
-        popcount = np.array([bin(i).count("1") for i in range(1 << 12)], dtype=np.int8)
+        top = 1 << max(self.column_bits, self.row_bits)
+        popcount = np.array([bin(i).count("1") for i in range(top)], dtype=np.int8)
         levels = 0.5 * (white + black)
         decoded = []
         k = 2

@@ -113,6 +113,7 @@ class VirtualRig:
         self._ambient: np.ndarray | None = None
         self._mitsuba_points: np.ndarray | None = None
         self._transport_rgb: list[sp.csr_matrix] | None = None
+        self._ambient_camera: np.ndarray | None = None
 
     # ------------------------------------------------------------------ scene state
     @property
@@ -359,7 +360,9 @@ class VirtualRig:
                 )
                 return sensor.to_camera(rgb + self._ambient_image())
             direct = (self._transport @ emitted.ravel()).reshape(H, W)
-            return direct + sensor.to_camera(self._ambient_image())
+            if self._ambient_camera is None:  # the ambient image as the camera sees it, once
+                self._ambient_camera = sensor.to_camera(self._ambient_image())
+            return direct + self._ambient_camera
         self._set_emitted(emitted)
         if self.settings.light == "direct":
             n = self.settings.samples_per_axis
