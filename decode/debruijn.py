@@ -194,7 +194,7 @@ class DeBruijn:
             first = self._align(vecs[sl], counts[sl], expected, np.full(xs[sl].shape, -1))
             match[sl] = self._align(vecs[sl], counts[sl], expected, first)  # second pass
         match = self._keep_runs(match, counts)
-        u, sigma = self._interpolate(xs, match, strength, W)
+        u, sigma = self._interpolate(xs, match, strength, W, rgb)
         # Rows are matched independently; a run matched at a wrong offset disagrees with the
         # rows above and below, which a correct one agrees with (surfaces are continuous
         # in at least one vertical direction).
@@ -334,9 +334,11 @@ class DeBruijn:
         return np.where(length >= self.min_run, match, -1)
 
     def _interpolate(
-        self, xs: np.ndarray, match: np.ndarray, strength: np.ndarray, W: int
+        self, xs: np.ndarray, match: np.ndarray, strength: np.ndarray, W: int, rgb: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Per-pixel u between consecutive matched edges (consecutive projected indices)."""
+        """Per-pixel u between consecutive matched edges (consecutive projected indices) whose
+        stripe shows the projected colour (a run matched one stripe off shows the neighbour's,
+        and consecutive stripes always differ)."""
         R = match.shape[0]
         u = np.full((R, W), np.nan, np.float32)
         sigma = np.full((R, W), np.nan, np.float32)
@@ -345,6 +347,16 @@ class DeBruijn:
         pair = (a >= 0) & (b >= 0) & (b - a == 1)
         rr, ii = np.nonzero(pair)
         x0, x1 = xs[rr, ii], xs[rr, ii + 1]
+        # The stripe between edges j and j+1 is stripe j+1: compare its observed colour (each
+        # channel against its local range) at the middle of the segment.
+        low = minimum_filter1d(rgb, self.window, axis=1)
+        high = maximum_filter1d(rgb, self.window, axis=1)
+        mid = np.clip(np.rint(0.5 * (x0 + x1)).astype(np.int64), 0, W - 1)
+        seen = (rgb[rr, mid] - low[rr, mid]) > 0.5 * (high[rr, mid] - low[rr, mid])
+        want = self.stripe_colors()[a[rr, ii] + 1].astype(bool)
+        used = slice(0, self.channels)
+        same = np.all(seen[:, used] == want[:, used], axis=1)
+        rr, ii, x0, x1 = rr[same], ii[same], x0[same], x1[same]
         u0 = (a[rr, ii] + 1) * sw - 0.5
         # Each camera pixel x with x0 <= x < x1 gets a linear blend of the two edges.
         lo = np.ceil(x0).astype(np.int64)
