@@ -45,7 +45,14 @@ def mitsuba(prefer_llvm: bool = True) -> ModuleType:
 
     ``llvm_ad_rgb`` when ``DRJIT_LIBLLVM_PATH`` is set by the user or a libLLVM ≥ 16 is
     found (for example Debian's ``libllvm19``); otherwise ``scalar_rgb`` with a warning.
+    ``SLSCAN_MITSUBA_VARIANT`` forces a variant.
     """
+    forced = os.environ.get("SLSCAN_MITSUBA_VARIANT")
+    if forced:  # e.g. scalar_rgb, to test the fallback path
+        import mitsuba as mi
+
+        mi.set_variant(forced)
+        return mi
     use_llvm = False
     if prefer_llvm:
         if os.environ.get("DRJIT_LIBLLVM_PATH"):

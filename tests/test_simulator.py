@@ -152,8 +152,10 @@ def test_transport_renderer_matches_full_mitsuba_renders(texel_filter):
         b = full.radiance(patterns[k], k)
         close = np.abs(a - b) <= 2e-4 * white + 1e-7
         assert close.mean() >= 0.999, f"frame {k}: {close.mean():.5f} of pixels agree"
-        # Where they differ, at most one of the 9 sub-samples saw the neighbouring texel.
-        assert np.all(np.abs(a - b) <= white / 9 + 1e-5)
+        # Where they differ, at most one of the 9 sub-samples saw the neighbouring texel
+        # (two with scalar_rgb, whose ray arithmetic differs from the JIT variant's).
+        flips = 1 if fast.mi.variant().startswith("llvm") else 2
+        assert np.all(np.abs(a - b) <= flips * white / 9 + 1e-5)
 
 
 def test_global_illumination_adds_interreflections():
