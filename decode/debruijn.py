@@ -179,7 +179,11 @@ class DeBruijn:
             raise FrameError(f"De Bruijn colour stripes need an RGB frame, got shape {img.shape}")
         rgb = img.astype(np.float32) / np.float32(full_scale(img.dtype))
         H, W = rgb.shape[:2]
-        xs, vecs, strength, counts = self._edges(rgb)
+        # Each channel's local range along the row: the surface colour, used by the edge
+        # detector and by the stripe-colour check.
+        low = minimum_filter1d(rgb, self.window, axis=1)
+        high = maximum_filter1d(rgb, self.window, axis=1)
+        xs, vecs, strength, counts = self._edges(rgb, high - low)
         if counts.max() == 0:
             raise FrameError(
                 f"no colour edges above {self.min_edge:.0%} of full scale: the "
@@ -194,7 +198,7 @@ class DeBruijn:
             first = self._align(vecs[sl], counts[sl], expected, np.full(xs[sl].shape, -1))
             match[sl] = self._align(vecs[sl], counts[sl], expected, first)  # second pass
         match = self._keep_runs(match, counts)
-        u, sigma = self._interpolate(xs, match, strength, W, rgb)
+        u, sigma = self._interpolate(xs, match, strength, W, rgb, low, high)
         # Rows are matched independently; a run matched at a wrong offset disagrees with the
         # rows above and below, which a correct one agrees with (surfaces are continuous
         # in at least one vertical direction).
@@ -213,7 +217,7 @@ class DeBruijn:
             u, v, mask, conf, white=rgb.max(axis=2), sigma_u=sigma, sigma_v=v.copy()
         )
 
-    def _edges(self, rgb: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _edges(self, rgb: np.ndarray, local_range: np.ndarray) -> tuple[np.ndarray, ...]:
         """Per row: sub-pixel edge positions, unit change vectors, step sizes, counts (padded
         to the row with most edges)."""
         H = rgb.shape[0]
@@ -232,9 +236,7 @@ class DeBruijn:
         # range of each channel along the row (every channel is on and off within a few
         # stripes), so the change vector compares with the projected one. A real edge swings
         # at least one channel over most of its range; noise bumps do not.
-        span = np.float32(0.01) + (
-            maximum_filter1d(rgb, self.window, axis=1) - minimum_filter1d(rgb, self.window, axis=1)
-        )
+        span = np.float32(0.01) + local_range
         relative = np.abs(wide) / span[:, 1:]
         peak &= (step >= self.min_edge) & (relative.max(axis=2) >= 0.4)
         counts = peak.sum(axis=1)
@@ -334,7 +336,14 @@ class DeBruijn:
         return np.where(length >= self.min_run, match, -1)
 
     def _interpolate(
-        self, xs: np.ndarray, match: np.ndarray, strength: np.ndarray, W: int, rgb: np.ndarray
+        self,
+        xs: np.ndarray,
+        match: np.ndarray,
+        strength: np.ndarray,
+        W: int,
+        rgb: np.ndarray,
+        low: np.ndarray,
+        high: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel u between consecutive matched edges (consecutive projected indices) whose
         stripe shows the projected colour (a run matched one stripe off shows the neighbour's,
@@ -349,8 +358,6 @@ class DeBruijn:
         x0, x1 = xs[rr, ii], xs[rr, ii + 1]
         # The stripe between edges j and j+1 is stripe j+1: compare its observed colour (each
         # channel against its local range) at the middle of the segment.
-        low = minimum_filter1d(rgb, self.window, axis=1)
-        high = maximum_filter1d(rgb, self.window, axis=1)
         mid = np.clip(np.rint(0.5 * (x0 + x1)).astype(np.int64), 0, W - 1)
         seen = (rgb[rr, mid] - low[rr, mid]) > 0.5 * (high[rr, mid] - low[rr, mid])
         want = self.stripe_colors()[a[rr, ii] + 1].astype(bool)
