@@ -15,6 +15,8 @@ from ..decode.frames import FrameError
 from ..simulate.radiometry import ProjectorResponse, SensorModel
 from ..simulate.renderer import RenderSettings
 from ..simulate.scene import Scene, SceneError
+from ..triangulate.board import Board, BoardError
+from ..triangulate.calibration import CalibrationError
 from ..triangulate.ply import PlyError
 from ..triangulate.rig import Rig, RigFileError, default_rig
 from ..triangulate.triangulation import TriangulationError
@@ -23,6 +25,8 @@ from ..triangulate.triangulation import TriangulationError
 # command prints it on one line instead of a traceback.
 USER_ERRORS = (
     CaptureError,
+    CalibrationError,
+    BoardError,
     CodecError,
     FrameError,
     RigFileError,
@@ -223,12 +227,19 @@ def cmd_patterns(args: argparse.Namespace) -> None:
     )
 
 
+def _board(text: str) -> Board:
+    try:
+        return Board.parse(text)
+    except BoardError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def cmd_simulate(args: argparse.Namespace) -> None:
     from .jobs import simulate_capture
 
     rig = Rig.load(args.rig) if args.rig else default_rig()
-    scene = Scene.load(args.scene)
-    codec = _make_codec(args.codec, args, rig.projector.size)
+    if (args.scene is None) == (args.board is None):
+        raise ValueError("give either --scene FILE or --board SPEC (with --poses N)")
     settings = RenderSettings(
         light=args.light,
         method=args.method,
@@ -245,6 +256,18 @@ def cmd_simulate(args: argparse.Namespace) -> None:
             full_well=args.full_well,
         ),
     )
+    if args.board is not None:
+        from .calibrate import simulate_board_views
+
+        if args.codec != "gray":
+            raise ValueError("board views are captured under Gray code (--codec gray)")
+        folders = simulate_board_views(
+            args.board, rig, args.poses, args.out, settings, args.seed, True, args.resume
+        )
+        print(f"wrote {len(folders)} board views under {args.out} (Gray code, ground truth)")
+        return
+    scene = Scene.load(args.scene)
+    codec = _make_codec(args.codec, args, rig.projector.size)
     out = simulate_capture(
         scene, rig, codec, args.out, settings, show_progress=True, resume=args.resume
     )
@@ -299,6 +322,81 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
     print(f"wrote {kind} {args.out} with {rangemap.count} points")
 
 
+def cmd_calibrate(args: argparse.Namespace) -> None:
+    from .calibrate import calibrate_folders, evaluate_folders, format_view_table
+
+    def log(message: str) -> None:
+        print(message, file=sys.stderr)
+
+    if args.evaluate:
+        errors = evaluate_folders(
+            args.evaluate,
+            args.views,
+            args.board,
+            args.layout,
+            args.projector,
+            args.window,
+            args.pictures,
+            log,
+        )
+        print(f"rig {args.evaluate} on {len(errors)} views not used to calibrate it:")
+        print(format_view_table(errors))
+        _print_overall(errors)
+        return
+    if args.out is None:
+        raise ValueError("pass --out RIG.yml for the calibrated rig (or --evaluate RIG.yml)")
+    result = calibrate_folders(
+        args.views,
+        args.board,
+        args.out,
+        args.layout,
+        args.projector,
+        args.distortion,
+        not args.no_refine,
+        args.drop_bad,
+        args.window,
+        args.pictures,
+        log,
+    )
+    print(format_view_table(result.views))
+    for name, reason in result.dropped:
+        print(f"not used: {name}: {reason}")
+    print(
+        f"RMS reprojection error: camera {result.camera_rms:.3f} px, projector "
+        f"{result.projector_rms:.3f} px (intrinsics alone); stereo {result.stereo_rms:.3f} px"
+    )
+    flagged = [e.name for e in result.views if e.flag]
+    if flagged:
+        print(f"flagged views: {', '.join(flagged)} (rerun with --drop-bad to leave them out)")
+    if len(result.views) < 5:
+        print(
+            f"warning: {len(result.views)} views constrain the principal points and the "
+            "distortion weakly; 8 or more views, tilted in every direction, are better"
+        )
+    rig = result.rig
+    print(
+        f"camera fx {rig.camera.fx:.2f} fy {rig.camera.fy:.2f} cx {rig.camera.cx:.2f} "
+        f"cy {rig.camera.cy:.2f}; projector fx {rig.projector.fx:.2f} fy {rig.projector.fy:.2f} "
+        f"cx {rig.projector.cx:.2f} cy {rig.projector.cy:.2f}; baseline {rig.baseline:.2f} mm"
+    )
+    print(f"wrote {args.out} and {Path(args.out).with_suffix('.json')}")
+
+
+def _print_overall(errors) -> None:
+    import numpy as np
+
+    cam = np.concatenate([e.camera_residuals for e in errors])
+    proj = np.concatenate([e.projector_residuals for e in errors])
+    both = np.concatenate([cam, proj])
+
+    def rms(r):
+        return float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
+
+    print(
+        f"overall: camera {rms(cam):.3f} px, projector {rms(proj):.3f} px, all {rms(both):.3f} px"
+    )
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from .demo import format_summary, run_demo
 
@@ -347,7 +445,14 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=cmd_patterns)
 
     p = sub.add_parser("simulate", help="render a capture folder through the virtual rig")
-    p.add_argument("--scene", required=True, help="scene description (JSON, see README)")
+    p.add_argument("--scene", help="scene description (JSON, see README)")
+    p.add_argument(
+        "--board",
+        type=_board,
+        help="instead of a scene, render calibration views of a board: chess:COLSxROWS:MM "
+        "(inner corners) or charuco:COLSxROWS:SQUARE_MM:MARKER_MM (squares), e.g. chess:9x7:12",
+    )
+    p.add_argument("--poses", type=int, default=8, help="board views to render (default 8)")
     p.add_argument("--rig", help="rig file (default: the built-in rig)")
     p.add_argument(
         "--codec", choices=sorted(CODECS), default="gray", help="pattern family (its options below)"
@@ -436,6 +541,45 @@ def build_parser() -> argparse.ArgumentParser:
         help="triangulation (default: ray-ray when rows are decoded)",
     )
     p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser(
+        "calibrate",
+        help="calibrate camera and projector from board views under Gray code",
+        description="Calibrate a projector-camera rig from capture folders of a board under "
+        "Gray code (a folder of view folders also works). Prints per-view and overall "
+        "reprojection errors, writes the rig (OpenCV YAML) and a JSON summary.",
+    )
+    p.add_argument("views", nargs="+", help="capture folders, one per board pose")
+    p.add_argument(
+        "--board", type=_board, required=True, help="e.g. chess:9x7:25 or charuco:11x8:15:11"
+    )
+    p.add_argument("--out", help="rig file to write (OpenCV YAML)")
+    p.add_argument(
+        "--evaluate",
+        metavar="RIG",
+        help="instead of calibrating, report this rig's errors on the views given",
+    )
+    _layout_options(p)
+    p.add_argument(
+        "--distortion",
+        choices=["none", "k1", "k1k2", "k1k2p", "full"],
+        default="k1k2p",
+        help="distortion terms to estimate for both devices (default k1k2p: k1, k2, p1, p2)",
+    )
+    p.add_argument(
+        "--no-refine", action="store_true", help="skip the joint refinement of all parameters"
+    )
+    p.add_argument(
+        "--drop-bad", action="store_true", help="recalibrate without the views that are flagged"
+    )
+    p.add_argument(
+        "--window",
+        type=int,
+        help="half window of the local projector fit around each corner, camera px "
+        "(default: 40%% of the corner spacing)",
+    )
+    p.add_argument("--pictures", help="folder for diagnostics PNGs (corners, residuals, coverage)")
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("demo", help="synthetic scan of the built-in bunny scene, end to end")
     p.add_argument("--out", default="demo-out", help="output folder (default demo-out)")

@@ -1,0 +1,268 @@
+"""The calibration jobs: board views rendered by the virtual rig, and calibrating or
+evaluating a rig from capture folders of a board under Gray code."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from ..acquisition.capture_folder import (
+    MANIFEST,
+    Capture,
+    CaptureError,
+    read_capture,
+    read_frame_folder,
+)
+from ..decode import GrayCode
+from ..simulate.boards import (
+    board_poses,
+    board_scene,
+    save_board_pose,
+    write_board_texture,
+)
+from ..simulate.renderer import RenderSettings
+from ..triangulate.board import Board
+from ..triangulate.calibration import (
+    CalibrationError,
+    CalibrationResult,
+    ViewError,
+    ViewObservation,
+    calibrate,
+    evaluate,
+    observe_view,
+)
+from ..triangulate.rig import Rig
+from .jobs import simulate_capture
+
+BOARD_POSE_FILE = "board_pose.json"
+ROBUST_DECODE = False
+
+
+def simulate_board_views(
+    board: Board,
+    rig: Rig,
+    poses: int,
+    out: str | Path,
+    settings: RenderSettings | None = None,
+    seed: int = 0,
+    show_progress: bool = False,
+    resume: bool = False,
+) -> list[Path]:
+    """Render ``poses`` views of ``board`` under Gray code into ``out/view_00`` ... (capture
+    folders with ground truth and the true board pose ``board_pose.json``)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    texture = out / "board_texture.png"
+    write_board_texture(board, texture)
+    codec = GrayCode(*rig.projector.size)
+    folders = []
+    for i, pose in enumerate(board_poses(board, rig, poses, seed=seed)):
+        folder = out / f"view_{i:02d}"
+        if show_progress:
+            print(f"view {i + 1}/{poses}", file=sys.stderr)
+        view_settings = settings or RenderSettings(seed=seed + i)
+        simulate_capture(
+            board_scene(board, pose, texture),
+            rig,
+            codec,
+            folder,
+            view_settings,
+            show_progress=show_progress,
+            resume=resume,
+        )
+        save_board_pose(folder / BOARD_POSE_FILE, board, pose)
+        folders.append(folder)
+    return folders
+
+
+def expand_view_folders(folders: Sequence[str | Path]) -> list[Path]:
+    """Capture folders as given; a folder without a manifest whose subfolders are captures
+    (``slscan simulate --board`` output) stands for those subfolders."""
+    out: list[Path] = []
+    for f in map(Path, folders):
+        if not (f / MANIFEST).is_file() and f.is_dir():
+            subs = sorted(p for p in f.iterdir() if (p / MANIFEST).is_file())
+            if subs:
+                out += subs
+                continue
+        out.append(f)
+    return out
+
+
+def read_view(folder: Path, layout: str, projector: tuple[int, int] | None) -> Capture:
+    if layout == "slscan":
+        return read_capture(folder)
+    if projector is None:
+        raise CaptureError(f"--layout {layout} needs --projector WIDTHxHEIGHT")
+    return read_frame_folder(folder, layout, projector)
+
+
+def calibration_codec(capture: Capture) -> GrayCode:
+    """The capture's Gray codec, decoding every lit pixel: calibration fits each corner's
+    window robustly, so it is better served by all pixels with an occasional wrong one than
+    by the scan decoder's partial-bit rule, which on real boards rejects most of the dark
+    squares and of the pixels where stripe edges blur (half of the board in kamino410's
+    captures)."""
+    params = {**capture.codec_params, "robust": ROBUST_DECODE}
+    return GrayCode(**params)
+
+
+def observe_folders(
+    folders: Sequence[str | Path],
+    board: Board,
+    layout: str = "slscan",
+    projector: tuple[int, int] | None = None,
+    half_window: int | None = None,
+    log=print,
+) -> tuple[list[ViewObservation], list[tuple[str, str]], tuple[int, int], tuple[int, int]]:
+    """Decode each view and find the board in it; views that fail are reported and skipped.
+
+    Returns:
+        the observations, the skipped views ``(name, reason)``, the camera size and the
+        projector size.
+    """
+    observations: list[ViewObservation] = []
+    skipped: list[tuple[str, str]] = []
+    camera_size = projector_size = None
+    for folder in expand_view_folders(folders):
+        name = folder.name
+        try:
+            capture = read_view(folder, layout, projector)
+            if capture.codec_name != "gray":
+                raise CalibrationError(
+                    f"view {name}: the capture is coded with {capture.codec_name!r}; "
+                    "calibration needs Gray-code frames of both axes (codec 'gray')"
+                )
+            params = capture.codec_params
+            if params.get("axes", "both") != "both":
+                raise CalibrationError(
+                    f"view {name}: the Gray code covers only {params['axes']}; calibration "
+                    "needs both projector axes"
+                )
+            if camera_size is not None and capture.size != camera_size:
+                raise CalibrationError(
+                    f"view {name}: frames are {capture.size[0]}x{capture.size[1]} but earlier "
+                    f"views are {camera_size[0]}x{camera_size[1]}"
+                )
+            corr = calibration_codec(capture).decode(capture.frames)
+            obs = observe_view(name, corr.white, corr.u, corr.v, corr.mask, board, half_window)
+        except (CaptureError, CalibrationError, ValueError) as exc:
+            skipped.append((name, str(exc)))
+            log(f"skipping {exc}" if str(exc).startswith("view") else f"skipping {name}: {exc}")
+            continue
+        camera_size = capture.size
+        projector_size = (params["width"], params["height"])
+        observations.append(obs)
+    if not observations:
+        details = "; ".join(r for _, r in skipped)
+        raise CalibrationError(f"no usable view among {len(skipped)}: {details}")
+    assert camera_size is not None and projector_size is not None
+    return observations, skipped, camera_size, projector_size
+
+
+def format_view_table(errors: list[ViewError]) -> str:
+    lines = [
+        f"{'view':<16}{'corners':>8}{'in proj':>8}{'camera px':>11}{'proj px':>9}{'stereo px':>11}"
+    ]
+    for e in errors:
+        flag = f"  <- {e.flag}" if e.flag else ""
+        lines.append(
+            f"{e.name:<16}{e.corners:>8}{e.projector_corners:>8}{e.camera_rms:>11.3f}"
+            f"{e.projector_rms:>9.3f}{e.stereo_rms:>11.3f}{flag}"
+        )
+    return "\n".join(lines)
+
+
+def result_summary(result: CalibrationResult) -> dict:
+    rig = result.rig
+    return {
+        "camera_rms_px": result.camera_rms,
+        "projector_rms_px": result.projector_rms,
+        "stereo_rms_px": result.stereo_rms,
+        "camera": {"K": rig.camera.K.tolist(), "dist": rig.camera.dist.tolist()},
+        "projector": {"K": rig.projector.K.tolist(), "dist": rig.projector.dist.tolist()},
+        "R": rig.R.tolist(),
+        "T": rig.t.tolist(),
+        "views": [
+            {
+                "name": e.name,
+                "corners": e.corners,
+                "projector_corners": e.projector_corners,
+                "camera_rms_px": e.camera_rms,
+                "projector_rms_px": e.projector_rms,
+                "stereo_rms_px": e.stereo_rms,
+                "flag": e.flag,
+            }
+            for e in result.views
+        ],
+        "dropped": [{"name": n, "reason": r} for n, r in result.dropped],
+    }
+
+
+def calibrate_folders(
+    folders: Sequence[str | Path],
+    board: Board,
+    out: str | Path | None = None,
+    layout: str = "slscan",
+    projector: tuple[int, int] | None = None,
+    distortion: str = "k1k2p",
+    refine: bool = True,
+    drop_bad: bool = False,
+    half_window: int | None = None,
+    pictures: str | Path | None = None,
+    log=print,
+) -> CalibrationResult:
+    """Calibrate a rig from capture folders; write it to ``out`` (OpenCV YAML) with a
+    ``.json`` summary beside it, and diagnostics PNGs into ``pictures``."""
+    observations, skipped, camera_size, projector_size = observe_folders(
+        folders, board, layout, projector, half_window, log
+    )
+    result = calibrate(
+        observations,
+        camera_size,
+        projector_size,
+        distortion=distortion,
+        refine=refine,
+        drop_bad=drop_bad,
+        dropped=skipped,
+    )
+    if out is not None:
+        out = Path(out)
+        result.rig.save(out)
+        out.with_suffix(".json").write_text(json.dumps(result_summary(result), indent=1))
+    if pictures is not None:
+        from .calibration_pictures import save_calibration_pictures
+
+        save_calibration_pictures(pictures, result.rig, result.observations, result.views)
+    return result
+
+
+def evaluate_folders(
+    rig_path: str | Path,
+    folders: Sequence[str | Path],
+    board: Board,
+    layout: str = "slscan",
+    projector: tuple[int, int] | None = None,
+    half_window: int | None = None,
+    pictures: str | Path | None = None,
+    log=print,
+) -> list[ViewError]:
+    """Reprojection errors of a rig on views that were not used to calibrate it."""
+    observations, _, camera_size, projector_size = observe_folders(
+        folders, board, layout, projector, half_window, log
+    )
+    rig = Rig.load(rig_path, projector_size=projector_size)
+    if rig.camera.size != camera_size or rig.projector.size != projector_size:
+        raise CalibrationError(
+            f"rig {rig_path} is for a {rig.camera.width}x{rig.camera.height} camera and a "
+            f"{rig.projector.width}x{rig.projector.height} projector, but the views are "
+            f"{camera_size[0]}x{camera_size[1]} and {projector_size[0]}x{projector_size[1]}"
+        )
+    errors = evaluate(rig, observations)
+    if pictures is not None:
+        from .calibration_pictures import save_calibration_pictures
+
+        save_calibration_pictures(pictures, rig, observations, errors)
+    return errors

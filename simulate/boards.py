@@ -1,0 +1,146 @@
+"""Calibration boards for the virtual rig: a printed board (chessboard or ChArUco albedo
+texture on a plane) in a series of poses that a calibration needs — tilted in every
+direction, at several distances, always whole in the camera's view and inside the projector's
+image.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..triangulate.board import Board
+from ..triangulate.lens import project
+from ..triangulate.rig import Rig
+from .scene import Scene
+
+BOARD_WHITE = 0.8  # albedo of the board's white paper
+BOARD_BLACK = 0.06  # and of its printed black (matte laser toner)
+MARGIN_SQUARES = 0.75
+
+
+def _srgb_encode(linear: np.ndarray) -> np.ndarray:
+    a = np.clip(linear, 0, 1)
+    return np.where(a <= 0.0031308, 12.92 * a, 1.055 * a ** (1 / 2.4) - 0.055)
+
+
+def write_board_texture(board: Board, path: str | Path, pixels_per_square: int = 96) -> float:
+    """Write the board's albedo texture (sRGB PNG) and return its side lengths' scale:
+    millimetres per texture pixel."""
+    img, _ = board.image(pixels_per_square, MARGIN_SQUARES)
+    albedo = np.where(img > 127, BOARD_WHITE, BOARD_BLACK)
+    # Mitsuba's rectangle puts the bitmap's first row at the -y edge of its uv square, which
+    # :func:`board_scene` turns to the sheet's top: flip so that the print is not mirrored.
+    albedo = albedo[::-1]
+    cv2.imwrite(str(path), np.rint(255 * _srgb_encode(albedo)).astype(np.uint8))
+    return board.square / pixels_per_square
+
+
+def board_outline(board: Board) -> np.ndarray:
+    """The four corners of the printed sheet (squares and margin) in the board frame, mm."""
+    w, h = board.physical_size
+    m = MARGIN_SQUARES * board.square
+    x0, y0 = -board.square - m, -board.square - m
+    x1, y1 = x0 + w + 2 * m, y0 + h + 2 * m
+    return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=np.float64)
+
+
+def board_center(board: Board) -> np.ndarray:
+    nx, ny = board.corner_grid
+    return np.array([(nx - 1) / 2, (ny - 1) / 2, 0.0]) * board.square
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    rvec = np.asarray(axis, float) / np.linalg.norm(axis) * angle
+    return cv2.Rodrigues(rvec)[0]
+
+
+def _fits(rig: Rig, points_cam: np.ndarray, margin_px: float) -> bool:
+    for device, pts in (
+        (rig.camera, points_cam),
+        (rig.projector, points_cam @ rig.R.T + rig.t),
+    ):
+        px = project(pts, device)
+        if not np.all(np.isfinite(px)):
+            return False
+        if np.any(px < margin_px) or np.any(px[:, 0] > device.width - 1 - margin_px):
+            return False
+        if np.any(px[:, 1] > device.height - 1 - margin_px):
+            return False
+    return True
+
+
+def board_poses(
+    board: Board, rig: Rig, count: int, seed: int = 0, distance: float = 500.0
+) -> list[np.ndarray]:
+    """``count`` board poses (4×4, board frame → camera frame, mm) for calibrating ``rig``.
+
+    The tilt directions go round the circle (so that the views constrain both focal lengths
+    and the principal point), tilts of 20–40°, distances ±12 % about ``distance``; each pose is
+    drawn until the whole sheet lies inside the camera image and the projector image.
+
+    Raises:
+        ValueError: when the board cannot be placed (too large for the rig's field of view).
+    """
+    rng = np.random.default_rng(seed)
+    outline = board_outline(board)
+    center = board_center(board)
+    poses = []
+    for k in range(count):
+        azimuth = 2 * math.pi * k / count + rng.uniform(-0.2, 0.2)
+        for _ in range(2000):
+            tilt = math.radians(rng.uniform(20, 40))
+            roll = math.radians(rng.uniform(-25, 25))
+            z = distance * rng.uniform(0.88, 1.12)
+            tilt_axis = np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
+            R = _rotation(tilt_axis, tilt) @ _rotation(np.array([0, 0, 1.0]), roll)
+            offset = rng.uniform(-0.08, 0.08, size=2) * z
+            C = np.array([offset[0], offset[1], z])
+            t = C - R @ center
+            if _fits(rig, outline @ R.T + t, margin_px=12):
+                pose = np.eye(4)
+                pose[:3, :3], pose[:3, 3] = R, t
+                poses.append(pose)
+                break
+        else:
+            raise ValueError(
+                f"cannot place the {board} board inside both the camera and the projector "
+                f"image at about {distance:.0f} mm: use a smaller board (fewer or smaller squares)"
+            )
+    return poses
+
+
+def board_scene(
+    board: Board, pose: np.ndarray, texture: str | Path, ambient: float = 0.02
+) -> Scene:
+    """A scene of the board's sheet in ``pose`` (board → camera), textured with ``texture``
+    (from :func:`write_board_texture`), nothing else in view."""
+    R, t = pose[:3, :3], pose[:3, 3]
+    outline = board_outline(board)
+    size = outline[2, :2] - outline[0, :2]
+    middle = outline.mean(axis=0)
+    return Scene.from_dict(
+        {
+            "ambient": ambient,
+            "objects": [
+                {
+                    "shape": "plane",
+                    "point": (R @ middle + t).tolist(),
+                    # Board frame: x right, y down the printed sheet, z into it.
+                    "normal": (-R[:, 2]).tolist(),
+                    "up": (-R[:, 1]).tolist(),
+                    "size": size.tolist(),
+                    "texture": str(Path(texture).resolve()),
+                }
+            ],
+        }
+    )
+
+
+def save_board_pose(path: str | Path, board: Board, pose: np.ndarray) -> None:
+    """The true board pose of a simulated view, JSON: ``{"board": ..., "pose": 4×4}``."""
+    Path(path).write_text(json.dumps({"board": str(board), "pose": pose.tolist()}, indent=1))

@@ -1,0 +1,387 @@
+"""Projector-camera calibration from views of a board under Gray code.
+
+Per view (:func:`observe_view`): the board's corners in the white frame give camera points;
+a local homography fit of the decoded projector coordinates around each corner gives projector
+points (:mod:`.projector_corners`). Then (:func:`calibrate`):
+
+1. camera intrinsics from the camera points of every view (OpenCV ``calibrateCamera``);
+2. projector intrinsics, as an inverse camera, from the projector points;
+3. stereo extrinsics with both intrinsics fixed (``stereoCalibrate``);
+4. optionally, all parameters refined together (the projector's intrinsics gain from the board
+   poses that the camera pins down);
+5. per-view reprojection errors; views far worse than the rest are flagged and, on request,
+   dropped and the calibration redone without them.
+
+:func:`evaluate` measures a given rig on views that were not used to calibrate it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from .board import Board
+from .projector_corners import corner_spacing, fit_projector_corners
+from .rig import Device, Rig
+
+MIN_VIEWS = 3
+DISTORTION_MODELS = {
+    "none": cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "k1": cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "k1k2": cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "k1k2p": cv2.CALIB_FIX_K3,
+    "full": 0,
+}
+
+
+class CalibrationError(ValueError):
+    """Calibration cannot proceed: too few usable views, board not found, degenerate data."""
+
+
+@dataclass
+class ViewObservation:
+    """What one view contributes: board corners in the camera and in the projector.
+
+    Attributes:
+        name: the view's name (its folder).
+        object_points: (N, 3) board-frame corners, mm.
+        camera_points: (N, 2) camera pixels.
+        projector_points: (N, 2) projector pixels, NaN where the local fit failed.
+        fit_residual: (N,) RMS of the local homography fit, projector px.
+        white: the white frame as 8-bit grey (for diagnostics).
+        half_window: the local fit's half window, camera px.
+    """
+
+    name: str
+    object_points: np.ndarray
+    camera_points: np.ndarray
+    projector_points: np.ndarray
+    fit_residual: np.ndarray
+    white: np.ndarray
+    half_window: int
+
+    @property
+    def projector_valid(self) -> np.ndarray:
+        return np.all(np.isfinite(self.projector_points), axis=1)
+
+
+@dataclass
+class ViewError:
+    """Reprojection errors of one view, pixels (RMS of the 2-D error), and its residuals."""
+
+    name: str
+    corners: int
+    projector_corners: int
+    camera_rms: float
+    projector_rms: float
+    stereo_rms: float
+    camera_residuals: np.ndarray = field(repr=False)
+    projector_residuals: np.ndarray = field(repr=False)
+    flag: str = ""
+
+
+@dataclass
+class CalibrationResult:
+    """A calibrated rig with its errors.
+
+    Attributes:
+        rig: the calibrated rig.
+        views: errors of the views used, in their order.
+        camera_rms, projector_rms: intrinsic calibrations' RMS (each device alone), px.
+        stereo_rms: the final stereo RMS over both devices, px (OpenCV's definition, as other
+            procam tools report it).
+        dropped: ``(view, reason)`` for views not used.
+        observations: the views used.
+    """
+
+    rig: Rig
+    views: list[ViewError]
+    camera_rms: float
+    projector_rms: float
+    stereo_rms: float
+    dropped: list[tuple[str, str]]
+    observations: list[ViewObservation] = field(repr=False)
+
+
+def white_to_uint8(white: np.ndarray) -> np.ndarray:
+    """A white frame as float in [0, 1] (NaN allowed) → 8-bit grey for board detection."""
+    return np.clip(np.nan_to_num(np.asarray(white, dtype=np.float64)) * 255 + 0.5, 0, 255).astype(
+        np.uint8
+    )
+
+
+def refine_corners(gray: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """Refine sector-detector corners by OpenCV's gradient-orthogonality corner refinement
+    (halves their error on the simulator's renders: 0.12 → 0.05 px RMS)."""
+    half = int(np.clip(round(0.15 * corner_spacing(pixels)), 3, 11))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+    refined = cv2.cornerSubPix(
+        gray, pixels.astype(np.float32).reshape(-1, 1, 2).copy(), (half, half), (-1, -1), criteria
+    )
+    return refined.reshape(-1, 2).astype(np.float64)
+
+
+def observe_view(
+    name: str,
+    white: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    mask: np.ndarray,
+    board: Board,
+    half_window: int | None = None,
+) -> ViewObservation:
+    """Detect the board in a view and find its corners in the projector.
+
+    Args:
+        white: the white frame, float in [0, 1] (``H×W``).
+        u, v, mask: the view's decoded projector coordinates.
+        half_window: local-fit half window, camera px (default: 40 % of the corner spacing,
+            clipped to [4, 40]).
+
+    Raises:
+        CalibrationError: when the board is not found, naming the view.
+    """
+    gray = white_to_uint8(white)
+    det = board.detect(gray)
+    if det is None:
+        raise CalibrationError(
+            f"view {name}: board {board} not found in the white frame (check --board: "
+            "chess counts inner corners COLSxROWS; is the whole board lit and in focus?)"
+        )
+    # ChArUco corners come refined by the detector (a second refinement is disturbed by the
+    # markers next to each corner).
+    pixels = refine_corners(gray, det.pixels) if board.kind == "chess" else det.pixels
+    spacing = corner_spacing(pixels)
+    if half_window is None:
+        half_window = int(np.clip(round(0.4 * spacing), 4, 40))
+    fit = fit_projector_corners(u, v, mask, pixels, half_window, min_inlier_fraction=0.2)
+    return ViewObservation(
+        name,
+        board.object_points()[det.ids],
+        pixels,
+        fit.pixels,
+        fit.residual,
+        gray,
+        half_window,
+    )
+
+
+# ---------------------------------------------------------------------------- calibration
+def _f32(points: np.ndarray, dims: int) -> np.ndarray:
+    return np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 1, dims)
+
+
+def _intrinsics(
+    objects: list[np.ndarray], images: list[np.ndarray], size: tuple[int, int], flags: int
+) -> tuple[float, np.ndarray, np.ndarray]:
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    rms, K, dist, _, _ = cv2.calibrateCamera(
+        [_f32(o, 3) for o in objects],
+        [_f32(i, 2) for i in images],
+        size,
+        None,
+        None,
+        flags=flags,
+        criteria=criteria,
+    )
+    return float(rms), K, dist.ravel()[:5]
+
+
+def _project(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, dev: Device) -> np.ndarray:
+    px, _ = cv2.projectPoints(obj.astype(np.float64), rvec, tvec, dev.K, dev.dist)
+    return px.reshape(-1, 2)
+
+
+def _rms(residuals: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(residuals**2, axis=1)))) if len(residuals) else np.nan
+
+
+def _view_error(obs: ViewObservation, rig: Rig, rvec: np.ndarray, tvec: np.ndarray) -> ViewError:
+    """Errors of a view given the board pose ``(rvec, tvec)`` (board → camera)."""
+    ok = obs.projector_valid
+    cam_res = _project(obs.object_points, rvec, tvec, rig.camera) - obs.camera_points
+    R_board = cv2.Rodrigues(rvec)[0]
+    R_p = rig.R @ R_board
+    t_p = rig.R @ tvec.ravel() + rig.t
+    proj_res = (
+        _project(obs.object_points[ok], cv2.Rodrigues(R_p)[0], t_p, rig.projector)
+        - obs.projector_points[ok]
+    )
+    # Stereo RMS as OpenCV's stereoCalibrate: over the corners both devices saw.
+    both = np.concatenate([cam_res[ok], proj_res])
+    return ViewError(
+        obs.name,
+        len(obs.camera_points),
+        int(ok.sum()),
+        _rms(cam_res),
+        _rms(proj_res),
+        _rms(both),
+        cam_res,
+        proj_res,
+    )
+
+
+def _flag_bad_views(errors: list[ViewError], factor: float) -> None:
+    stereo = np.array([e.stereo_rms for e in errors])
+    for i, e in enumerate(errors):
+        others = np.delete(stereo, i)
+        reference = float(np.median(others)) if len(others) else e.stereo_rms
+        if e.stereo_rms > max(factor * reference, reference + 0.25):
+            e.flag = (
+                f"stereo RMS {e.stereo_rms:.3f} px is over {factor:g}x the other views' "
+                f"median {reference:.3f} px"
+            )
+        elif e.projector_corners < 0.5 * e.corners:
+            e.flag = f"only {e.projector_corners} of {e.corners} corners found in the projector"
+
+
+def calibrate(
+    observations: list[ViewObservation],
+    camera_size: tuple[int, int],
+    projector_size: tuple[int, int],
+    distortion: str = "k1k2p",
+    refine: bool = True,
+    drop_bad: bool = False,
+    bad_view_factor: float = 3.0,
+    dropped: list[tuple[str, str]] | None = None,
+) -> CalibrationResult:
+    """Calibrate camera, projector and their extrinsics from board views.
+
+    Args:
+        observations: views from :func:`observe_view`.
+        camera_size, projector_size: (width, height) in pixels.
+        distortion: which distortion terms to estimate for both devices: ``none``, ``k1``,
+            ``k1k2``, ``k1k2p`` (k1, k2, p1, p2; default) or ``full`` (adds k3).
+        refine: refine all intrinsics and extrinsics together after the stereo step.
+        drop_bad: redo the calibration without the views that :func:`calibrate` flags.
+        bad_view_factor: a view is flagged when its stereo RMS exceeds this many times the
+            median of the other views (and by at least 0.25 px).
+        dropped: views already excluded by the caller, ``(name, reason)``; reported back.
+
+    Raises:
+        CalibrationError: with fewer than three usable views, or when OpenCV fails.
+    """
+    if distortion not in DISTORTION_MODELS:
+        raise CalibrationError(
+            f"unknown distortion model {distortion!r}; use one of {', '.join(DISTORTION_MODELS)}"
+        )
+    dropped = list(dropped or [])
+    usable = []
+    for obs in observations:
+        if obs.projector_valid.sum() < 6:
+            dropped.append(
+                (obs.name, f"only {int(obs.projector_valid.sum())} corners in the projector")
+            )
+        else:
+            usable.append(obs)
+    if len(usable) < MIN_VIEWS:
+        skipped = "; ".join(f"{n}: {r}" for n, r in dropped) or "none"
+        raise CalibrationError(
+            f"too few usable views: {len(usable)} (need at least {MIN_VIEWS}); views skipped: "
+            f"{skipped}"
+        )
+    flags = DISTORTION_MODELS[distortion]
+    try:
+        result = _calibrate_once(usable, camera_size, projector_size, flags, refine)
+    except cv2.error as exc:
+        raise CalibrationError(f"OpenCV calibration failed: {exc.err}") from None
+    rig, cam_rms, proj_rms, stereo_rms, errors = result
+    _flag_bad_views(errors, bad_view_factor)
+    bad = [e for e in errors if e.flag]
+    if drop_bad and bad and len(usable) - len(bad) >= MIN_VIEWS:
+        names = {e.name for e in bad}
+        dropped += [(e.name, e.flag) for e in bad]
+        return calibrate(
+            [o for o in usable if o.name not in names],
+            camera_size,
+            projector_size,
+            distortion,
+            refine,
+            drop_bad=False,
+            bad_view_factor=bad_view_factor,
+            dropped=dropped,
+        )
+    return CalibrationResult(rig, errors, cam_rms, proj_rms, stereo_rms, dropped, usable)
+
+
+def _calibrate_once(
+    views: list[ViewObservation],
+    camera_size: tuple[int, int],
+    projector_size: tuple[int, int],
+    flags: int,
+    refine: bool,
+) -> tuple[Rig, float, float, float, list[ViewError]]:
+    objects = [o.object_points for o in views]
+    cam_rms, Kc, dc = _intrinsics(objects, [o.camera_points for o in views], camera_size, flags)
+    common_obj = [o.object_points[o.projector_valid] for o in views]
+    common_cam = [o.camera_points[o.projector_valid] for o in views]
+    common_proj = [o.projector_points[o.projector_valid] for o in views]
+    proj_rms, Kp, dp = _intrinsics(common_obj, common_proj, projector_size, flags)
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 300, 1e-12)
+    stereo_flags = cv2.CALIB_FIX_INTRINSIC
+    if refine:
+        stereo_flags = cv2.CALIB_USE_INTRINSIC_GUESS | flags
+    out = cv2.stereoCalibrateExtended(
+        [_f32(o, 3) for o in common_obj],
+        [_f32(c, 2) for c in common_cam],
+        [_f32(p, 2) for p in common_proj],
+        Kc,
+        dc,
+        Kp,
+        dp,
+        camera_size,
+        None,
+        None,
+        flags=stereo_flags,
+        criteria=criteria,
+    )
+    stereo_rms, Kc, dc, Kp, dp, R, T = out[:7]
+    rvecs, tvecs = out[9], out[10]
+    rig = Rig(
+        Device(Kc, dc.ravel()[:5], camera_size),
+        Device(Kp, dp.ravel()[:5], projector_size),
+        R,
+        T.ravel(),
+    )
+    errors = [
+        _view_error(o, rig, np.asarray(r, float).reshape(3, 1), np.asarray(t, float).reshape(3, 1))
+        for o, r, t in zip(views, rvecs, tvecs, strict=True)
+    ]
+    return rig, cam_rms, proj_rms, float(stereo_rms), errors
+
+
+# ---------------------------------------------------------------------------- evaluation
+def board_pose(obs: ViewObservation, rig: Rig) -> tuple[np.ndarray, np.ndarray]:
+    """The board pose (rvec, tvec: board → camera) that minimises the reprojection error in
+    both devices for a fixed rig: PnP in the camera, then least squares over both."""
+    ok, rvec, tvec = cv2.solvePnP(
+        obs.object_points.astype(np.float64),
+        obs.camera_points.astype(np.float64),
+        rig.camera.K,
+        rig.camera.dist,
+        flags=cv2.SOLVEPNP_ITERATIVE,
+    )
+    if not ok:
+        raise CalibrationError(f"view {obs.name}: cannot find the board pose")
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        e = _view_error(obs, rig, x[:3].reshape(3, 1), x[3:].reshape(3, 1))
+        return np.concatenate([e.camera_residuals.ravel(), e.projector_residuals.ravel()])
+
+    x = least_squares(residuals, np.concatenate([rvec.ravel(), tvec.ravel()]), method="lm").x
+    return x[:3].reshape(3, 1), x[3:].reshape(3, 1)
+
+
+def evaluate(rig: Rig, observations: list[ViewObservation]) -> list[ViewError]:
+    """Reprojection errors of ``rig`` on views (not used to calibrate it): each view's board
+    pose is fitted to both devices with the rig fixed, so only the rig's errors remain."""
+    errors = []
+    for obs in observations:
+        if obs.projector_valid.sum() < 4:
+            raise CalibrationError(f"view {obs.name}: too few corners found in the projector")
+        rvec, tvec = board_pose(obs, rig)
+        errors.append(_view_error(obs, rig, rvec, tvec))
+    return errors
