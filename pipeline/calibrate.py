@@ -164,13 +164,14 @@ def observe_folders(
 
 def format_view_table(errors: list[ViewError]) -> str:
     lines = [
-        f"{'view':<16}{'corners':>8}{'in proj':>8}{'camera px':>11}{'proj px':>9}{'stereo px':>11}"
+        f"{'view':<16}{'corners':>8}{'in proj':>8}{'camera px':>11}{'proj px':>9}"
+        f"{'stereo px':>11}{'held out':>10}"
     ]
     for e in errors:
         flag = f"  <- {e.flag}" if e.flag else ""
         lines.append(
             f"{e.name:<16}{e.corners:>8}{e.projector_corners:>8}{e.camera_rms:>11.3f}"
-            f"{e.projector_rms:>9.3f}{e.stereo_rms:>11.3f}{flag}"
+            f"{e.projector_rms:>9.3f}{e.stereo_rms:>11.3f}{e.held_out_rms:>10.3f}{flag}"
         )
     return "\n".join(lines)
 
@@ -193,6 +194,7 @@ def result_summary(result: CalibrationResult) -> dict:
                 "camera_rms_px": e.camera_rms,
                 "projector_rms_px": e.projector_rms,
                 "stereo_rms_px": e.stereo_rms,
+                "held_out_stereo_rms_px": e.held_out_rms,
                 "flag": e.flag,
             }
             for e in result.views
@@ -207,7 +209,7 @@ def calibrate_folders(
     out: str | Path | None = None,
     layout: str = "slscan",
     projector: tuple[int, int] | None = None,
-    distortion: str = "k1k2p",
+    distortion: str = "k1k2",
     refine: bool = True,
     drop_bad: bool = False,
     half_window: int | None = None,

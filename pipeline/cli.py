@@ -563,8 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--distortion",
         choices=["none", "k1", "k1k2", "k1k2p", "full"],
-        default="k1k2p",
-        help="distortion terms to estimate for both devices (default k1k2p: k1, k2, p1, p2)",
+        default="k1k2",
+        help="distortion terms to estimate for both devices (default k1k2: radial k1, k2; "
+        "k1k2p adds tangential p1, p2, full adds k3)",
     )
     p.add_argument(
         "--no-refine", action="store_true", help="skip the joint refinement of all parameters"

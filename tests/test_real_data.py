@@ -61,3 +61,57 @@ def test_layout_errors(tmp_path):
         read_frame_folder(CAPTURE, "opencv-graycode", (1280, 800))
     with pytest.raises(CaptureError, match="unknown layout"):
         read_frame_folder(CAPTURE, "zebra", (1024, 768))
+
+
+def test_calibration_of_the_real_rig(capsys):
+    """Calibrate kamino410's rig from its three poses through the command line: stereo RMS
+    within the author's 0.857 px (from five poses), and our parameters printed beside the
+    author's ``calibration_result.xml``."""
+    from slscan.pipeline.calibrate import calibrate_folders
+    from slscan.triangulate.board import Board
+    from slscan.triangulate.rig import Rig
+
+    root = CAPTURE.parent
+    result = calibrate_folders(
+        sorted(root.glob("capture_*")),
+        Board.parse("chess:9x7:75"),
+        layout="opencv-graycode",
+        projector=(1024, 768),
+    )
+    author = Rig.load(root / "calibration_result.xml", projector_size=(1024, 768))
+    ours = result.rig
+    with capsys.disabled():
+        print(f"\nkamino410, 3 poses: stereo RMS {result.stereo_rms:.3f} px (author: 0.857 px)")
+        for label, a, b in (
+            ("camera K", ours.camera.K, author.camera.K),
+            ("camera dist", ours.camera.dist, author.camera.dist),
+            ("projector K", ours.projector.K, author.projector.K),
+            ("projector dist", ours.projector.dist, author.projector.dist),
+            ("R", ours.R, author.R),
+            ("T", ours.t, author.t),
+        ):
+            print(f"{label:>15}  slscan: {np.array2string(a.ravel(), precision=4)}")
+            print(f"{'':>15}  author: {np.array2string(b.ravel(), precision=4)}")
+
+    # Our projector focal length is half the author's. Which fits the projector corners?
+    # Each view's board pose fitted to the projector corners alone, with either intrinsics:
+    def pnp_rms(device, obs):
+        _ok, rvec, tvec = cv2.solvePnP(
+            obs.object_points, obs.projector_points, device.K, device.dist
+        )
+        px, _ = cv2.projectPoints(obs.object_points, rvec, tvec, device.K, device.dist)
+        return float(np.sqrt(np.mean(np.sum((px.reshape(-1, 2) - obs.projector_points) ** 2, 1))))
+
+    ours_fit = [pnp_rms(ours.projector, o) for o in result.observations]
+    author_fit = [pnp_rms(author.projector, o) for o in result.observations]
+    with capsys.disabled():
+        print(
+            f"projector corners, PnP RMS per view: slscan {np.round(ours_fit, 3)} px, "
+            f"author's intrinsics {np.round(author_fit, 3)} px"
+        )
+    assert max(ours_fit) < min(author_fit)
+    assert len(result.views) == 3 and not result.dropped
+    assert result.stereo_rms <= 0.86
+    assert all(e.projector_corners == 63 for e in result.views)
+    # The camera, seen directly, agrees with the author's: focal length within 1 %.
+    assert abs(ours.camera.fx / author.camera.fx - 1) < 0.01

@@ -70,7 +70,11 @@ class ViewObservation:
 
 @dataclass
 class ViewError:
-    """Reprojection errors of one view, pixels (RMS of the 2-D error), and its residuals."""
+    """Reprojection errors of one view, pixels (RMS of the 2-D error), and its residuals.
+
+    ``held_out_rms`` is the view's stereo RMS under a calibration made without it (when
+    there were enough views to leave it out); ``flag`` says why a view looks bad.
+    """
 
     name: str
     corners: int
@@ -81,6 +85,7 @@ class ViewError:
     camera_residuals: np.ndarray = field(repr=False)
     projector_residuals: np.ndarray = field(repr=False)
     flag: str = ""
+    held_out_rms: float = float("nan")
 
 
 @dataclass
@@ -224,15 +229,32 @@ def _view_error(obs: ViewObservation, rig: Rig, rvec: np.ndarray, tvec: np.ndarr
     )
 
 
-def _flag_bad_views(errors: list[ViewError], factor: float) -> None:
-    stereo = np.array([e.stereo_rms for e in errors])
+def _flag_bad_views(
+    views: list[ViewObservation],
+    errors: list[ViewError],
+    factor: float,
+    calibrate_without,
+) -> None:
+    """Flag views that disagree with the others.
+
+    A bad view pulls the joint solution towards itself and spreads its error over the other
+    views, so each view is judged against a calibration made *without* it (leave one out):
+    its held-out stereo RMS against that calibration's own RMS. Without a bad view the two
+    are close; a bad view's held-out error is many times the clean calibration's.
+    """
     for i, e in enumerate(errors):
-        others = np.delete(stereo, i)
-        reference = float(np.median(others)) if len(others) else e.stereo_rms
-        if e.stereo_rms > max(factor * reference, reference + 0.25):
+        if len(views) > MIN_VIEWS:
+            rig, reference = calibrate_without(i)
+            e.held_out_rms = evaluate(rig, [views[i]])[0].stereo_rms
+            held = e.held_out_rms
+        else:  # too few views to leave one out: compare with the median of the others
+            held = e.stereo_rms
+            reference = float(np.median([o.stereo_rms for o in errors if o is not e]))
+        if held > max(factor * reference, reference + 0.25):
+            what = "held-out stereo RMS" if len(views) > MIN_VIEWS else "stereo RMS"
             e.flag = (
-                f"stereo RMS {e.stereo_rms:.3f} px is over {factor:g}x the other views' "
-                f"median {reference:.3f} px"
+                f"{what} {held:.3f} px is over {factor:g}x the {reference:.3f} px of the "
+                "other views"
             )
         elif e.projector_corners < 0.5 * e.corners:
             e.flag = f"only {e.projector_corners} of {e.corners} corners found in the projector"
@@ -242,7 +264,7 @@ def calibrate(
     observations: list[ViewObservation],
     camera_size: tuple[int, int],
     projector_size: tuple[int, int],
-    distortion: str = "k1k2p",
+    distortion: str = "k1k2",
     refine: bool = True,
     drop_bad: bool = False,
     bad_view_factor: float = 3.0,
@@ -256,9 +278,10 @@ def calibrate(
         distortion: which distortion terms to estimate for both devices: ``none``, ``k1``,
             ``k1k2``, ``k1k2p`` (k1, k2, p1, p2; default) or ``full`` (adds k3).
         refine: refine all intrinsics and extrinsics together after the stereo step.
-        drop_bad: redo the calibration without the views that :func:`calibrate` flags.
-        bad_view_factor: a view is flagged when its stereo RMS exceeds this many times the
-            median of the other views (and by at least 0.25 px).
+        drop_bad: drop the worst flagged view and recalibrate, until no view is flagged
+            (or only three are left).
+        bad_view_factor: a view is flagged when its held-out stereo RMS exceeds this many
+            times the stereo RMS of the calibration without it (and by at least 0.25 px).
         dropped: views already excluded by the caller, ``(name, reason)``; reported back.
 
     Raises:
@@ -289,18 +312,25 @@ def calibrate(
     except cv2.error as exc:
         raise CalibrationError(f"OpenCV calibration failed: {exc.err}") from None
     rig, cam_rms, proj_rms, stereo_rms, errors = result
-    _flag_bad_views(errors, bad_view_factor)
+
+    def calibrate_without(i: int) -> tuple[Rig, float]:
+        rest = usable[:i] + usable[i + 1 :]
+        out = _calibrate_once(rest, camera_size, projector_size, flags, refine)
+        return out[0], out[3]
+
+    _flag_bad_views(usable, errors, bad_view_factor, calibrate_without)
     bad = [e for e in errors if e.flag]
-    if drop_bad and bad and len(usable) - len(bad) >= MIN_VIEWS:
-        names = {e.name for e in bad}
-        dropped += [(e.name, e.flag) for e in bad]
+    if drop_bad and bad and len(usable) > MIN_VIEWS:
+        # One at a time, worst first: a bad view also makes its neighbours look worse.
+        worst = max(bad, key=lambda e: e.held_out_rms if np.isfinite(e.held_out_rms) else 0)
+        dropped.append((worst.name, worst.flag))
         return calibrate(
-            [o for o in usable if o.name not in names],
+            [o for o in usable if o.name != worst.name],
             camera_size,
             projector_size,
             distortion,
             refine,
-            drop_bad=False,
+            drop_bad=True,
             bad_view_factor=bad_view_factor,
             dropped=dropped,
         )

@@ -1,0 +1,255 @@
+"""Projector-camera calibration against the virtual rig's exact parameters: eight views of a
+chessboard under Gray code, the default rig and default noise (issue 4's numbers), then a
+phase-shift scan of the 25 mm sphere through the calibrated rig."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+from conftest import roi_rig
+from slscan.decode import PhaseShift
+from slscan.pipeline.calibrate import (
+    BOARD_POSE_FILE,
+    calibrate_folders,
+    evaluate_folders,
+    observe_folders,
+    simulate_board_views,
+)
+from slscan.pipeline.cli import main
+from slscan.pipeline.evaluation import fit_sphere
+from slscan.simulate import RenderSettings, VirtualRig, sphere_scene
+from slscan.triangulate import RangeMap, default_rig
+from slscan.triangulate.board import Board, BoardError
+from slscan.triangulate.calibration import CalibrationError, calibrate, evaluate
+from slscan.triangulate.lens import project
+
+BOARD = Board.parse("chess:9x7:12")
+
+
+@pytest.fixture(scope="module")
+def board_views(tmp_path_factory):
+    """Eight chessboard views through the default rig (about 45 s to render)."""
+    out = tmp_path_factory.mktemp("board_views")
+    folders = simulate_board_views(BOARD, default_rig(), 8, out, seed=3)
+    return out, folders
+
+
+@pytest.fixture(scope="module")
+def calibrated(board_views, tmp_path_factory):
+    out, _ = board_views
+    rig_path = tmp_path_factory.mktemp("calibrated") / "rig.yml"
+    pictures = rig_path.parent / "pictures"
+    result = calibrate_folders([out], BOARD, rig_path, pictures=pictures)
+    return result, rig_path, pictures
+
+
+def _rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(cv2.Rodrigues(R)[0])))
+
+
+def test_board_corners_match_the_rendered_pose(board_views):
+    """The renderer puts the printed board where its pose says: detected corners lie within
+    0.1 px RMS of the true corners' projections."""
+    _, folders = board_views
+    observations, skipped, _, _ = observe_folders(folders[:2], BOARD)
+    assert not skipped
+    rig = default_rig()
+    for obs, folder in zip(observations, folders[:2], strict=True):
+        pose = np.array(json.loads((folder / BOARD_POSE_FILE).read_text())["pose"])
+        board_points = obs.object_points
+        truth = project(board_points @ pose[:3, :3].T + pose[:3, 3], rig.camera)
+        if np.linalg.norm(obs.camera_points[0] - truth[0]) > 5:
+            # A chessboard's corner order is defined up to a half turn: match it.
+            board_points = board_points[::-1]
+            truth = truth[::-1]
+        rms = np.sqrt(np.mean(np.sum((obs.camera_points - truth) ** 2, axis=1)))
+        assert rms < 0.1
+        # The projector corners: within 0.1 px of the true corners seen by the projector.
+        proj_truth = project(
+            (board_points @ pose[:3, :3].T + pose[:3, 3]) @ rig.R.T + rig.t, rig.projector
+        )
+        ok = obs.projector_valid
+        assert ok.mean() > 0.9
+        err = obs.projector_points[ok] - proj_truth[ok]
+        assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.1
+
+
+def test_calibration_recovers_the_virtual_rig(calibrated):
+    result, rig_path, _ = calibrated
+    truth = default_rig()
+    rig = result.rig
+    print(
+        f"camera fx {rig.camera.fx:.3f} fy {rig.camera.fy:.3f} cx {rig.camera.cx:.3f} "
+        f"cy {rig.camera.cy:.3f}; projector fx {rig.projector.fx:.3f} fy {rig.projector.fy:.3f} "
+        f"cx {rig.projector.cx:.3f} cy {rig.projector.cy:.3f}; stereo RMS {result.stereo_rms:.4f}"
+    )
+    for dev, true, f_tol, c_tol in (
+        (rig.camera, truth.camera, 0.002, 1.0),
+        (rig.projector, truth.projector, 0.003, 2.0),
+    ):
+        assert abs(dev.fx / true.fx - 1) <= f_tol
+        assert abs(dev.fy / true.fy - 1) <= f_tol
+        assert abs(dev.cx - true.cx) <= c_tol
+        assert abs(dev.cy - true.cy) <= c_tol
+    assert _rotation_deg(rig.R @ truth.R.T) <= 0.05
+    assert np.linalg.norm(rig.t - truth.t) <= 0.3
+    assert result.stereo_rms <= 0.2
+    assert len(result.views) == 8 and not result.dropped
+    assert all(e.stereo_rms < 0.2 and not e.flag for e in result.views)
+    # The rig file and its summary are written and read back.
+    loaded = type(rig).load(rig_path)
+    np.testing.assert_allclose(loaded.projector.K, rig.projector.K)
+    summary = json.loads(rig_path.with_suffix(".json").read_text())
+    assert len(summary["views"]) == 8 and summary["stereo_rms_px"] == pytest.approx(
+        result.stereo_rms
+    )
+
+
+def test_calibration_pictures(calibrated):
+    _, _, pictures = calibrated
+    names = sorted(p.name for p in pictures.iterdir())
+    assert "coverage_camera.png" in names and "coverage_projector.png" in names
+    assert "residuals.png" in names
+    assert sum(n.startswith("corners_view_") for n in names) == 8
+    img = cv2.imread(str(pictures / "corners_view_00.png"))
+    assert img.shape == (1024, 1280, 3)
+
+
+def test_sphere_through_the_calibrated_rig(calibrated):
+    """Phase shift on the 25 mm sphere, rendered through the true rig, triangulated with the
+    calibrated one (its estimated distortion included): radius within 0.05 mm."""
+    result, _, _ = calibrated
+    true_rig = roi_rig(300, 300)
+    cam = result.rig.camera
+    crop = (cam.width - 300) // 2, (cam.height - 300) // 2
+    calibrated_rig = result.rig.with_camera(cam.cropped(*crop, 300, 300))
+    vr = VirtualRig(sphere_scene(), true_rig, RenderSettings(projector_filter="bilinear"))
+    codec = PhaseShift(*true_rig.projector.size, steps=8)
+    corr = codec.decode(vr.capture(codec.patterns()))
+    rm = RangeMap.from_correspondence(calibrated_rig, corr)
+    sel = rm.mask & (np.linalg.norm(rm.points - [0, 0, 500], axis=-1) < 30)
+    assert sel.sum() > 40000
+    _, radius, residuals = fit_sphere(rm.points[sel])
+    print(f"radius error {radius - 25:+.4f} mm, RMS {np.sqrt(np.mean(residuals**2)):.4f} mm")
+    assert abs(radius - 25.0) <= 0.05
+
+
+def test_evaluate_on_views_not_used(board_views, tmp_path):
+    """Calibrate on six views, evaluate on the other two: their errors stay at the level of
+    the calibration's own (the rig generalises), and the command line prints them."""
+    _, folders = board_views
+    rig_path = tmp_path / "rig6.yml"
+    result = calibrate_folders(folders[:6], BOARD, rig_path)
+    errors = evaluate_folders(rig_path, folders[6:], BOARD)
+    assert [e.name for e in errors] == ["view_06", "view_07"]
+    for e in errors:
+        assert e.stereo_rms <= max(0.2, 2 * result.stereo_rms)
+    # A wrong rig is caught by evaluation: 2 % off in projector focal length.
+    wrong = replace(
+        result.rig,
+        projector=replace(result.rig.projector, K=result.rig.projector.K * [[1.02], [1.02], [1]]),
+    )
+    observations, *_ = observe_folders(folders[6:], BOARD)
+    assert min(e.stereo_rms for e in evaluate(wrong, observations)) > 1.0
+
+
+def test_bad_view_is_flagged_and_dropped(board_views):
+    _, folders = board_views
+    observations, *_ = observe_folders(folders[:5], BOARD)
+    # A view whose projector corners are off (e.g. a board that moved during the capture).
+    observations[2].projector_points += np.array([2.5, -1.5])
+    rig = default_rig()
+    sizes = rig.camera.size, rig.projector.size
+    flagged = calibrate(observations, *sizes)
+    assert "view_02" in [e.name for e in flagged.views if e.flag]
+    assert max(flagged.views, key=lambda e: e.held_out_rms).name == "view_02"
+    dropped = calibrate(observations, *sizes, drop_bad=True)
+    assert [name for name, _ in dropped.dropped] == ["view_02"]
+    assert len(dropped.views) == 4 and dropped.stereo_rms < 0.2
+
+
+def test_cli_calibrate_and_evaluate(board_views, tmp_path, capsys):
+    _, folders = board_views
+    out = tmp_path / "rig.yml"
+    assert (
+        main(["calibrate", *map(str, folders[:4]), "--board", "chess:9x7:12", "--out", str(out)])
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "stereo" in text and "view_03" in text and out.is_file()
+    assert "warning: 4 views" in text
+    assert (
+        main(["calibrate", str(folders[7]), "--board", "chess:9x7:12", "--evaluate", str(out)]) == 0
+    )
+    assert "view_07" in capsys.readouterr().out
+
+
+def test_bad_input(board_views, tmp_path, capsys):
+    _, folders = board_views
+    # A wrong board size: not found in any view, each view named.
+    with pytest.raises(CalibrationError, match=r"no usable view.*view_00.*not found.*--board"):
+        calibrate_folders(folders[:2], Board.parse("chess:8x6:12"))
+    assert (
+        main(
+            [
+                "calibrate",
+                str(folders[0]),
+                "--board",
+                "chess:8x6:12",
+                "--out",
+                str(tmp_path / "r.yml"),
+            ]
+        )
+        == 2
+    )
+    assert "view_00: board chess:8x6:12 not found" in capsys.readouterr().err
+    # Too few views.
+    with pytest.raises(CalibrationError, match="too few usable views: 2"):
+        calibrate_folders(folders[:2], BOARD)
+    # A view where the board is not found is skipped and said so; calibration proceeds.
+    blank = tmp_path / "blank_view"
+    shutil.copytree(folders[3], blank)
+    white = cv2.imread(str(blank / "frame_000.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(blank / "frame_000.png"), np.full_like(white, 200))  # board hidden
+    messages: list[str] = []
+    result = calibrate_folders([*folders[:3], blank], BOARD, log=messages.append)
+    assert [n for n, _ in result.dropped] == ["blank_view"]
+    assert any("blank_view" in m and "not found" in m for m in messages)
+    # A capture without Gray-code frames.
+    phase = tmp_path / "phase_view"
+    shutil.copytree(folders[0], phase)
+    manifest = json.loads((phase / "capture.json").read_text())
+    manifest["codec"] = {"name": "phase", "params": {"width": 1280, "height": 800}}
+    (phase / "capture.json").write_text(json.dumps(manifest))
+    with pytest.raises(CalibrationError, match=r"phase_view.*needs Gray-code frames"):
+        calibrate_folders([phase], BOARD)
+    # Malformed board descriptions.
+    for text, message in (
+        ("chess:9x7", "malformed board"),
+        ("chess:9by7:12", "malformed board size"),
+        ("chess:7x7:12", "different corner counts"),
+        ("dots:9x7:12", "unknown board type"),
+        ("charuco:8x6:12:14", "marker must be smaller"),
+    ):
+        with pytest.raises(BoardError, match=message):
+            Board.parse(text)
+
+
+def test_charuco_partial_views(tmp_path):
+    """ChArUco corners are identified, so views that show part of the board count: a
+    board cut by the camera image still gives its visible corners with their ids."""
+    board = Board.parse("charuco:10x8:12:9")
+    img, _ = board.image(60)
+    det = board.detect(cv2.GaussianBlur(img, (3, 3), 0))
+    assert det is not None and det.count == board.corner_count
+    cut = np.ascontiguousarray(cv2.GaussianBlur(img, (3, 3), 0)[:, : img.shape[1] // 2])
+    part = board.detect(cut)
+    assert part is not None and 10 <= part.count < board.corner_count
+    # Each detected id sits where the board says (60 px per 12 mm square, 60 px margin).
+    expected = board.object_points()[part.ids, :2] / 12 * 60 + 60 + 60 - 0.5
+    np.testing.assert_allclose(part.pixels, expected, atol=0.5)
