@@ -316,10 +316,14 @@ def cmd_decode(args: argparse.Namespace) -> None:
 def cmd_reconstruct(args: argparse.Namespace) -> None:
     from .jobs import reconstruct
 
-    rangemap, _, _ = reconstruct(_read(args), args.rig, args.method)
+    rangemap, _, _ = reconstruct(_read(args), args.rig, args.method, not args.keep_outliers)
     rangemap.save_ply(args.out, mesh=args.mesh)
     kind = "mesh" if args.mesh else "point cloud"
-    print(f"wrote {kind} {args.out} with {rangemap.count} points")
+    rejected = 0 if rangemap.rejected is None else int(rangemap.rejected.sum())
+    print(
+        f"wrote {kind} {args.out} with {rangemap.count} points ({rejected} flying or isolated "
+        "points rejected)"
+    )
 
 
 def cmd_calibrate(args: argparse.Namespace) -> None:
@@ -536,9 +540,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--method",
-        choices=["auto", "ray-ray", "ray-plane"],
+        choices=["auto", "ray-ray", "midpoint", "ray-plane"],
         default="auto",
-        help="triangulation (default: ray-ray when rows are decoded)",
+        help="triangulation: ray-ray (reprojection-optimal, σ-weighted), midpoint, ray-plane "
+        "(columns only); default: ray-ray when rows are decoded",
+    )
+    p.add_argument(
+        "--keep-outliers",
+        action="store_true",
+        help="keep flying pixels at depth edges and small isolated groups of points",
     )
     p.set_defaults(func=cmd_reconstruct)
 

@@ -109,9 +109,13 @@ def load_rig(capture: Capture, rig_path: str | Path | None = None) -> Rig:
 
 
 def reconstruct(
-    folder: str | Path | Capture, rig_path: str | Path | None = None, method: str = "auto"
+    folder: str | Path | Capture,
+    rig_path: str | Path | None = None,
+    method: str = "auto",
+    reject: bool = True,
 ) -> tuple[RangeMap, Correspondence, Capture]:
-    """Decode and triangulate one capture (a folder, or a capture already read)."""
+    """Decode and triangulate one capture (a folder, or a capture already read); ``reject``
+    removes flying pixels and isolated points."""
     capture = folder if isinstance(folder, Capture) else read_capture(folder)
     rig = load_rig(capture, rig_path)
     codec = codec_for(capture)
@@ -121,7 +125,7 @@ def reconstruct(
             f"rig's projector is {rig.projector.width}x{rig.projector.height}"
         )
     corr = decode_capture(capture)
-    return RangeMap.from_correspondence(rig, corr, method), corr, capture
+    return RangeMap.from_correspondence(rig, corr, method, reject=reject), corr, capture
 
 
 def load_ground_truth(capture: Capture) -> GroundTruth | None:

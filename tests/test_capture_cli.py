@@ -100,7 +100,8 @@ def test_decode_and_reconstruct_from_the_command_line(cli_capture, tmp_path):
     ply = tmp_path / "scan.ply"
     assert main(["reconstruct", str(cli_capture), "--out", str(ply)]) == 0
     cloud = read_ply(ply)
-    assert len(cloud.points) == int(corr.mask.sum())
+    # Every decoded pixel is a point, but for the few flying or isolated ones rejected.
+    assert 0.99 * corr.mask.sum() <= len(cloud.points) <= corr.mask.sum()
     assert cloud.normals is not None and "confidence" in cloud.scalars
     mesh = tmp_path / "mesh.ply"
     assert (

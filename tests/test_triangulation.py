@@ -20,6 +20,8 @@ from slscan.triangulate import (
     write_ply,
 )
 from slscan.triangulate.lens import distort, pixel_grid, project, undistort
+from slscan.triangulate.outliers import flying_pixels, reject_outliers
+from slscan.triangulate.triangulation import triangulate_optimal
 
 DIST_CAM = np.array([-0.12, 0.08, 0.0005, -0.0003, -0.01])
 DIST_PROJ = np.array([0.05, -0.02, -0.0004, 0.0002, 0.0])
@@ -74,6 +76,7 @@ def test_triangulating_exact_correspondences_is_exact(distorted):
     truth = _surface_points(rig)
     corr = _synthetic_correspondence(rig, truth)
     for pts in (
+        triangulate_optimal(rig, corr.u, corr.v, corr.mask)[0],
         triangulate_ray_ray(rig, corr.u, corr.v, corr.mask),
         triangulate_ray_plane(rig, corr.u, corr.mask),
     ):
@@ -188,3 +191,78 @@ def test_default_rig_pixel_grid_helper():
     rig = default_rig()
     grid = pixel_grid(*rig.camera.size)
     assert grid.shape == (1024, 1280, 2) and grid[3, 7].tolist() == [7.0, 3.0]
+
+
+def test_optimal_triangulation_weighs_by_the_decoders_sigma():
+    """Projector rows far noisier than columns (σ_v = 10 σ_u, as with a codec that encodes
+    rows coarsely): the reprojection-optimal point keeps to the camera pixel's ray where the
+    midpoint moves half-way to the noisy projector ray, so its 3-D error is smaller; and its
+    predicted depth σ matches the actual scatter. Distorted rig, so the Gauss–Newton meets
+    distortion."""
+    rig = _distorted_rig()
+    truth = _surface_points(rig)
+    corr = _synthetic_correspondence(rig, truth)
+    rng = np.random.default_rng(5)
+    su, sv = 0.05, 0.5
+    u = corr.u + rng.normal(0, su, corr.u.shape)
+    v = corr.v + rng.normal(0, sv, corr.v.shape)
+    sigma_u, sigma_v = np.full(u.shape, su), np.full(v.shape, sv)
+    optimal, sigma = triangulate_optimal(rig, u, v, corr.mask, sigma_u, sigma_v)
+    midpoint = triangulate_ray_ray(rig, u, v, corr.mask)
+    rays = truth / np.linalg.norm(truth, axis=-1, keepdims=True)
+    err_opt = np.sum((optimal - truth) * rays, axis=-1)
+    err_mid = np.sum((midpoint - truth) * rays, axis=-1)
+    rms_opt, rms_mid = np.sqrt(np.mean(err_opt**2)), np.sqrt(np.mean(err_mid**2))
+    full_opt = np.sqrt(np.mean(np.sum((optimal - truth) ** 2, axis=-1)))
+    full_mid = np.sqrt(np.mean(np.sum((midpoint - truth) ** 2, axis=-1)))
+    print(
+        f"depth RMS: optimal {rms_opt:.4f} mm, midpoint {rms_mid:.4f} mm; 3-D RMS: optimal "
+        f"{full_opt:.4f} mm, midpoint {full_mid:.4f} mm"
+    )
+    assert rms_opt <= rms_mid and full_opt < 0.7 * full_mid
+    ratio = rms_opt / np.sqrt(np.mean(sigma**2))
+    assert 0.9 < ratio < 1.1  # the predicted σ is calibrated
+
+
+def test_flying_pixels_and_isolated_points_are_rejected():
+    """A step from 500 to 600 mm with a column of mixed pixels between (points halfway, as a
+    pixel straddling the edge triangulates) and scattered single points on an empty area."""
+    H, W, f = 60, 80, 2600.0
+    ys, xs = np.mgrid[0:H, 0:W].astype(float)
+    z = np.where(xs < 40, 500.0, 600.0)
+    z[:, 40] = 550.0  # the flying column
+    pts = np.stack([(xs - 40) * z / f, (ys - 30) * z / f, z], axis=-1)
+    mask = np.ones((H, W), bool)
+    mask[:, 60:] = False
+    specks = [(5, 65), (20, 70), (40, 75), (50, 62)]
+    for y, x in specks:
+        mask[y, x] = True
+    mask[30:33, 66:69] = True  # a 9-pixel island
+    fly = flying_pixels(pts, mask, f)
+    assert fly[:, 40].all() and fly.sum() == H
+    keep = reject_outliers(pts, mask, f, min_component=20)
+    assert not keep[:, 40].any()
+    assert not any(keep[y, x] for y, x in specks) and not keep[30:33, 66:69].any()
+    good = mask.copy()
+    good[:, 40] = False
+    good[:, 60:] = False
+    assert keep[good].all()  # both surfaces kept whole, edges included
+
+
+def test_range_map_rejection_and_sigma_in_ply(tmp_path):
+    rig = small_rig(0.25)
+    truth = _surface_points(rig)
+    corr = _synthetic_correspondence(rig, truth)
+    corr.sigma_u = np.full(corr.u.shape, 0.1, np.float32)
+    corr.sigma_v = np.full(corr.u.shape, 0.1, np.float32)
+    rm = RangeMap.from_correspondence(rig, corr)
+    assert rm.rejected is not None and rm.rejected.sum() == 0  # a smooth surface loses nothing
+    assert np.all(np.isfinite(rm.sigma[rm.mask])) and 0.001 < np.nanmedian(rm.sigma) < 0.2
+    rm.save_ply(tmp_path / "s.ply")
+    ply = read_ply(tmp_path / "s.ply")
+    assert set(ply.scalars) >= {"confidence", "sigma"}
+    np.testing.assert_allclose(ply.scalars["sigma"], rm.sigma[rm.mask], rtol=1e-6)
+    plane = RangeMap.from_correspondence(rig, corr, method="ray-plane")
+    assert 0.5 < np.nanmedian(plane.sigma) / np.nanmedian(rm.sigma) < 3
+    with pytest.raises(ValueError, match="unknown triangulation method"):
+        RangeMap.from_correspondence(rig, corr, method="best")

@@ -8,9 +8,17 @@ from pathlib import Path
 import numpy as np
 
 from ..decode.correspondence import Correspondence
+from .outliers import reject_outliers
 from .ply import write_ply
 from .rig import Rig
-from .triangulation import triangulate_ray_plane, triangulate_ray_ray
+from .triangulation import (
+    ray_plane_sigma,
+    triangulate_optimal,
+    triangulate_ray_plane,
+    triangulate_ray_ray,
+)
+
+METHODS = ("auto", "ray-ray", "midpoint", "ray-plane")
 
 
 @dataclass
@@ -24,6 +32,10 @@ class RangeMap:
         mask: ``H×W`` bool.
         confidence: ``H×W`` float32 decoder confidence (0 where invalid).
         fx: the camera focal length (px), used to size the pixel footprint for meshing.
+        sigma: ``H×W`` float32 standard deviation of each point along its camera ray, mm,
+            propagated from the decoder's predicted σ of the projector coordinates (NaN where
+            invalid or unknown).
+        rejected: ``H×W`` bool, triangulated points removed as flying pixels or isolated.
     """
 
     points: np.ndarray
@@ -32,6 +44,8 @@ class RangeMap:
     mask: np.ndarray
     confidence: np.ndarray
     fx: float
+    sigma: np.ndarray | None = None
+    rejected: np.ndarray | None = None
 
     @property
     def depth(self) -> np.ndarray:
@@ -43,27 +57,56 @@ class RangeMap:
 
     @classmethod
     def from_correspondence(
-        cls, rig: Rig, corr: Correspondence, method: str = "auto", max_edge_ratio: float = 8.0
+        cls,
+        rig: Rig,
+        corr: Correspondence,
+        method: str = "auto",
+        max_edge_ratio: float = 8.0,
+        reject: bool = True,
+        min_component: int = 20,
     ) -> RangeMap:
         """Triangulate a correspondence through a rig.
 
         Args:
-            method: ``ray-ray`` (needs u and v), ``ray-plane`` (u only) or ``auto`` (ray-ray
-                when the codec decoded both axes).
-            max_edge_ratio: depth discontinuity threshold for normals and meshing, in pixel
-                footprints (see :func:`grid_faces`).
+            method: ``ray-ray`` (reprojection-optimal, needs u and v), ``midpoint`` (ray–ray
+                midpoint), ``ray-plane`` (u only) or ``auto`` (ray-ray when the codec decoded
+                both axes, else ray-plane).
+            max_edge_ratio: depth discontinuity threshold for normals, meshing and flying
+                pixels, in pixel footprints (see :func:`grid_faces`).
+            reject: remove flying pixels and components smaller than ``min_component``
+                pixels (see :mod:`slscan.triangulate.outliers`).
         """
+        if method not in METHODS:
+            raise ValueError(f"unknown triangulation method {method!r}; use one of {METHODS}")
         if method == "auto":
             method = "ray-ray" if corr.has_u and corr.has_v else "ray-plane"
+        if method in ("ray-ray", "midpoint") and not (corr.has_u and corr.has_v):
+            raise ValueError(
+                f"{method} triangulation needs projector columns and rows (u and v); this "
+                "codec decoded only one axis: use --method ray-plane"
+            )
         if method == "ray-ray":
+            points, sigma = triangulate_optimal(
+                rig, corr.u, corr.v, corr.mask, corr.sigma_u, corr.sigma_v
+            )
+        elif method == "midpoint":
             points = triangulate_ray_ray(rig, corr.u, corr.v, corr.mask)
-        elif method == "ray-plane":
+            sigma = np.full(corr.mask.shape, np.nan)
+        else:
             if not corr.has_u:
                 raise ValueError("ray-plane triangulation needs projector columns (u)")
             points = triangulate_ray_plane(rig, corr.u, corr.mask)
-        else:
-            raise ValueError(f"unknown triangulation method {method!r}")
+            sigma = ray_plane_sigma(rig, corr.u, corr.mask, points, corr.sigma_u)
         mask = np.all(np.isfinite(points), axis=-1)
+        rejected = np.zeros_like(mask)
+        if reject:
+            keep = reject_outliers(points, mask, rig.camera.fx, max_edge_ratio, min_component)
+            rejected = mask & ~keep
+            mask = keep
+            points = np.where(mask[..., None], points, np.nan)
+        if corr.sigma_u is None:
+            sigma = np.full(mask.shape, np.nan)  # no decoder σ: no calibrated uncertainty
+        sigma = np.where(mask, sigma, np.nan).astype(np.float32)
         if corr.white is not None:
             grey = np.clip(np.nan_to_num(corr.white) * 255, 0, 255).astype(np.uint8)
             colors = np.repeat(grey[..., None], 3, axis=-1)
@@ -71,7 +114,12 @@ class RangeMap:
             colors = np.zeros(points.shape, np.uint8)
         confidence = np.where(mask, corr.confidence, 0).astype(np.float32)
         normals = grid_normals(points, mask, rig.camera.fx, max_edge_ratio)
-        return cls(points, normals, colors, mask, confidence, rig.camera.fx)
+        return cls(points, normals, colors, mask, confidence, rig.camera.fx, sigma, rejected)
+
+    def _sigma_scalar(self) -> dict[str, np.ndarray]:
+        if self.sigma is None:
+            return {}
+        return {"sigma": self.sigma[self.mask].astype(np.float32)}
 
     def faces(self, max_edge_ratio: float = 8.0) -> np.ndarray:
         """Triangles of the pixel grid that do not bridge depth discontinuities, ``F×3``
@@ -79,7 +127,8 @@ class RangeMap:
         return grid_faces(self.points, self.mask, self.fx, max_edge_ratio)
 
     def save_ply(self, path: str | Path, mesh: bool = False, max_edge_ratio: float = 8.0) -> None:
-        """Binary PLY: vertices with normals, colours and confidence; ``mesh`` adds faces."""
+        """Binary PLY: vertices with normals, colours, ``confidence`` and ``sigma`` (mm,
+        NaN where unknown) scalar properties; ``mesh`` adds faces."""
         index = np.full(self.mask.shape, -1, dtype=np.int64)
         index[self.mask] = np.arange(self.count)
         faces = None
@@ -91,7 +140,7 @@ class RangeMap:
             self.points[self.mask],
             normals=self.normals[self.mask],
             colors=self.colors[self.mask],
-            scalars={"confidence": self.confidence[self.mask]},
+            scalars={"confidence": self.confidence[self.mask], **self._sigma_scalar()},
             faces=faces,
         )
 

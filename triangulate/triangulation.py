@@ -1,7 +1,12 @@
 """Triangulation of camera pixels with their projector coordinates.
 
-* ray–ray: camera pixel ray and projector ``(u, v)`` ray; the point is the midpoint of their
-  common perpendicular (exact when the rays meet, as with exact correspondences).
+* ray–ray, reprojection-optimal (:func:`triangulate_optimal`, the default): the point that
+  minimises the reprojection error in both devices, the projector's coordinates weighted by
+  the decoder's ``sigma_u``, ``sigma_v`` (the camera's pixel centre is exact, so the point lies
+  on its ray); the fit's curvature gives each point's uncertainty along the ray.
+* ray–ray midpoint (:func:`triangulate_ray_ray`): the midpoint of the rays' common
+  perpendicular (exact when the rays meet, as with exact correspondences; not optimal when
+  they do not, since it weighs both rays equally in millimetres, not in pixels).
 * ray–plane: projector column ``u`` only. Without projector distortion a column is a plane
   through the projector centre and the point is solved in closed form; with distortion the
   depth along the camera ray is refined by Newton steps so that the point projects exactly to
@@ -59,6 +64,87 @@ def triangulate_ray_ray(rig: Rig, u: np.ndarray, v: np.ndarray, mask: np.ndarray
     bad = ~np.isfinite(s) | (s <= 0) | (den < 1e-12 * a * e)
     pts[bad] = np.nan
     return _scatter(pts, mask)
+
+
+def triangulate_optimal(
+    rig: Rig,
+    u: np.ndarray,
+    v: np.ndarray,
+    mask: np.ndarray,
+    sigma_u: np.ndarray | None = None,
+    sigma_v: np.ndarray | None = None,
+    iterations: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Reprojection-optimal ray–ray triangulation with per-point uncertainty.
+
+    The maximum-likelihood point given both devices' measurements. The camera coordinate is
+    the pixel centre, exact (decoders measure at pixel centres), so the camera's reprojection
+    error is zero on its ray and the optimum is the point ``X = s·d`` on the pixel's ray that
+    minimises the projector's σ-weighted reprojection error
+    ``(π_u(X) − u)²/σ_u² + (π_v(X) − v)²/σ_v²``. Solved by Gauss–Newton in ``s`` from the
+    midpoint, in the projector's undistorted normalised coordinates scaled by its focal
+    lengths (pixels up to the lens distortion's local scale), so that the minimum is the exact
+    intersection whenever the rays meet, distortion or not. Unlike the midpoint, which weighs
+    both rays equally in millimetres, a noisy row coordinate cannot pull the point off the
+    camera pixel's ray.
+
+    Args:
+        u, v, mask: ``H×W`` projector coordinates and validity.
+        sigma_u, sigma_v: ``H×W`` standard deviations of u and v, projector pixels (the
+            decoder's prediction); None weighs both axes equally at 1 px (the uncertainty is
+            then relative, not calibrated).
+
+    Returns:
+        points ``H×W×3`` (camera frame, mm, NaN where invalid) and the standard deviation of
+        each point along its camera ray, ``H×W`` mm (NaN where invalid).
+    """
+    mask = mask & np.isfinite(u) & np.isfinite(v)
+    _check(rig, u, mask)
+    d = camera_rays(rig.camera)[mask]
+    s = np.einsum("ij,ij->i", triangulate_ray_ray(rig, u, v, mask)[mask], d)
+    target = pixels_to_normalized(
+        np.stack([u[mask], v[mask]], axis=-1).astype(np.float64), rig.projector
+    )
+
+    def weight(sig: np.ndarray | None, focal: float) -> np.ndarray:
+        if sig is None:
+            return np.full(len(s), focal)
+        q = np.asarray(sig, dtype=np.float64)[mask]
+        return focal / np.where(np.isfinite(q) & (q > 0), q, 1.0)
+
+    wx, wy = weight(sigma_u, rig.projector.fx), weight(sigma_v, rig.projector.fy)
+    # The ray in the projector frame: P(s) = s·a + t; normalised x = P0/P2, y = P1/P2.
+    a = d @ rig.R.T
+    t = rig.t
+    cx = a[:, 0] * t[2] - a[:, 2] * t[0]  # numerators of dx/ds and dy/ds
+    cy = a[:, 1] * t[2] - a[:, 2] * t[1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(iterations):
+            den = a[:, 2] * s + t[2]
+            rx = wx * ((a[:, 0] * s + t[0]) / den - target[:, 0])
+            ry = wy * ((a[:, 1] * s + t[1]) / den - target[:, 1])
+            jx, jy = wx * cx / den**2, wy * cy / den**2
+            s = s - (jx * rx + jy * ry) / (jx * jx + jy * jy)
+        den = a[:, 2] * s + t[2]
+        sigma = 1.0 / np.sqrt((wx * cx / den**2) ** 2 + (wy * cy / den**2) ** 2)
+    bad = ~np.isfinite(s) | (s <= 0) | ~np.isfinite(sigma)
+    s[bad] = np.nan
+    sigma[bad] = np.nan
+    sig_map = np.full(mask.shape, np.nan)
+    sig_map[mask] = sigma
+    return _scatter(s[:, None] * d, mask), sig_map
+
+
+def ray_plane_sigma(
+    rig: Rig, u: np.ndarray, mask: np.ndarray, points: np.ndarray, sigma_u: np.ndarray | None
+) -> np.ndarray:
+    """Standard deviation along the camera ray (mm, ``H×W``) of ray–plane points, from the
+    column's: ``|∂X/∂u| σ_u`` by a finite difference of the triangulation."""
+    du = 0.05
+    shifted = triangulate_ray_plane(rig, u + du, mask)
+    derivative = np.linalg.norm(shifted - points, axis=-1) / du
+    s = np.ones(u.shape) if sigma_u is None else np.where(np.isfinite(sigma_u), sigma_u, 1.0)
+    return np.where(np.all(np.isfinite(points), axis=-1), derivative * s, np.nan)
 
 
 def triangulate_ray_plane(
