@@ -33,6 +33,7 @@ from .correspondence import Correspondence, confidence_from_sigma
 from .frames import FrameError, to_float_stack
 from .layout import AxisPatterns
 from .noise import NoiseModel, fit_noise_model, noise_from_pairs
+from .response import check_response_lut, precompensate
 from .temporal import PeriodCode
 
 UNWRAPPINGS = ("gray", "heterodyne")
@@ -40,13 +41,20 @@ AXES = ("both", "columns", "rows")
 TWO_PI = 2 * np.pi
 
 
-def sinusoid_patterns(size: int, period: float, steps: int, gamma: float = 1.0) -> list[np.ndarray]:
-    """The N phase-shifted rows (uint8, length ``size``) for one period."""
+def sinusoid_patterns(
+    size: int,
+    period: float,
+    steps: int,
+    gamma: float = 1.0,
+    response: Sequence[float] | None = None,
+) -> list[np.ndarray]:
+    """The N phase-shifted rows (uint8, length ``size``) for one period, pre-compensated for
+    the projector's ``gamma`` or measured ``response``."""
     x = np.arange(size, dtype=np.float64)
     rows = []
     for k in range(steps):
         value = 0.5 + 0.5 * np.cos(TWO_PI * (x + 0.5) / period - TWO_PI * k / steps)
-        rows.append(np.rint(255 * value ** (1.0 / gamma)).astype(np.uint8))
+        rows.append(precompensate(value, gamma, response))
     return rows
 
 
@@ -95,6 +103,9 @@ class PhaseShift(AxisPatterns):
         unwrapping: ``gray`` or ``heterodyne``.
         axes: ``both``, ``columns`` or ``rows``.
         gamma: projector gamma the patterns are pre-compensated for (1.0: none).
+        response: a measured projector response (256 normalised values per input level, as
+            ``slscan calibrate-response`` stores in the rig) to pre-compensate the patterns
+            with instead of ``gamma``.
         min_modulation: minimum fringe amplitude B as a fraction of full scale.
         max_sigma: pixels whose predicted σ of u or v exceeds this (projector px) are
             invalid: at 0.25 px a 1 px error is a 4σ event.
@@ -109,6 +120,7 @@ class PhaseShift(AxisPatterns):
     gamma: float = 1.0
     min_modulation: float = 0.01
     max_sigma: float = 0.25
+    response: tuple[float, ...] | None = None
 
     name = "phase"
 
@@ -125,6 +137,9 @@ class PhaseShift(AxisPatterns):
             raise ValueError(f"period must lie in [2, {min(self.width, self.height) / 2}] px")
         if self.gamma <= 0 or not 0 < self.min_modulation < 0.5:
             raise ValueError("gamma must be > 0 and min_modulation in (0, 0.5)")
+        check_response_lut(self.response)
+        if self.response is not None:
+            object.__setattr__(self, "response", tuple(float(x) for x in self.response))
 
     def params(self) -> dict:
         return {
@@ -137,6 +152,7 @@ class PhaseShift(AxisPatterns):
             "gamma": self.gamma,
             "min_modulation": self.min_modulation,
             "max_sigma": self.max_sigma,
+            "response": None if self.response is None else list(self.response),
         }
 
     def _periods(self, size: int) -> tuple[float, ...]:
@@ -153,7 +169,9 @@ class PhaseShift(AxisPatterns):
                 names += [f"gray{b:02d}", f"gray{b:02d}_inv"]
                 rows += [stripe, 255 - stripe]
         for j, p in enumerate(self._periods(size)):
-            for k, row in enumerate(sinusoid_patterns(size, p, self.steps, self.gamma)):
+            for k, row in enumerate(
+                sinusoid_patterns(size, p, self.steps, self.gamma, self.response)
+            ):
                 names.append(f"phase{j}_step{k}")
                 rows.append(row)
         return names, rows

@@ -36,6 +36,7 @@ from .correspondence import Correspondence, confidence_from_sigma
 from .frames import to_float_stack
 from .layout import AxisPatterns, lit_pixels
 from .noise import noise_from_pairs
+from .response import check_response_lut, precompensate
 from .temporal import PeriodCode
 
 STEPS = (2, 3, 4, 6)
@@ -73,6 +74,9 @@ class Triangular(AxisPatterns):
         pitch: triangle period in projector pixels.
         axes: ``both``, ``columns`` or ``rows``.
         gamma: projector gamma the patterns are pre-compensated for (1.0: none).
+        response: a measured projector response (256 normalised values per input level, as
+            ``slscan calibrate-response`` stores in the rig) to pre-compensate the patterns
+            with instead of ``gamma``.
         min_contrast: minimum white − black contrast, fraction of full scale.
         max_misfit: largest RMS misfit of the samples to the triangle model beyond noise, as a
             fraction of the contrast (mixed or saturated pixels fail it).
@@ -89,6 +93,7 @@ class Triangular(AxisPatterns):
     min_contrast: float = 0.02
     max_misfit: float = 0.08
     max_sigma: float = 0.25
+    response: tuple[float, ...] | None = None
 
     name = "triangular"
 
@@ -103,6 +108,9 @@ class Triangular(AxisPatterns):
             raise ValueError(f"axes must be one of {AXES}, got {self.axes!r}")
         if self.gamma <= 0 or not 0 < self.min_contrast < 1:
             raise ValueError("gamma must be > 0 and min_contrast in (0, 1)")
+        check_response_lut(self.response)
+        if self.response is not None:
+            object.__setattr__(self, "response", tuple(float(x) for x in self.response))
 
     def params(self) -> dict:
         return {
@@ -115,6 +123,7 @@ class Triangular(AxisPatterns):
             "min_contrast": self.min_contrast,
             "max_misfit": self.max_misfit,
             "max_sigma": self.max_sigma,
+            "response": None if self.response is None else list(self.response),
         }
 
     def _axis_rows(self, size: int) -> tuple[list[str], list[np.ndarray]]:
@@ -126,9 +135,8 @@ class Triangular(AxisPatterns):
             rows += [stripe, 255 - stripe]
         s = (np.arange(size) + 0.5) / self.pitch
         for i in range(self.steps):
-            value = triangle(s - i / self.steps) ** (1.0 / self.gamma)
             names.append(f"tri{i}")
-            rows.append(np.rint(255 * value).astype(np.uint8))
+            rows.append(precompensate(triangle(s - i / self.steps), self.gamma, self.response))
         return names, rows
 
     # ------------------------------------------------------------------ decoder

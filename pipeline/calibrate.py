@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import replace as replace_rig
 from pathlib import Path
 
 from ..acquisition.capture_folder import (
@@ -16,6 +17,8 @@ from ..acquisition.capture_folder import (
     read_frame_folder,
 )
 from ..decode import GrayCode
+from ..decode.frames import FrameError
+from ..decode.response import ResponseCurve, ResponseRamp, fit_response
 from ..simulate.boards import (
     board_poses,
     board_scene,
@@ -33,7 +36,7 @@ from ..triangulate.calibration import (
     evaluate,
     observe_view,
 )
-from ..triangulate.rig import Rig
+from ..triangulate.rig import Rig, RigFileError
 from .jobs import simulate_capture
 
 BOARD_POSE_FILE = "board_pose.json"
@@ -232,6 +235,13 @@ def calibrate_folders(
     )
     if out is not None:
         out = Path(out)
+        if out.is_file():  # keep a radiometric calibration the file already holds
+            previous = Rig.load(out)
+            result.rig = replace_rig(
+                result.rig,
+                projector_gamma=previous.projector_gamma,
+                projector_response=previous.projector_response,
+            )
         result.rig.save(out)
         out.with_suffix(".json").write_text(json.dumps(result_summary(result), indent=1))
     if pictures is not None:
@@ -268,3 +278,37 @@ def evaluate_folders(
 
         save_calibration_pictures(pictures, rig, observations, errors)
     return errors
+
+
+def calibrate_response(
+    capture_folder: str | Path, out: str | Path, base_rig: str | Path | None = None
+) -> tuple[ResponseCurve, Path]:
+    """Fit the projector response to a ramp capture and store it in a rig file.
+
+    The geometry comes from ``base_rig``, else from ``out`` when it exists, else from the
+    capture's own rig file.
+
+    Raises:
+        CaptureError: the capture is not a ramp; RigFileError: no rig to add the response to.
+    """
+    capture = read_capture(capture_folder)
+    if capture.codec_name != "ramp":
+        raise CaptureError(
+            f"capture {capture.folder} holds {capture.codec_name!r} patterns; the response "
+            "needs a ramp: slscan simulate/capture --codec ramp"
+        )
+    ramp = ResponseRamp(**capture.codec_params)
+    try:
+        curve = fit_response(capture.frames, ramp.level_values())
+    except FrameError as exc:
+        raise CaptureError(f"capture {capture.folder}: {exc}") from None
+    out = Path(out)
+    source = Path(base_rig) if base_rig else out if out.is_file() else capture.rig_path
+    if source is None:
+        raise RigFileError(
+            f"no rig to store the response in: {out} does not exist and capture "
+            f"{capture.folder} has no rig file; pass --rig RIG.yml"
+        )
+    rig = Rig.load(source)
+    replace_rig(rig, projector_gamma=curve.gamma, projector_response=curve.lut).save(out)
+    return curve, out

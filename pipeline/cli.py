@@ -38,6 +38,10 @@ USER_ERRORS = (
 )
 
 
+# Everything the projector can show: the codecs, and the response ramp.
+PATTERN_FAMILIES = [*CODECS, "ramp"]
+
+
 def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(x) for x in text.lower().split("x"))
@@ -79,6 +83,14 @@ def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
             action="store_true",
             help="integer projector pixels instead of sub-pixel stripe-edge interpolation",
         )
+    if "ramp" in families:
+        g = p.add_argument_group("ramp options")
+        g.add_argument(
+            "--levels",
+            type=int,
+            default=33,
+            help="uniform grey levels of the response ramp, 0 to 255 (default 33)",
+        )
     if "phase" in families or "triangular" in families:
         g = p.add_argument_group("phase and triangular options")
         g.add_argument(
@@ -94,6 +106,12 @@ def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
             default=1.0,
             metavar="GAMMA",
             help="projector gamma the patterns are pre-compensated for (default 1: none)",
+        )
+        g.add_argument(
+            "--response-from",
+            metavar="RIG",
+            help="pre-compensate the patterns with the projector response measured by "
+            "`slscan calibrate-response` and stored in this rig file",
         )
     if "phase" in families:
         g = p.add_argument_group("phase options")
@@ -168,7 +186,23 @@ def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
         )
 
 
+def _measured_response(args: argparse.Namespace) -> list[float] | None:
+    path = getattr(args, "response_from", None)
+    if path is None:
+        return None
+    rig = Rig.load(path)
+    if rig.projector_response is None:
+        raise RigFileError(
+            f"rig file {path} has no projector response: run slscan calibrate-response first"
+        )
+    return rig.projector_response.tolist()
+
+
 def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) -> Codec:
+    if family == "ramp":
+        from ..decode.response import ResponseRamp
+
+        return ResponseRamp(size[0], size[1], args.levels)  # type: ignore[return-value]
     if family in ("gray", "xor02", "xor04"):
         params = {
             "code": family,
@@ -185,6 +219,7 @@ def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) ->
             "unwrapping": args.unwrapping,
             "gamma": args.precompensate_gamma,
             "min_modulation": args.min_modulation,
+            "response": _measured_response(args),
         }
     elif family == "debruijn":
         if args.nir:
@@ -204,6 +239,7 @@ def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) ->
             "pitch": args.pitch,
             "gamma": args.precompensate_gamma,
             "max_misfit": args.max_misfit,
+            "response": _measured_response(args),
         }
     return make_codec(family, width=size[0], height=size[1], **params)
 
@@ -386,6 +422,18 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
     print(f"wrote {args.out} and {Path(args.out).with_suffix('.json')}")
 
 
+def cmd_calibrate_response(args: argparse.Namespace) -> None:
+    from .calibrate import calibrate_response
+
+    curve, rig_path = calibrate_response(args.capture, args.out, args.rig)
+    print(
+        f"projector response from {curve.pixels} pixels: gamma {curve.gamma:.3f} (fit RMS "
+        f"{curve.gamma_rms:.4f} of full scale); LUT at levels 64/128/192: "
+        f"{curve.lut[64]:.4f} {curve.lut[128]:.4f} {curve.lut[192]:.4f}"
+    )
+    print(f"wrote {rig_path} (projector_gamma, projector_response)")
+
+
 def _print_overall(errors) -> None:
     import numpy as np
 
@@ -435,8 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
         "(Zhang, Curless, Seitz 2002)",
         "triangular": "triangular phase shift by intensity ratio (2/3/4/6 steps), Gray-code "
         "unwrapping",
+        "ramp": "uniform grey levels for the projector response (slscan calibrate-response)",
     }
-    for family in CODECS:
+    for family in PATTERN_FAMILIES:
         p = pat_sub.add_parser(family, help=family_help[family])
         p.add_argument(
             "--projector",
@@ -459,7 +508,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=int, default=8, help="board views to render (default 8)")
     p.add_argument("--rig", help="rig file (default: the built-in rig)")
     p.add_argument(
-        "--codec", choices=sorted(CODECS), default="gray", help="pattern family (its options below)"
+        "--codec",
+        choices=sorted(PATTERN_FAMILIES),
+        default="gray",
+        help="pattern family (its options below)",
     )
     p.add_argument("--out", required=True, help="capture folder to write")
     p.add_argument(
@@ -518,7 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="an RGB camera with channel crosstalk (always for debruijn)",
     )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    _codec_options(p, list(CODECS))
+    _codec_options(p, PATTERN_FAMILIES)
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("decode", help="decode a capture folder to a correspondence .npz")
@@ -591,6 +643,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--pictures", help="folder for diagnostics PNGs (corners, residuals, coverage)")
     p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser(
+        "calibrate-response",
+        help="fit the projector-camera response (gamma and LUT) to a capture of a grey ramp",
+        description="Fit the projector's response to a capture of `--codec ramp` patterns "
+        "(uniform grey levels) of any matte surface, and store it in a rig file: "
+        "projector_gamma and the 256-level projector_response. Phase-shift and triangular "
+        "patterns use it with --response-from RIG.",
+    )
+    p.add_argument("capture", help="capture folder of a ramp")
+    p.add_argument(
+        "--out", required=True, help="rig file to write; an existing one gains the response"
+    )
+    p.add_argument(
+        "--rig",
+        help="rig to start from (default: --out if it exists, else the capture's own rig)",
+    )
+    p.set_defaults(func=cmd_calibrate_response)
 
     p = sub.add_parser("demo", help="synthetic scan of the built-in bunny scene, end to end")
     p.add_argument("--out", default="demo-out", help="output folder (default demo-out)")

@@ -75,6 +75,11 @@ def simulate_capture(
 
 
 def codec_for(capture: Capture) -> Codec:
+    if capture.codec_name == "ramp":
+        raise CodecError(
+            f"capture {capture.folder} is a projector response ramp, not a scan: use "
+            "slscan calibrate-response"
+        )
     return make_codec(capture.codec_name, **capture.codec_params)
 
 

@@ -108,12 +108,18 @@ class Rig:
         projector: projector intrinsics (an inverse camera, usually with cy near or past the
             bottom image edge).
         R: 3×3 rotation and ``t``: translation (mm) with ``X_proj = R @ X_cam + t``.
+        projector_gamma: the projector-camera response's fitted gamma (None: not calibrated).
+        projector_response: (256,) the measured normalised response per projector input
+            level, 0 at level 0 and 1 at 255 (None: not calibrated); see
+            :mod:`slscan.decode.response`.
     """
 
     camera: Device
     projector: Device
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    projector_gamma: float | None = None
+    projector_response: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
@@ -122,6 +128,11 @@ class Rig:
             raise ValueError("R is not a rotation matrix (R Rᵀ ≠ I or det(R) < 0)")
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
+        if self.projector_response is not None:
+            lut = np.asarray(self.projector_response, dtype=np.float64).ravel()
+            if lut.size != 256 or not np.all(np.isfinite(lut)) or np.any(np.diff(lut) < 0):
+                raise ValueError("projector_response must be 256 finite non-decreasing values")
+            object.__setattr__(self, "projector_response", lut)
 
     @property
     def projector_center(self) -> np.ndarray:
@@ -151,6 +162,10 @@ class Rig:
         fs.write("projector_size", np.array([self.projector.size], dtype=np.int32))
         fs.write("R", self.R)
         fs.write("T", self.t.reshape(3, 1))
+        if self.projector_gamma is not None:
+            fs.write("projector_gamma", float(self.projector_gamma))
+        if self.projector_response is not None:
+            fs.write("projector_response", self.projector_response.reshape(1, 256))
         fs.release()
 
     @classmethod
@@ -190,10 +205,12 @@ class Rig:
             )
             R = _matrix(fs, path, "R", (3, 3))
             t = _matrix(fs, path, "T", (3, 1))
+            gamma, response = _response(fs, path)
             try:
-                return cls(cam, proj, R, t)
+                return cls(cam, proj, R, t, gamma, response)
             except ValueError as exc:
-                raise RigFileError(f"rig file {path}: field 'R': {exc}") from exc
+                field_name = "projector_response" if "response" in str(exc) else "R"
+                raise RigFileError(f"rig file {path}: field '{field_name}': {exc}") from exc
         finally:
             fs.release()
 
@@ -221,6 +238,20 @@ def _matrix(
     if not np.all(np.isfinite(mat)):
         raise RigFileError(f"rig file {path}: field '{key}' contains NaN or infinity")
     return mat.reshape(shape) if shape is not None else mat.ravel()
+
+
+def _response(fs: cv2.FileStorage, path: Path) -> tuple[float | None, np.ndarray | None]:
+    """The optional radiometric fields: ``projector_gamma`` and ``projector_response``."""
+    gamma = None
+    node = fs.getNode("projector_gamma")
+    if not node.empty():
+        gamma = node.real()
+        if not np.isfinite(gamma) or gamma <= 0:
+            raise RigFileError(f"rig file {path}: field 'projector_gamma' must be a number > 0")
+    response = None
+    if not fs.getNode("projector_response").empty():
+        response = _matrix(fs, path, "projector_response", (1, 256)).ravel()
+    return gamma, response
 
 
 def _size(fs: cv2.FileStorage, path: Path, key: str) -> tuple[int, int]:
