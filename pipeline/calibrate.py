@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import replace as replace_rig
+from dataclasses import replace as replace_rig  # (any frozen dataclass)
 from pathlib import Path
 
 from ..acquisition.capture_folder import (
@@ -52,20 +52,23 @@ def simulate_board_views(
     seed: int = 0,
     show_progress: bool = False,
     resume: bool = False,
+    partial: bool = False,
 ) -> list[Path]:
     """Render ``poses`` views of ``board`` under Gray code into ``out/view_00`` ... (capture
-    folders with ground truth and the true board pose ``board_pose.json``)."""
+    folders with ground truth and the true board pose ``board_pose.json``); ``partial`` cuts
+    every other ChArUco view by the image edge."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     texture = out / "board_texture.png"
     write_board_texture(board, texture)
     codec = GrayCode(*rig.projector.size)
     folders = []
-    for i, pose in enumerate(board_poses(board, rig, poses, seed=seed)):
+    for i, pose in enumerate(board_poses(board, rig, poses, seed=seed, partial=partial)):
         folder = out / f"view_{i:02d}"
         if show_progress:
             print(f"view {i + 1}/{poses}", file=sys.stderr)
-        view_settings = settings or RenderSettings(seed=seed + i)
+        # Each view its own noise.
+        view_settings = replace_rig(settings or RenderSettings(), seed=seed + i)
         simulate_capture(
             board_scene(board, pose, texture),
             rig,

@@ -298,7 +298,15 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         if args.codec != "gray":
             raise ValueError("board views are captured under Gray code (--codec gray)")
         folders = simulate_board_views(
-            args.board, rig, args.poses, args.out, settings, args.seed, True, args.resume
+            args.board,
+            rig,
+            args.poses,
+            args.out,
+            settings,
+            args.seed,
+            True,
+            args.resume,
+            args.partial,
         )
         print(f"wrote {len(folders)} board views under {args.out} (Gray code, ground truth)")
         return
@@ -506,6 +514,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(inner corners) or charuco:COLSxROWS:SQUARE_MM:MARKER_MM (squares), e.g. chess:9x7:12",
     )
     p.add_argument("--poses", type=int, default=8, help="board views to render (default 8)")
+    p.add_argument(
+        "--partial",
+        action="store_true",
+        help="with a ChArUco board: every other view shows only part of the board",
+    )
     p.add_argument("--rig", help="rig file (default: the built-in rig)")
     p.add_argument(
         "--codec",

@@ -59,11 +59,11 @@ def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return cv2.Rodrigues(rvec)[0]
 
 
-def _fits(rig: Rig, points_cam: np.ndarray, margin_px: float) -> bool:
-    for device, pts in (
-        (rig.camera, points_cam),
-        (rig.projector, points_cam @ rig.R.T + rig.t),
-    ):
+def _fits(rig: Rig, points_cam: np.ndarray, margin_px: float, camera: bool = True) -> bool:
+    devices = [(rig.projector, points_cam @ rig.R.T + rig.t)]
+    if camera:
+        devices.append((rig.camera, points_cam))
+    for device, pts in devices:
         px = project(pts, device)
         if not np.all(np.isfinite(px)):
             return False
@@ -74,24 +74,47 @@ def _fits(rig: Rig, points_cam: np.ndarray, margin_px: float) -> bool:
     return True
 
 
+def _partly_inside(rig: Rig, corners_cam: np.ndarray, share: float) -> bool:
+    """At least ``share`` of the corners inside the camera image, and all of those inside
+    the projector's (lit)."""
+    cam = project(corners_cam, rig.camera)
+    inside = np.all(np.isfinite(cam), axis=1)
+    inside &= (cam[:, 0] >= 8) & (cam[:, 0] <= rig.camera.width - 9)
+    inside &= (cam[:, 1] >= 8) & (cam[:, 1] <= rig.camera.height - 9)
+    if inside.mean() < share or inside.all():
+        return False
+    return _fits(rig, corners_cam[inside], margin_px=8, camera=False)
+
+
 def board_poses(
-    board: Board, rig: Rig, count: int, seed: int = 0, distance: float = 500.0
+    board: Board,
+    rig: Rig,
+    count: int,
+    seed: int = 0,
+    distance: float = 500.0,
+    partial: bool = False,
 ) -> list[np.ndarray]:
     """``count`` board poses (4×4, board frame → camera frame, mm) for calibrating ``rig``.
 
     The tilt directions go round the circle (so that the views constrain both focal lengths
     and the principal point), tilts of 20–40°, distances ±12 % about ``distance``; each pose is
-    drawn until the whole sheet lies inside the camera image and the projector image.
+    drawn until the whole sheet lies inside the camera image and the projector image. With
+    ``partial`` (ChArUco boards only), every other view is shifted so that the camera sees
+    only 40–90 % of the corners, as happens when a board is moved into the image corners.
 
     Raises:
         ValueError: when the board cannot be placed (too large for the rig's field of view).
     """
+    if partial and board.kind != "charuco":
+        raise ValueError("partial views need a ChArUco board (a chessboard must be seen whole)")
     rng = np.random.default_rng(seed)
     outline = board_outline(board)
+    corners = board.object_points()
     center = board_center(board)
     poses = []
     for k in range(count):
         azimuth = 2 * math.pi * k / count + rng.uniform(-0.2, 0.2)
+        cut = partial and k % 2 == 1
         for _ in range(2000):
             tilt = math.radians(rng.uniform(20, 40))
             roll = math.radians(rng.uniform(-25, 25))
@@ -99,9 +122,17 @@ def board_poses(
             tilt_axis = np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
             R = _rotation(tilt_axis, tilt) @ _rotation(np.array([0, 0, 1.0]), roll)
             offset = rng.uniform(-0.08, 0.08, size=2) * z
+            if cut:  # towards the image edge the board tilts away from
+                offset = 0.3 * z * np.array([math.cos(azimuth), math.sin(azimuth)])
+                offset *= rng.uniform(0.6, 1.4)
             C = np.array([offset[0], offset[1], z])
             t = C - R @ center
-            if _fits(rig, outline @ R.T + t, margin_px=12):
+            ok = (
+                _partly_inside(rig, corners @ R.T + t, 0.4)
+                if cut
+                else _fits(rig, outline @ R.T + t, margin_px=12)
+            )
+            if ok:
                 pose = np.eye(4)
                 pose[:3, :3], pose[:3, 3] = R, t
                 poses.append(pose)

@@ -253,3 +253,50 @@ def test_charuco_partial_views(tmp_path):
     # Each detected id sits where the board says (60 px per 12 mm square, 60 px margin).
     expected = board.object_points()[part.ids, :2] / 12 * 60 + 60 + 60 - 0.5
     np.testing.assert_allclose(part.pixels, expected, atol=0.5)
+
+
+def test_charuco_partial_views_calibrate_from_the_command_line(tmp_path, capsys):
+    """`slscan simulate --board charuco:... --partial` then `slscan calibrate`: every other
+    view shows only part of the board, and the rig (camera at half resolution, to keep the
+    test short) is still recovered within the issue's tolerances, in that camera's pixels."""
+    truth = default_rig()
+    rig = truth.with_camera(truth.camera.scaled(0.5))
+    rig_path = tmp_path / "true.yml"
+    rig.save(rig_path)
+    views = tmp_path / "views"
+    spec = "charuco:10x8:12:9"
+    args = ["simulate", "--board", spec, "--poses", "8", "--partial", "--rig", str(rig_path)]
+    assert main([*args, "--seed", "2", "--out", str(views)]) == 0
+    out = tmp_path / "rig.yml"
+    pictures = tmp_path / "pictures"
+    assert (
+        main(
+            [
+                "calibrate",
+                str(views),
+                "--board",
+                spec,
+                "--out",
+                str(out),
+                "--pictures",
+                str(pictures),
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    print(text)
+    summary = json.loads(out.with_suffix(".json").read_text())
+    corners = [v["corners"] for v in summary["views"]]
+    assert len(corners) == 8 and sum(c < 0.9 * Board.parse(spec).corner_count for c in corners) >= 3
+    got = type(rig).load(out)
+    for dev, true, f_tol, c_tol in (
+        (got.camera, rig.camera, 0.002, 1.0),
+        (got.projector, rig.projector, 0.003, 2.0),
+    ):
+        assert abs(dev.fx / true.fx - 1) <= f_tol and abs(dev.fy / true.fy - 1) <= f_tol
+        assert abs(dev.cx - true.cx) <= c_tol and abs(dev.cy - true.cy) <= c_tol
+    assert _rotation_deg(got.R @ rig.R.T) <= 0.05
+    assert np.linalg.norm(got.t - rig.t) <= 0.3
+    assert summary["stereo_rms_px"] <= 0.2
+    assert (pictures / "coverage_camera.png").is_file()
