@@ -17,12 +17,20 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import bench_accuracy  # noqa: E402
+import bench_calibration  # noqa: E402
 import bench_decode  # noqa: E402
 import bench_render  # noqa: E402
+import bench_triangulate  # noqa: E402
 from harness import fill_ratios, markdown  # noqa: E402
 
 # Timing benchmarks return rows of a shared table; accuracy benchmarks return Markdown lines.
-BENCHMARKS = {"render": bench_render, "decode": bench_decode, "accuracy": bench_accuracy}
+BENCHMARKS = {
+    "render": bench_render,
+    "decode": bench_decode,
+    "triangulate": bench_triangulate,
+    "accuracy": bench_accuracy,
+    "calibration": bench_calibration,
+}
 
 
 def main() -> int:
