@@ -187,6 +187,14 @@ def test_cli_calibrate_and_evaluate(board_views, tmp_path, capsys):
         main(["calibrate", str(folders[7]), "--board", "chess:9x7:12", "--evaluate", str(out)]) == 0
     )
     assert "view_07" in capsys.readouterr().out
+    # A rig file with a missing field: the field is named.
+    broken = tmp_path / "broken.yml"
+    broken.write_text(out.read_text().replace("projector_matrix", "projector_matrx"))
+    assert (
+        main(["calibrate", str(folders[7]), "--board", "chess:9x7:12", "--evaluate", str(broken)])
+        == 2
+    )
+    assert "missing field 'projector_matrix'" in capsys.readouterr().err
 
 
 def test_bad_input(board_views, tmp_path, capsys):
