@@ -9,6 +9,8 @@ from collections.abc import Sequence
 from dataclasses import replace as replace_rig  # (any frozen dataclass)
 from pathlib import Path
 
+import numpy as np
+
 from ..acquisition.capture_folder import (
     MANIFEST,
     Capture,
@@ -182,9 +184,39 @@ def format_view_table(errors: list[ViewError]) -> str:
     return "\n".join(lines)
 
 
+def format_uncertainty(result: CalibrationResult) -> list[str]:
+    """The parameters' one-sigma uncertainties, and warnings where the views constrain them
+    poorly (principal point σ over 1 px, focal length σ over 0.2 %)."""
+    std = result.std
+    if not std:
+        return []
+    lines = []
+    names = [str(n) for n in std["names"]]
+    for device_name, device in (("camera", result.rig.camera), ("projector", result.rig.projector)):
+        if device_name not in std:
+            continue
+        sd = dict(zip(names, std[device_name], strict=True))
+        parts = [f"{n} {sd[n]:.2f} px" for n in ("fx", "fy", "cx", "cy")]
+        parts += [f"{n} {sd[n]:.4f}" for n in names[4:]]
+        lines.append(f"1-sigma {device_name}: " + ", ".join(parts))
+        if max(sd["cx"], sd["cy"]) > 1.0 or sd["fx"] / device.fx > 0.002:
+            lines.append(
+                f"warning: the views constrain the {device_name}'s intrinsics poorly: add views "
+                "tilted 30-50 degrees in other directions and reaching the image corners"
+            )
+    rot, tr = std["rotation_deg"], std["translation_mm"]
+    lines.append(
+        f"1-sigma extrinsics: rotation {np.linalg.norm(rot):.4f} deg, translation "
+        f"{np.linalg.norm(tr):.3f} mm"
+    )
+    return lines
+
+
 def result_summary(result: CalibrationResult) -> dict:
     rig = result.rig
+    std = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in (result.std or {}).items()}
     return {
+        "std": std,
         "camera_rms_px": result.camera_rms,
         "projector_rms_px": result.projector_rms,
         "stereo_rms_px": result.stereo_rms,

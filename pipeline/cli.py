@@ -371,7 +371,12 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> None:
-    from .calibrate import calibrate_folders, evaluate_folders, format_view_table
+    from .calibrate import (
+        calibrate_folders,
+        evaluate_folders,
+        format_uncertainty,
+        format_view_table,
+    )
 
     def log(message: str) -> None:
         print(message, file=sys.stderr)
@@ -410,9 +415,11 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
     for name, reason in result.dropped:
         print(f"not used: {name}: {reason}")
     print(
-        f"RMS reprojection error: camera {result.camera_rms:.3f} px, projector "
-        f"{result.projector_rms:.3f} px (intrinsics alone); stereo {result.stereo_rms:.3f} px"
+        f"RMS reprojection error: camera {result.camera_rms:.3f} px (calibrated alone), "
+        f"projector {result.projector_rms:.3f} px, stereo {result.stereo_rms:.3f} px (joint)"
     )
+    for line in format_uncertainty(result):
+        print(line)
     flagged = [e.name for e in result.views if e.flag]
     if flagged:
         print(f"flagged views: {', '.join(flagged)} (rerun with --drop-bad to leave them out)")

@@ -14,6 +14,8 @@ import cv2
 import numpy as np
 
 from ..triangulate.board import Board
+from ..triangulate.bundle import BundleResult, BundleView
+from ..triangulate.bundle import refine as bundle_refine
 from ..triangulate.lens import project
 from ..triangulate.rig import Rig
 from .scene import Scene
@@ -21,6 +23,8 @@ from .scene import Scene
 BOARD_WHITE = 0.8  # albedo of the board's white paper
 BOARD_BLACK = 0.06  # and of its printed black (matte laser toner)
 MARGIN_SQUARES = 0.75
+TILT_DEG = (20.0, 45.0)  # board tilt range of the generated poses
+OFFSET = 0.12  # lateral offset range, fraction of the distance
 
 
 def _srgb_encode(linear: np.ndarray) -> np.ndarray:
@@ -86,6 +90,42 @@ def _partly_inside(rig: Rig, corners_cam: np.ndarray, share: float) -> bool:
     return _fits(rig, corners_cam[inside], margin_px=8, camera=False)
 
 
+def predicted_uncertainty(
+    board: Board, rig: Rig, poses: list[np.ndarray], noise: float = 0.05
+) -> dict[str, np.ndarray]:
+    """The one-sigma parameter uncertainties a calibration from these board poses would have
+    with corner noise ``noise`` px (see :func:`slscan.triangulate.bundle.refine`)."""
+    views, rvecs, tvecs = [], [], []
+    for pose in poses:
+        X = board.object_points() @ pose[:3, :3].T + pose[:3, 3]
+        cam = project(X, rig.camera)
+        seen = np.all((cam >= 0) & (cam <= np.array(rig.camera.size) - 1), axis=1)
+        proj = project(X @ rig.R.T + rig.t, rig.projector)
+        lit = seen & np.all((proj >= 0) & (proj <= np.array(rig.projector.size) - 1), axis=1)
+        views.append(
+            BundleView(board.object_points()[seen], cam[seen], proj[lit], np.flatnonzero(lit[seen]))
+        )
+        rvecs.append(cv2.Rodrigues(pose[:3, :3])[0])
+        tvecs.append(pose[:3, 3].reshape(3, 1))
+    start = BundleResult(
+        rig.camera.K,
+        rig.camera.dist,
+        rig.projector.K,
+        rig.projector.dist,
+        rig.R,
+        rig.t,
+        rvecs,
+        tvecs,
+    )
+    return bundle_refine(views, start, "k1k2", noise=noise)
+
+
+def _pose_set_score(std: dict[str, np.ndarray]) -> float:
+    """Principal-point variance of both devices, each against its tolerance (1 px, 2 px)."""
+    cam, proj = std["camera"], std["projector"]
+    return float(cam[2] ** 2 + cam[3] ** 2 + (proj[2] ** 2 + proj[3] ** 2) / 4)
+
+
 def board_poses(
     board: Board,
     rig: Rig,
@@ -93,11 +133,37 @@ def board_poses(
     seed: int = 0,
     distance: float = 500.0,
     partial: bool = False,
+    candidates: int = 12,
+) -> list[np.ndarray]:
+    """``count`` board poses for calibrating ``rig``: of ``candidates`` random sets (see
+    :func:`draw_board_poses`), the one whose calibration would pin the principal points down
+    best (:func:`predicted_uncertainty`), as one plans the views of a real calibration."""
+    rng = np.random.default_rng(seed)
+    best, best_score = None, np.inf
+    for _ in range(max(candidates, 1)):
+        poses = draw_board_poses(board, rig, count, rng, distance, partial)
+        if candidates <= 1:
+            return poses
+        score = _pose_set_score(predicted_uncertainty(board, rig, poses))
+        if score < best_score:
+            best, best_score = poses, score
+    assert best is not None
+    return best
+
+
+def draw_board_poses(
+    board: Board,
+    rig: Rig,
+    count: int,
+    rng: np.random.Generator,
+    distance: float = 500.0,
+    partial: bool = False,
 ) -> list[np.ndarray]:
     """``count`` board poses (4×4, board frame → camera frame, mm) for calibrating ``rig``.
 
     The tilt directions go round the circle (so that the views constrain both focal lengths
-    and the principal point), tilts of 20–40°, distances ±12 % about ``distance``; each pose is
+    and the principal point), tilts of 20–45°, distances ±12 % about ``distance``, offsets up
+    to 12 % of it; each pose is
     drawn until the whole sheet lies inside the camera image and the projector image. With
     ``partial`` (ChArUco boards only), every other view is shifted so that the camera sees
     only 40–90 % of the corners, as happens when a board is moved into the image corners.
@@ -107,7 +173,6 @@ def board_poses(
     """
     if partial and board.kind != "charuco":
         raise ValueError("partial views need a ChArUco board (a chessboard must be seen whole)")
-    rng = np.random.default_rng(seed)
     outline = board_outline(board)
     corners = board.object_points()
     center = board_center(board)
@@ -116,12 +181,12 @@ def board_poses(
         azimuth = 2 * math.pi * k / count + rng.uniform(-0.2, 0.2)
         cut = partial and k % 2 == 1
         for _ in range(2000):
-            tilt = math.radians(rng.uniform(20, 40))
+            tilt = math.radians(rng.uniform(*TILT_DEG))
             roll = math.radians(rng.uniform(-25, 25))
             z = distance * rng.uniform(0.88, 1.12)
             tilt_axis = np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
             R = _rotation(tilt_axis, tilt) @ _rotation(np.array([0, 0, 1.0]), roll)
-            offset = rng.uniform(-0.08, 0.08, size=2) * z
+            offset = rng.uniform(-OFFSET, OFFSET, size=2) * z
             if cut:  # towards the image edge the board tilts away from
                 offset = 0.3 * z * np.array([math.cos(azimuth), math.sin(azimuth)])
                 offset *= rng.uniform(0.6, 1.4)

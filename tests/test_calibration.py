@@ -100,6 +100,17 @@ def test_calibration_recovers_the_virtual_rig(calibrated):
     assert np.linalg.norm(rig.t - truth.t) <= 0.3
     assert result.stereo_rms <= 0.2
     assert len(result.views) == 8 and not result.dropped
+    # The reported uncertainties are honest: each principal-point error within 3 sigma, and
+    # sigma itself under the issue's tolerance (the views pin the parameters down).
+    names = list(result.std["names"])
+    for dev, true, key, limit in (
+        (rig.camera, truth.camera, "camera", 1.0),
+        (rig.projector, truth.projector, "projector", 2.0),
+    ):
+        sd = dict(zip(names, result.std[key], strict=True))
+        print(key, {n: round(float(v), 3) for n, v in sd.items()})
+        assert abs(dev.cx - true.cx) <= 3 * sd["cx"] and abs(dev.cy - true.cy) <= 3 * sd["cy"]
+        assert max(sd["cx"], sd["cy"]) < limit
     assert all(e.stereo_rms < 0.2 and not e.flag for e in result.views)
     # The rig file and its summary are written and read back.
     loaded = type(rig).load(rig_path)
@@ -182,6 +193,7 @@ def test_cli_calibrate_and_evaluate(board_views, tmp_path, capsys):
     )
     text = capsys.readouterr().out
     assert "stereo" in text and "view_03" in text and out.is_file()
+    assert "1-sigma camera: fx" in text
     assert "warning: 4 views" in text
     assert (
         main(["calibrate", str(folders[7]), "--board", "chess:9x7:12", "--evaluate", str(out)]) == 0
@@ -308,3 +320,42 @@ def test_charuco_partial_views_calibrate_from_the_command_line(tmp_path, capsys)
     assert np.linalg.norm(got.t - rig.t) <= 0.3
     assert summary["stereo_rms_px"] <= 0.2
     assert (pictures / "coverage_camera.png").is_file()
+
+
+def test_calibration_recovers_lens_distortion():
+    """The renderer has distortion-free lenses, so distortion is checked on synthetic views:
+    the board corners of ten poses projected through a rig with k1, k2 on both devices, with
+    0.05 px noise on eight of them. Calibrated from those eight (k1k2 model), the rig
+    reprojects the two noise-free held-out views within 0.1 px, and k1 is recovered."""
+    from slscan.simulate.boards import board_poses
+    from slscan.triangulate.calibration import ViewObservation
+    from slscan.triangulate.rig import Device
+
+    base = default_rig()
+    rig = type(base)(
+        Device(base.camera.K, [-0.15, 0.12, 0, 0, 0], base.camera.size),
+        Device(base.projector.K, [0.06, -0.05, 0, 0, 0], base.projector.size),
+        base.R,
+        base.t,
+    )
+    rng = np.random.default_rng(11)
+    observations = []
+    for i, pose in enumerate(board_poses(BOARD, base, 10, seed=4)):
+        obj = BOARD.object_points()
+        X = obj @ pose[:3, :3].T + pose[:3, 3]
+        noise = 0.05 if i < 8 else 0.0
+        cam = project(X, rig.camera) + rng.normal(0, noise, (len(obj), 2))
+        proj = project(X @ rig.R.T + rig.t, rig.projector) + rng.normal(0, noise, (len(obj), 2))
+        white = np.zeros((8, 8), np.uint8)
+        observations.append(ViewObservation(f"v{i}", obj, cam, proj, np.zeros(len(obj)), white, 10))
+    result = calibrate(observations[:8], rig.camera.size, rig.projector.size, distortion="k1k2")
+    got = result.rig
+    print(f"camera k1 k2 {got.camera.dist[:2]}, projector k1 k2 {got.projector.dist[:2]}")
+    assert abs(got.camera.dist[0] - rig.camera.dist[0]) < 0.01
+    assert abs(got.projector.dist[0] - rig.projector.dist[0]) < 0.01
+    held_out = evaluate(got, observations[8:])
+    print("held-out stereo RMS", [round(e.stereo_rms, 4) for e in held_out])
+    assert max(e.stereo_rms for e in held_out) < 0.1
+    assert abs(got.camera.fx / rig.camera.fx - 1) < 0.002
+    assert abs(got.projector.fx / rig.projector.fx - 1) < 0.003
+    assert np.linalg.norm(got.t - rig.t) < 0.3 and result.stereo_rms < 0.08

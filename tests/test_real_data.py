@@ -67,7 +67,7 @@ def test_calibration_of_the_real_rig(capsys):
     """Calibrate kamino410's rig from its three poses through the command line: stereo RMS
     within the author's 0.857 px (from five poses), and our parameters printed beside the
     author's ``calibration_result.xml``."""
-    from slscan.pipeline.calibrate import calibrate_folders
+    from slscan.pipeline.calibrate import calibrate_folders, format_uncertainty
     from slscan.triangulate.board import Board
     from slscan.triangulate.rig import Rig
 
@@ -82,6 +82,7 @@ def test_calibration_of_the_real_rig(capsys):
     ours = result.rig
     with capsys.disabled():
         print(f"\nkamino410, 3 poses: stereo RMS {result.stereo_rms:.3f} px (author: 0.857 px)")
+        print("\n".join(format_uncertainty(result)))
         for label, a, b in (
             ("camera K", ours.camera.K, author.camera.K),
             ("camera dist", ours.camera.dist, author.camera.dist),

@@ -4,11 +4,13 @@ Per view (:func:`observe_view`): the board's corners in the white frame give cam
 a local homography fit of the decoded projector coordinates around each corner gives projector
 points (:mod:`.projector_corners`). Then (:func:`calibrate`):
 
-1. camera intrinsics from the camera points of every view (OpenCV ``calibrateCamera``);
-2. projector intrinsics, as an inverse camera, from the projector points;
-3. stereo extrinsics with both intrinsics fixed (``stereoCalibrate``);
-4. optionally, all parameters refined together (the projector's intrinsics gain from the board
-   poses that the camera pins down);
+1. camera intrinsics and board poses from the camera points of every view (OpenCV
+   ``calibrateCamera``);
+2. the projector, as an inverse camera: the camera's board poses place each corner in 3-D, so
+   its projection matrix follows linearly (DLT over all views) and splits into intrinsics and
+   extrinsics (:mod:`.bundle` says why not OpenCV's projector calibration);
+3. all parameters refined together over both devices' reprojection errors (with ``refine``
+   off, only the projector's intrinsics and extrinsics, the camera's kept);
 5. per-view reprojection errors; views far worse than the rest are flagged and, on request,
    dropped and the calibration redone without them.
 
@@ -24,6 +26,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .board import Board
+from .bundle import BundleResult, BundleView, projector_from_dlt
+from .bundle import refine as bundle_refine
 from .projector_corners import corner_spacing, fit_projector_corners
 from .rig import Device, Rig
 
@@ -95,11 +99,15 @@ class CalibrationResult:
     Attributes:
         rig: the calibrated rig.
         views: errors of the views used, in their order.
-        camera_rms, projector_rms: intrinsic calibrations' RMS (each device alone), px.
+        camera_rms: the camera's calibration alone, px; projector_rms: the projector's
+            corners in the final joint solution, px.
         stereo_rms: the final stereo RMS over both devices, px (OpenCV's definition, as other
             procam tools report it).
         dropped: ``(view, reason)`` for views not used.
         observations: the views used.
+        std: one-sigma uncertainties of the parameters from the joint fit (``names`` of the
+            intrinsics; ``camera``, ``projector`` in px or unitless for distortion;
+            ``rotation_deg``, ``translation_mm``): how well the views constrain the rig.
     """
 
     rig: Rig
@@ -109,6 +117,7 @@ class CalibrationResult:
     stereo_rms: float
     dropped: list[tuple[str, str]]
     observations: list[ViewObservation] = field(repr=False)
+    std: dict[str, np.ndarray] | None = None
 
 
 def white_to_uint8(white: np.ndarray) -> np.ndarray:
@@ -181,9 +190,9 @@ def _f32(points: np.ndarray, dims: int) -> np.ndarray:
 
 def _intrinsics(
     objects: list[np.ndarray], images: list[np.ndarray], size: tuple[int, int], flags: int
-) -> tuple[float, np.ndarray, np.ndarray]:
+) -> tuple[float, np.ndarray, np.ndarray, list[np.ndarray], list[np.ndarray]]:
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    rms, K, dist, _, _ = cv2.calibrateCamera(
+    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
         [_f32(o, 3) for o in objects],
         [_f32(i, 2) for i in images],
         size,
@@ -192,7 +201,9 @@ def _intrinsics(
         flags=flags,
         criteria=criteria,
     )
-    return float(rms), K, dist.ravel()[:5]
+    rvecs = [np.asarray(r, float).reshape(3, 1) for r in rvecs]
+    tvecs = [np.asarray(t, float).reshape(3, 1) for t in tvecs]
+    return float(rms), K, dist.ravel()[:5], rvecs, tvecs
 
 
 def _project(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, dev: Device) -> np.ndarray:
@@ -306,16 +317,15 @@ def calibrate(
             f"too few usable views: {len(usable)} (need at least {MIN_VIEWS}); views skipped: "
             f"{skipped}"
         )
-    flags = DISTORTION_MODELS[distortion]
     try:
-        result = _calibrate_once(usable, camera_size, projector_size, flags, refine)
+        result = _calibrate_once(usable, camera_size, projector_size, distortion, refine)
     except cv2.error as exc:
         raise CalibrationError(f"OpenCV calibration failed: {exc.err}") from None
-    rig, cam_rms, proj_rms, stereo_rms, errors = result
+    rig, cam_rms, proj_rms, stereo_rms, errors, std = result
 
     def calibrate_without(i: int) -> tuple[Rig, float]:
         rest = usable[:i] + usable[i + 1 :]
-        out = _calibrate_once(rest, camera_size, projector_size, flags, refine)
+        out = _calibrate_once(rest, camera_size, projector_size, distortion, refine)
         return out[0], out[3]
 
     _flag_bad_views(usable, errors, bad_view_factor, calibrate_without)
@@ -334,53 +344,56 @@ def calibrate(
             bad_view_factor=bad_view_factor,
             dropped=dropped,
         )
-    return CalibrationResult(rig, errors, cam_rms, proj_rms, stereo_rms, dropped, usable)
+    return CalibrationResult(rig, errors, cam_rms, proj_rms, stereo_rms, dropped, usable, std)
 
 
 def _calibrate_once(
     views: list[ViewObservation],
     camera_size: tuple[int, int],
     projector_size: tuple[int, int],
-    flags: int,
+    distortion: str,
     refine: bool,
-) -> tuple[Rig, float, float, float, list[ViewError]]:
+) -> tuple[Rig, float, float, float, list[ViewError], dict | None]:
     objects = [o.object_points for o in views]
-    cam_rms, Kc, dc = _intrinsics(objects, [o.camera_points for o in views], camera_size, flags)
-    common_obj = [o.object_points[o.projector_valid] for o in views]
-    common_cam = [o.camera_points[o.projector_valid] for o in views]
-    common_proj = [o.projector_points[o.projector_valid] for o in views]
-    proj_rms, Kp, dp = _intrinsics(common_obj, common_proj, projector_size, flags)
-    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 300, 1e-12)
-    stereo_flags = cv2.CALIB_FIX_INTRINSIC
-    if refine:
-        stereo_flags = cv2.CALIB_USE_INTRINSIC_GUESS | flags
-    out = cv2.stereoCalibrateExtended(
-        [_f32(o, 3) for o in common_obj],
-        [_f32(c, 2) for c in common_cam],
-        [_f32(p, 2) for p in common_proj],
-        Kc,
-        dc,
-        Kp,
-        dp,
-        camera_size,
-        None,
-        None,
-        flags=stereo_flags,
-        criteria=criteria,
+    cam_rms, Kc, dc, rvecs, tvecs = _intrinsics(
+        objects, [o.camera_points for o in views], camera_size, DISTORTION_MODELS[distortion]
     )
-    stereo_rms, Kc, dc, Kp, dp, R, T = out[:7]
-    rvecs, tvecs = out[9], out[10]
+    # The camera's board poses put every corner in 3-D: the projector follows linearly.
+    corners_cam, corners_proj = [], []
+    for o, r, t in zip(views, rvecs, tvecs, strict=True):
+        ok = o.projector_valid
+        corners_cam.append(o.object_points[ok] @ cv2.Rodrigues(r)[0].T + np.ravel(t))
+        corners_proj.append(o.projector_points[ok])
+    try:
+        Kp, R, t = projector_from_dlt(np.vstack(corners_cam), np.vstack(corners_proj))
+    except ValueError as exc:
+        raise CalibrationError(f"cannot initialise the projector: {exc}") from None
+    bundle_views = [
+        BundleView(
+            o.object_points,
+            o.camera_points,
+            o.projector_points[o.projector_valid],
+            np.flatnonzero(o.projector_valid),
+        )
+        for o in views
+    ]
+    start = BundleResult(Kc, dc, Kp, np.zeros(5), R, t, list(rvecs), list(tvecs))
+    out = bundle_refine(bundle_views, start, distortion, refine_camera=refine)
     rig = Rig(
-        Device(Kc, dc.ravel()[:5], camera_size),
-        Device(Kp, dp.ravel()[:5], projector_size),
-        R,
-        T.ravel(),
+        Device(out.Kc, out.dc, camera_size), Device(out.Kp, out.dp, projector_size), out.R, out.t
     )
     errors = [
-        _view_error(o, rig, np.asarray(r, float).reshape(3, 1), np.asarray(t, float).reshape(3, 1))
-        for o, r, t in zip(views, rvecs, tvecs, strict=True)
+        _view_error(o, rig, r, tv) for o, r, tv in zip(views, out.rvecs, out.tvecs, strict=True)
     ]
-    return rig, cam_rms, proj_rms, float(stereo_rms), errors
+    proj_res = np.concatenate([e.projector_residuals for e in errors])
+    # Stereo RMS as OpenCV's stereoCalibrate defines it: both devices, the common corners.
+    common = np.concatenate(
+        [
+            np.concatenate([e.camera_residuals[o.projector_valid], e.projector_residuals])
+            for e, o in zip(errors, views, strict=True)
+        ]
+    )
+    return rig, cam_rms, _rms(proj_res), _rms(common), errors, out.std
 
 
 # ---------------------------------------------------------------------------- evaluation
