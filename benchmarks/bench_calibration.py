@@ -21,6 +21,7 @@ from slscan.pipeline.calibrate import calibrate_folders, expand_view_folders, si
 from slscan.triangulate import default_rig
 from slscan.triangulate.board import Board
 from slscan.triangulate.calibration import white_to_uint8
+from slscan.triangulate.lens import project
 
 HERE = Path(__file__).resolve().parent
 KAMINO = HERE.parents[1] / "shared" / "data" / "procam-calibration-kamino410" / "sample_data"
@@ -132,5 +133,82 @@ def calibration_section(quick: bool) -> list[str]:
     return lines
 
 
+def back_end_section(quick: bool) -> list[str]:
+    """The estimation back ends alone, over many random pose sets: exact corners of eight
+    random views (tilts 20-50°) of the default rig with 0.05 px noise, calibrated by OpenCV
+    (calibrateCamera for each device, stereoCalibrate with the intrinsics fixed, k1 k2 as ours)
+    and by slscan (DLT start and joint bundle adjustment)."""
+    import slscan.simulate.boards as boards
+    from slscan.triangulate.calibration import ViewObservation, calibrate
+
+    truth = default_rig()
+    sets = 15 if quick else 50
+    flags = cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
+    errors = {"slscan": [], "OpenCV": []}
+    saved = boards.TILT_DEG
+    boards.TILT_DEG = (20.0, 50.0)
+    try:
+        for seed in range(sets):
+            rng = np.random.default_rng(1000 + seed)
+            poses = boards.draw_board_poses(BOARD, truth, 8, rng)
+            obs = []
+            for i, pose in enumerate(poses):
+                obj = BOARD.object_points()
+                X = obj @ pose[:3, :3].T + pose[:3, 3]
+                cam = project(X, truth.camera) + rng.normal(0, 0.05, (len(obj), 2))
+                proj = project(X @ truth.R.T + truth.t, truth.projector)
+                proj = proj + rng.normal(0, 0.05, proj.shape)
+                obs.append(
+                    ViewObservation(
+                        f"v{i}", obj, cam, proj, np.zeros(len(obj)), np.zeros((2, 2), np.uint8), 10
+                    )
+                )
+            r = calibrate(obs, truth.camera.size, truth.projector.size).rig
+            errors["slscan"].append(_error_vector(r.camera.K, r.projector.K, r.R, r.t, truth))
+            o = [np.float32(v.object_points).reshape(-1, 1, 3) for v in obs]
+            c = [np.float32(v.camera_points).reshape(-1, 1, 2) for v in obs]
+            q = [np.float32(v.projector_points).reshape(-1, 1, 2) for v in obs]
+            _, Kc, dc, _, _ = cv2.calibrateCamera(o, c, truth.camera.size, None, None, flags=flags)
+            _, Kp, dp, _, _ = cv2.calibrateCamera(
+                o, q, truth.projector.size, None, None, flags=flags
+            )
+            _, Kc, dc, Kp, dp, R, T, _, _ = cv2.stereoCalibrate(o, c, q, Kc, dc, Kp, dp, None)
+            errors["OpenCV"].append(_error_vector(Kc, Kp, R, T.ravel(), truth))
+    finally:
+        boards.TILT_DEG = saved
+    lines = [
+        "",
+        f"## Calibration back ends over {sets} random sets of 8 views (synthetic corners, "
+        "0.05 px noise)",
+        "",
+        "RMS over the sets (and worst set) of the errors; *failed*: sets with a principal "
+        "point more than 5 px off.",
+        "",
+        "| back end | camera cx, cy | projector cx, cy | projector f | translation | failed |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, rows in errors.items():
+        e = np.array(rows)
+        rms, worst = np.sqrt(np.mean(e**2, axis=0)), e.max(axis=0)
+        failed = int(np.sum(np.max(e[:, :4], axis=1) > 5))
+        lines.append(
+            f"| {name} | {rms[0]:.2f}, {rms[1]:.2f} px (worst {worst[0]:.1f}, {worst[1]:.1f}) | "
+            f"{rms[2]:.2f}, {rms[3]:.2f} px (worst {worst[2]:.1f}, {worst[3]:.1f}) | "
+            f"{rms[4]:.3f} % | {rms[5]:.3f} mm (worst {worst[5]:.2f}) | {failed} of {sets} |"
+        )
+    return lines
+
+
+def _error_vector(Kc, Kp, R, T, truth) -> list[float]:
+    return [
+        abs(Kc[0, 2] - truth.camera.cx),
+        abs(Kc[1, 2] - truth.camera.cy),
+        abs(Kp[0, 2] - truth.projector.cx),
+        abs(Kp[1, 2] - truth.projector.cy),
+        100 * abs(Kp[0, 0] / truth.projector.fx - 1),
+        float(np.linalg.norm(np.ravel(T) - truth.t)),
+    ]
+
+
 def run(quick: bool = False) -> list:
-    return calibration_section(quick)
+    return calibration_section(quick) + back_end_section(quick)
