@@ -359,3 +359,40 @@ def test_calibration_recovers_lens_distortion():
     assert abs(got.camera.fx / rig.camera.fx - 1) < 0.002
     assert abs(got.projector.fx / rig.projector.fx - 1) < 0.003
     assert np.linalg.norm(got.t - rig.t) < 0.3 and result.stereo_rms < 0.08
+
+
+def test_projector_principal_point_beyond_the_image():
+    """Real projectors throw upwards: cy far below the image (kamino410's is 1.77 image
+    heights). OpenCV refuses such a principal point as an initial guess; the DLT start and
+    the bundle adjustment recover it (synthetic corners, 0.05 px noise)."""
+    from slscan.simulate.boards import board_poses
+    from slscan.triangulate.bundle import projector_from_dlt
+    from slscan.triangulate.calibration import ViewObservation
+    from slscan.triangulate.rig import Device, Rig, toed_in_extrinsics
+
+    base = default_rig()
+    projector = Device([[1900.0, 0, 511.5], [0, 1900.0, 1200.0], [0, 0, 1]], size=(1024, 768))
+    R, t = toed_in_extrinsics(projector, baseline=150.0, crossing_distance=500.0)
+    rig = Rig(base.camera, projector, R, t)
+    # The DLT alone is exact on exact points.
+    pts = np.random.default_rng(0).uniform([-60, -50, 420], [60, 50, 580], (40, 3))
+    K, R_dlt, t_dlt = projector_from_dlt(pts, project(pts @ R.T + t, projector))
+    np.testing.assert_allclose(K, projector.K, atol=1e-6)
+    np.testing.assert_allclose(R_dlt, R, atol=1e-9)
+    np.testing.assert_allclose(t_dlt, t, atol=1e-6)
+    rng = np.random.default_rng(2)
+    observations = []
+    for i, pose in enumerate(board_poses(BOARD, rig, 8, seed=1)):
+        obj = BOARD.object_points()
+        X = obj @ pose[:3, :3].T + pose[:3, 3]
+        cam = project(X, rig.camera) + rng.normal(0, 0.05, (len(obj), 2))
+        proj = project(X @ R.T + t, projector) + rng.normal(0, 0.05, (len(obj), 2))
+        observations.append(
+            ViewObservation(
+                f"v{i}", obj, cam, proj, np.zeros(len(obj)), np.zeros((2, 2), np.uint8), 10
+            )
+        )
+    got = calibrate(observations, rig.camera.size, projector.size).rig.projector
+    print(f"projector cx {got.cx:.2f} cy {got.cy:.2f} (true 511.5, 1200)")
+    assert abs(got.cy - 1200.0) < 3.0 and abs(got.cx - 511.5) < 2.0
+    assert abs(got.fx / 1900.0 - 1) < 0.003

@@ -88,14 +88,9 @@ def projector_from_dlt(points_cam: np.ndarray, pixels: np.ndarray) -> tuple[np.n
     if len(points_cam) < 6:
         raise ValueError("the projector DLT needs at least 6 corners")
     # Hartley normalisation of both point sets.
-    mx, sx = (
-        points_cam.mean(axis=0),
-        np.sqrt(3) / np.mean(np.linalg.norm(points_cam - points_cam.mean(0), axis=1)),
-    )
-    mu, su = (
-        pixels.mean(axis=0),
-        np.sqrt(2) / np.mean(np.linalg.norm(pixels - pixels.mean(0), axis=1)),
-    )
+    mx, mu = points_cam.mean(axis=0), pixels.mean(axis=0)
+    sx = np.sqrt(3) / np.mean(np.linalg.norm(points_cam - mx, axis=1))
+    su = np.sqrt(2) / np.mean(np.linalg.norm(pixels - mu, axis=1))
     X = (points_cam - mx) * sx
     x = (pixels - mu) * su
     n = len(X)

@@ -11,7 +11,7 @@ points (:mod:`.projector_corners`). Then (:func:`calibrate`):
    extrinsics (:mod:`.bundle` says why not OpenCV's projector calibration);
 3. all parameters refined together over both devices' reprojection errors (with ``refine``
    off, only the projector's intrinsics and extrinsics, the camera's kept);
-5. per-view reprojection errors; views far worse than the rest are flagged and, on request,
+4. per-view reprojection errors; views far worse than the rest are flagged and, on request,
    dropped and the calibration redone without them.
 
 :func:`evaluate` measures a given rig on views that were not used to calibrate it.
