@@ -650,10 +650,15 @@ def build_parser() -> argparse.ArgumentParser:
         "k1k2p adds tangential p1, p2, full adds k3)",
     )
     p.add_argument(
-        "--no-refine", action="store_true", help="skip the joint refinement of all parameters"
+        "--no-refine",
+        action="store_true",
+        help="keep the camera's own calibration; fit only the projector and the extrinsics "
+        "(default: all parameters refined together)",
     )
     p.add_argument(
-        "--drop-bad", action="store_true", help="recalibrate without the views that are flagged"
+        "--drop-bad",
+        action="store_true",
+        help="drop flagged views one at a time, worst first, recalibrating each time",
     )
     p.add_argument(
         "--window",
