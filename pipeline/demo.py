@@ -89,6 +89,25 @@ def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int 
         1.0,
         cv2.COLORMAP_JET,
     )
+    sigma = np.where(rangemap.mask, rangemap.sigma, np.nan)
+    save_map(
+        out / "depth_sigma.png",
+        sigma,
+        np.isfinite(sigma),
+        "predicted depth sigma (from the decoder)",
+        "mm",
+        0.0,
+        float(np.nanpercentile(sigma, 99)),
+    )
+    # The predicted σ against the actual error, where the truth is unambiguous.
+    clean = np.isfinite(err) & np.isfinite(sigma) & ~gt.mixed_mask
+    uncertainty = {
+        "predicted_sigma_median": float(np.median(sigma[clean])),
+        "actual_error_rms_over_predicted_rms": float(
+            np.sqrt(np.mean(err[clean] ** 2) / np.mean(sigma[clean] ** 2))
+        ),
+        "rejected_points": int(rangemap.rejected.sum()) if rangemap.rejected is not None else 0,
+    }
     frame = out / "frame_col_bit03.png"
     bit = names.index("col_bit03")
     save_montage(frame, [capture.frames[bit]], [names[bit]], columns=1, width=rig.camera.width)
@@ -102,6 +121,7 @@ def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int 
         "decode": dscore.as_dict(),
         "depth_mm": zscore.as_dict(),
         "points": rangemap.count,
+        "uncertainty": uncertainty,
         "timings_s": timings,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -110,6 +130,7 @@ def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int 
 
 def format_summary(summary: dict, out: Path) -> str:
     d, z, t = summary["decode"], summary["depth_mm"], summary["timings_s"]
+    u = summary["uncertainty"]
     return "\n".join(
         [
             f"slscan demo: bunny at 500 mm, camera {summary['camera']}, projector "
@@ -121,9 +142,12 @@ def format_summary(summary: dict, out: Path) -> str:
             f"  depth error vs ground truth over {z['points']} points: median |e| "
             f"{z['median_abs']:.3f} mm, 99th pct {z['p99_abs']:.3f} mm, RMS {z['rms']:.3f} mm "
             f"({z['rms_unmixed']:.3f} mm without the mixed pixels at silhouettes)",
+            f"  predicted depth sigma median {u['predicted_sigma_median']:.3f} mm; actual "
+            f"error / predicted (RMS) {u['actual_error_rms_over_predicted_rms']:.2f}; "
+            f"{u['rejected_points']} flying or isolated points rejected",
             f"  time: render {t['render_s']:.1f} s, decode+triangulate "
             f"{t['decode_triangulate_s']:.2f} s, PLY {t['ply_s']:.2f} s",
             f"  wrote {out}/scan.ply, scan_mesh.ply, captures.png, decoded_u.png, decoded_v.png, "
-            "depth.png, depth_error.png, overview.png, summary.json",
+            "depth.png, depth_error.png, depth_sigma.png, overview.png, summary.json",
         ]
     )
