@@ -207,7 +207,7 @@ def test_optimal_triangulation_weighs_by_the_decoders_sigma():
     u = corr.u + rng.normal(0, su, corr.u.shape)
     v = corr.v + rng.normal(0, sv, corr.v.shape)
     sigma_u, sigma_v = np.full(u.shape, su), np.full(v.shape, sv)
-    optimal, sigma = triangulate_optimal(rig, u, v, corr.mask, sigma_u, sigma_v)
+    optimal, sigma = triangulate_optimal(rig, u, v, corr.mask, sigma_u, sigma_v, sigma_floor=0)
     midpoint = triangulate_ray_ray(rig, u, v, corr.mask)
     rays = truth / np.linalg.norm(truth, axis=-1, keepdims=True)
     err_opt = np.sum((optimal - truth) * rays, axis=-1)
@@ -266,3 +266,24 @@ def test_range_map_rejection_and_sigma_in_ply(tmp_path):
     assert 0.5 < np.nanmedian(plane.sigma) / np.nanmedian(rm.sigma) < 3
     with pytest.raises(ValueError, match="unknown triangulation method"):
         RangeMap.from_correspondence(rig, corr, method="best")
+
+
+def test_optimal_triangulation_is_no_worse_than_midpoint_on_a_render():
+    """Sub-pixel Gray code through an ideal pixelated projector: its σ models noise only, so
+    without the σ floor the weighting would be misled (depth scatter 2× the midpoint's)."""
+    from conftest import roi_rig
+    from slscan.decode import GrayCode
+    from slscan.simulate import sphere_scene
+
+    rig = roi_rig(200, 200)
+    vr = VirtualRig(sphere_scene(), rig)
+    gt = vr.ground_truth()
+    codec = GrayCode(*rig.projector.size)
+    corr = codec.decode(vr.capture(codec.patterns()))
+    sel = corr.mask & gt.lit_mask & ~gt.mixed_mask
+    optimal, _ = triangulate_optimal(rig, corr.u, corr.v, corr.mask, corr.sigma_u, corr.sigma_v)
+    midpoint = triangulate_ray_ray(rig, corr.u, corr.v, corr.mask)
+    e_opt = np.std((optimal[..., 2] - gt.depth)[sel])
+    e_mid = np.std((midpoint[..., 2] - gt.depth)[sel])
+    print(f"depth scatter: optimal {e_opt:.4f} mm, midpoint {e_mid:.4f} mm")
+    assert e_opt <= 1.05 * e_mid

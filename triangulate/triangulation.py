@@ -74,6 +74,7 @@ def triangulate_optimal(
     sigma_u: np.ndarray | None = None,
     sigma_v: np.ndarray | None = None,
     iterations: int = 4,
+    sigma_floor: float = 0.02,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reprojection-optimal ray–ray triangulation with per-point uncertainty.
 
@@ -93,6 +94,11 @@ def triangulate_optimal(
         sigma_u, sigma_v: ``H×W`` standard deviations of u and v, projector pixels (the
             decoder's prediction); None weighs both axes equally at 1 px (the uncertainty is
             then relative, not calibrated).
+        sigma_floor: added in quadrature to the decoder's σ (projector px): the error a
+            decoder does not model (edge interpolation, projector pixel structure). Without
+            it, an over-confident σ on one axis pulls the point: sub-pixel Gray code through
+            an ideal pixelated projector triangulates 2× worse than the midpoint (σ floor
+            0.02 px: within 2 % of it; phase shift unaffected).
 
     Returns:
         points ``H×W×3`` (camera frame, mm, NaN where invalid) and the standard deviation of
@@ -110,6 +116,7 @@ def triangulate_optimal(
         if sig is None:
             return np.full(len(s), focal)
         q = np.asarray(sig, dtype=np.float64)[mask]
+        q = np.sqrt(q * q + sigma_floor**2)
         return focal / np.where(np.isfinite(q) & (q > 0), q, 1.0)
 
     wx, wy = weight(sigma_u, rig.projector.fx), weight(sigma_v, rig.projector.fy)
