@@ -299,3 +299,15 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
         "complete": True,
     }
     return Capture(folder, manifest, frames)
+
+
+def open_capture(
+    folder: str | Path, layout: str = "slscan", projector: tuple[int, int] | None = None
+) -> Capture:
+    """A capture folder of any layout: ``slscan`` (with a manifest) or a plain folder of
+    another tool's frames, which needs the projector size."""
+    if layout == "slscan":
+        return read_capture(folder)
+    if projector is None:
+        raise CaptureError(f"--layout {layout} needs --projector WIDTHxHEIGHT")
+    return read_frame_folder(folder, layout, projector)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import replace as replace_rig  # (any frozen dataclass)
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +15,8 @@ from ..acquisition.capture_folder import (
     MANIFEST,
     Capture,
     CaptureError,
+    open_capture,
     read_capture,
-    read_frame_folder,
 )
 from ..decode import GrayCode
 from ..decode.frames import FrameError
@@ -70,7 +70,7 @@ def simulate_board_views(
         if show_progress:
             print(f"view {i + 1}/{poses}", file=sys.stderr)
         # Each view its own noise.
-        view_settings = replace_rig(settings or RenderSettings(), seed=seed + i)
+        view_settings = replace(settings or RenderSettings(), seed=seed + i)
         simulate_capture(
             board_scene(board, pose, texture),
             rig,
@@ -97,14 +97,6 @@ def expand_view_folders(folders: Sequence[str | Path]) -> list[Path]:
                 continue
         out.append(f)
     return out
-
-
-def read_view(folder: Path, layout: str, projector: tuple[int, int] | None) -> Capture:
-    if layout == "slscan":
-        return read_capture(folder)
-    if projector is None:
-        raise CaptureError(f"--layout {layout} needs --projector WIDTHxHEIGHT")
-    return read_frame_folder(folder, layout, projector)
 
 
 def calibration_codec(capture: Capture) -> GrayCode:
@@ -137,7 +129,7 @@ def observe_folders(
     for folder in expand_view_folders(folders):
         name = folder.name
         try:
-            capture = read_view(folder, layout, projector)
+            capture = open_capture(folder, layout, projector)
             if capture.codec_name != "gray":
                 raise CalibrationError(
                     f"view {name}: the capture is coded with {capture.codec_name!r}; "
@@ -272,7 +264,7 @@ def calibrate_folders(
         out = Path(out)
         if out.is_file():  # keep a radiometric calibration the file already holds
             previous = Rig.load(out)
-            result.rig = replace_rig(
+            result.rig = replace(
                 result.rig,
                 projector_gamma=previous.projector_gamma,
                 projector_response=previous.projector_response,
@@ -345,5 +337,5 @@ def calibrate_response(
             f"{capture.folder} has no rig file; pass --rig RIG.yml"
         )
     rig = Rig.load(source)
-    replace_rig(rig, projector_gamma=curve.gamma, projector_response=curve.lut).save(out)
+    replace(rig, projector_gamma=curve.gamma, projector_response=curve.lut).save(out)
     return curve, out

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import cv2
 
-from ..acquisition.capture_folder import LAYOUTS, CaptureError, read_capture, read_frame_folder
+from ..acquisition.capture_folder import LAYOUTS, CaptureError, open_capture
 from ..decode import CODECS, Codec, CodecError, make_codec
 from ..decode.frames import FrameError
 from ..simulate.radiometry import ProjectorResponse, SensorModel
@@ -319,11 +319,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 
 
 def _read(args: argparse.Namespace):
-    if args.layout == "slscan":
-        return read_capture(args.capture)
-    if args.projector is None:
-        raise CaptureError(f"--layout {args.layout} needs --projector WIDTHxHEIGHT")
-    return read_frame_folder(args.capture, args.layout, args.projector)
+    return open_capture(args.capture, args.layout, args.projector)
 
 
 def _layout_options(p: argparse.ArgumentParser) -> None:

@@ -63,21 +63,32 @@ def test_layout_errors(tmp_path):
         read_frame_folder(CAPTURE, "zebra", (1024, 768))
 
 
-def test_calibration_of_the_real_rig(capsys):
+def test_calibration_of_the_real_rig(capsys, tmp_path):
     """Calibrate kamino410's rig from its three poses through the command line: stereo RMS
     within the author's 0.857 px (from five poses), and our parameters printed beside the
     author's ``calibration_result.xml``."""
+    from dataclasses import replace
+
     from slscan.pipeline.calibrate import calibrate_folders, format_uncertainty
     from slscan.triangulate.board import Board
     from slscan.triangulate.rig import Rig
 
     root = CAPTURE.parent
+    # Calibrating into a rig file that already holds a response keeps the response.
+    out = tmp_path / "rig.yml"
+    lut = (np.arange(256) / 255.0) ** 2.0
+    author_file = Rig.load(root / "calibration_result.xml", projector_size=(1024, 768))
+    replace(author_file, projector_gamma=2.0, projector_response=lut).save(out)
     result = calibrate_folders(
         sorted(root.glob("capture_*")),
         Board.parse("chess:9x7:75"),
+        out,
         layout="opencv-graycode",
         projector=(1024, 768),
     )
+    saved = Rig.load(out)
+    assert saved.projector_gamma == 2.0 and np.allclose(saved.projector_response, lut)
+    np.testing.assert_allclose(saved.projector.K, result.rig.projector.K)
     author = Rig.load(root / "calibration_result.xml", projector_size=(1024, 768))
     ours = result.rig
     with capsys.disabled():
