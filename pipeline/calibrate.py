@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import json
 import sys
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..acquisition.capture_folder import (
@@ -85,13 +87,23 @@ def simulate_board_views(
     return folders
 
 
-def expand_view_folders(folders: Sequence[str | Path]) -> list[Path]:
-    """Capture folders as given; a folder without a manifest whose subfolders are captures
-    (``slscan simulate --board`` output) stands for those subfolders."""
+IMAGE_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg")
+
+
+def _is_view(folder: Path, layout: str) -> bool:
+    if layout == "slscan":
+        return (folder / MANIFEST).is_file()
+    return any(p.suffix.lower() in IMAGE_SUFFIXES for p in folder.iterdir())
+
+
+def expand_view_folders(folders: Sequence[str | Path], layout: str = "slscan") -> list[Path]:
+    """Capture folders as given; a folder that is not a capture but whose subfolders are
+    (``slscan simulate --board`` output, or kamino410's ``sample_data`` of ``capture_*``
+    folders with a plain layout) stands for those subfolders."""
     out: list[Path] = []
     for f in map(Path, folders):
-        if not (f / MANIFEST).is_file() and f.is_dir():
-            subs = sorted(p for p in f.iterdir() if (p / MANIFEST).is_file())
+        if f.is_dir() and not _is_view(f, layout):
+            subs = sorted(p for p in f.iterdir() if p.is_dir() and _is_view(p, layout))
             if subs:
                 out += subs
                 continue
@@ -107,6 +119,17 @@ def calibration_codec(capture: Capture) -> GrayCode:
     captures)."""
     params = {**capture.codec_params, "robust": ROBUST_DECODE}
     return GrayCode(**params)
+
+
+def _first_frame_size(folder: Path) -> tuple[int, int] | None:
+    """(width, height) of a folder's first image, read cheaply; None if there is none."""
+    if not folder.is_dir():
+        return None
+    images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not images:
+        return None
+    img = cv2.imread(str(images[0]), cv2.IMREAD_UNCHANGED)
+    return None if img is None else (img.shape[1], img.shape[0])
 
 
 def observe_folders(
@@ -125,8 +148,12 @@ def observe_folders(
     """
     observations: list[ViewObservation] = []
     skipped: list[tuple[str, str]] = []
-    camera_size = projector_size = None
-    for folder in expand_view_folders(folders):
+    views = expand_view_folders(folders, layout)
+    # The camera is the one most views were taken with (not whichever folder sorts first).
+    sizes = Counter(s for s in map(_first_frame_size, views) if s is not None)
+    camera_size = sizes.most_common(1)[0][0] if sizes else None
+    projector_size = None
+    for folder in views:
         name = folder.name
         try:
             capture = open_capture(folder, layout, projector)
@@ -143,7 +170,7 @@ def observe_folders(
                 )
             if camera_size is not None and capture.size != camera_size:
                 raise CalibrationError(
-                    f"view {name}: frames are {capture.size[0]}x{capture.size[1]} but earlier "
+                    f"view {name}: frames are {capture.size[0]}x{capture.size[1]} but most "
                     f"views are {camera_size[0]}x{camera_size[1]}"
                 )
             corr = calibration_codec(capture).decode(capture.frames)

@@ -409,7 +409,7 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
     )
     print(format_view_table(result.views))
     for name, reason in result.dropped:
-        print(f"not used: {name}: {reason}")
+        print(f"not used: {name}: {reason.removeprefix(f'view {name}: ')}")
     print(
         f"RMS reprojection error: camera {result.camera_rms:.3f} px (calibrated alone), "
         f"projector {result.projector_rms:.3f} px, stereo {result.stereo_rms:.3f} px (joint)"

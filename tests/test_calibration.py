@@ -240,6 +240,16 @@ def test_bad_input(board_views, tmp_path, capsys):
     result = calibrate_folders([*folders[:3], blank], BOARD, log=messages.append)
     assert [n for n, _ in result.dropped] == ["blank_view"]
     assert any("blank_view" in m and "not found" in m for m in messages)
+    # A view from another camera (half the size), listed first: the camera is the one most
+    # views were taken with, and the odd view is skipped.
+    small = tmp_path / "a_small_view"
+    shutil.copytree(folders[0], small)
+    for png in small.glob("frame_*.png"):
+        img = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(png), img[::2, ::2])
+    result = calibrate_folders([small, *folders[:3]], BOARD, log=messages.append)
+    assert [n for n, _ in result.dropped] == ["a_small_view"]
+    assert "640x512 but most views are 1280x1024" in result.dropped[0][1]
     # A capture without Gray-code frames.
     phase = tmp_path / "phase_view"
     shutil.copytree(folders[0], phase)
