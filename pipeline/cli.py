@@ -463,7 +463,9 @@ def _print_overall(errors) -> None:
 def cmd_demo(args: argparse.Namespace) -> None:
     from .demo import format_summary, run_demo
 
-    summary = run_demo(args.out, camera_scale=args.camera_scale, seed=args.seed)
+    summary = run_demo(
+        args.out, camera_scale=args.camera_scale, seed=args.seed, calibrate=args.calibrate
+    )
     print(format_summary(summary, Path(args.out)))
 
 
@@ -692,6 +694,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="camera resolution factor (default 1 = 1280x1024)",
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="first calibrate the rig from 8 rendered chessboard views (about a minute) and "
+        "scan through the calibrated rig",
+    )
     p.set_defaults(func=cmd_demo)
     return parser
 

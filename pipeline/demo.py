@@ -13,18 +13,25 @@ from ..decode.gray import GrayCode
 from ..simulate.renderer import RenderSettings
 from ..simulate.scene import default_scene
 from ..simulate.variant import mitsuba
-from ..triangulate.rig import default_rig
+from ..triangulate.rig import Rig, default_rig
 from .evaluation import depth_error, score_correspondence, score_depth
 from .jobs import load_ground_truth, reconstruct, simulate_capture
 from .pictures import save_map, save_montage, save_row
 
+CALIBRATION_BOARD = "chess:9x7:12"
 
-def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int = 0) -> dict:
+
+def run_demo(
+    out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int = 0, calibrate: bool = False
+) -> dict:
     """Render the bunny scene through the default rig with Gray code, decode, triangulate,
     and write PLYs, pictures and an accuracy summary into ``out``.
 
     Args:
         camera_scale: camera resolution factor (1.0 = 1280×1024; tests use less).
+        calibrate: first calibrate the rig from eight rendered chessboard views (into
+            ``out/calibration``) and triangulate the scan through the calibrated rig, as a
+            real scanner would; the summary compares it with the true rig.
 
     Returns:
         The summary (also written to ``out/summary.json``).
@@ -50,8 +57,14 @@ def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int 
     )
     timings["render_s"] = time.perf_counter() - t0
 
+    rig_path = None
+    calibration = None
+    if calibrate:
+        t0 = time.perf_counter()
+        calibration, rig_path = _calibrate(rig, out / "calibration", seed)
+        timings["calibrate_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rangemap, corr, capture = reconstruct(capture_dir)
+    rangemap, corr, capture = reconstruct(capture_dir, rig_path)
     timings["decode_triangulate_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     rangemap.save_ply(out / "scan.ply")
@@ -122,20 +135,60 @@ def run_demo(out: str | Path = "demo-out", camera_scale: float = 1.0, seed: int 
         "depth_mm": zscore.as_dict(),
         "points": rangemap.count,
         "uncertainty": uncertainty,
+        "calibration": calibration,
         "timings_s": timings,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
+def _calibrate(rig: Rig, folder: Path, seed: int) -> tuple[dict, Path]:
+    """Eight chessboard views through the virtual rig, calibrated; errors against the truth."""
+    from ..triangulate.board import Board
+    from .calibrate import calibrate_folders, simulate_board_views
+
+    board = Board.parse(CALIBRATION_BOARD)
+    views = folder / "views"
+    if not (views / "view_07" / "capture.json").is_file():
+        simulate_board_views(board, rig, 8, views, seed=seed, show_progress=True, resume=True)
+    rig_path = folder / "rig.yml"
+    result = calibrate_folders([views], board, rig_path, pictures=folder / "pictures")
+    got = result.rig
+    errors = {
+        "stereo_rms_px": result.stereo_rms,
+        "camera_f_error_pct": 100 * (got.camera.fx / rig.camera.fx - 1),
+        "camera_c_error_px": [got.camera.cx - rig.camera.cx, got.camera.cy - rig.camera.cy],
+        "projector_f_error_pct": 100 * (got.projector.fx / rig.projector.fx - 1),
+        "projector_c_error_px": [
+            got.projector.cx - rig.projector.cx,
+            got.projector.cy - rig.projector.cy,
+        ],
+        "translation_error_mm": float(np.linalg.norm(got.t - rig.t)),
+        "board": CALIBRATION_BOARD,
+    }
+    return errors, rig_path
+
+
 def format_summary(summary: dict, out: Path) -> str:
     d, z, t = summary["decode"], summary["depth_mm"], summary["timings_s"]
     u = summary["uncertainty"]
+    c = summary.get("calibration")
+    calibration_lines = []
+    if c:
+        calibration_lines = [
+            f"  calibrated from 8 {c['board']} views: stereo RMS {c['stereo_rms_px']:.3f} px; "
+            f"vs the true rig: camera f {c['camera_f_error_pct']:+.3f} %, c "
+            f"{c['camera_c_error_px'][0]:+.2f} {c['camera_c_error_px'][1]:+.2f} px; projector "
+            f"f {c['projector_f_error_pct']:+.3f} %, c {c['projector_c_error_px'][0]:+.2f} "
+            f"{c['projector_c_error_px'][1]:+.2f} px; t {c['translation_error_mm']:.3f} mm "
+            "(the scan below is triangulated through the calibrated rig)"
+        ]
     return "\n".join(
         [
             f"slscan demo: bunny at 500 mm, camera {summary['camera']}, projector "
             f"{summary['projector']}, {summary['frames']} Gray-code frames "
             f"(Mitsuba {summary['mitsuba_variant']})",
+            *calibration_lines,
             f"  decoded {d['coverage']:.2%} of {d['lit_pixels']} projector-lit pixels (sub-pixel "
             f"Gray); column error RMS {d['rms_u']:.3f} px, 99th pct {d['p99_u']:.3f} px, gross "
             f"(>1 px) {d['gross']:.3%}",
@@ -145,7 +198,9 @@ def format_summary(summary: dict, out: Path) -> str:
             f"  predicted depth sigma median {u['predicted_sigma_median']:.3f} mm; actual "
             f"error / predicted (RMS) {u['actual_error_rms_over_predicted_rms']:.2f}; "
             f"{u['rejected_points']} flying or isolated points rejected",
-            f"  time: render {t['render_s']:.1f} s, decode+triangulate "
+            "  time: "
+            + (f"calibrate {t['calibrate_s']:.1f} s, " if "calibrate_s" in t else "")
+            + f"render {t['render_s']:.1f} s, decode+triangulate "
             f"{t['decode_triangulate_s']:.2f} s, PLY {t['ply_s']:.2f} s",
             f"  wrote {out}/scan.ply, scan_mesh.ply, captures.png, decoded_u.png, decoded_v.png, "
             "depth.png, depth_error.png, depth_sigma.png, overview.png, summary.json",
