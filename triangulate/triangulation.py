@@ -41,13 +41,27 @@ def _check(rig: Rig, u: np.ndarray, mask: np.ndarray) -> None:
         raise TriangulationError("no valid correspondences to triangulate")
 
 
-def triangulate_ray_ray(rig: Rig, u: np.ndarray, v: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Points (camera frame, mm, ``H×W×3``, NaN where invalid) from projector ``u`` and ``v``."""
+def _rays(
+    rig: Rig, u: np.ndarray, v: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The valid mask, the camera rays (N, 3, unit) and the projector's undistorted
+    normalised coordinates (N, 2) of the valid pixels: the lens models' costly part, done
+    once."""
     mask = mask & np.isfinite(u) & np.isfinite(v)
     _check(rig, u, mask)
     d_cam = camera_rays(rig.camera)[mask]
     uv = np.stack([u[mask], v[mask]], axis=-1).astype(np.float64)
-    xy = pixels_to_normalized(uv, rig.projector)
+    return mask, d_cam, pixels_to_normalized(uv, rig.projector)
+
+
+def triangulate_ray_ray(rig: Rig, u: np.ndarray, v: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Points (camera frame, mm, ``H×W×3``, NaN where invalid) from projector ``u`` and ``v``."""
+    mask, d_cam, xy = _rays(rig, u, v, mask)
+    return _scatter(_midpoints(rig, d_cam, xy), mask)
+
+
+def _midpoints(rig: Rig, d_cam: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Midpoints of the common perpendiculars of camera rays and projector rays (N, 3)."""
     d_proj = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ rig.R  # = (Rᵀ r)ᵀ
     c = rig.projector_center
     # Closest points of X = s·d_cam and X = c + q·d_proj.
@@ -63,7 +77,7 @@ def triangulate_ray_ray(rig: Rig, u: np.ndarray, v: np.ndarray, mask: np.ndarray
     pts = 0.5 * (s[:, None] * d_cam + (c + q[:, None] * d_proj))
     bad = ~np.isfinite(s) | (s <= 0) | (den < 1e-12 * a * e)
     pts[bad] = np.nan
-    return _scatter(pts, mask)
+    return pts
 
 
 def triangulate_optimal(
@@ -104,13 +118,8 @@ def triangulate_optimal(
         points ``H×W×3`` (camera frame, mm, NaN where invalid) and the standard deviation of
         each point along its camera ray, ``H×W`` mm (NaN where invalid).
     """
-    mask = mask & np.isfinite(u) & np.isfinite(v)
-    _check(rig, u, mask)
-    d = camera_rays(rig.camera)[mask]
-    s = np.einsum("ij,ij->i", triangulate_ray_ray(rig, u, v, mask)[mask], d)
-    target = pixels_to_normalized(
-        np.stack([u[mask], v[mask]], axis=-1).astype(np.float64), rig.projector
-    )
+    mask, d, target = _rays(rig, u, v, mask)
+    s = np.einsum("ij,ij->i", _midpoints(rig, d, target), d)
 
     def weight(sig: np.ndarray | None, focal: float) -> np.ndarray:
         if sig is None:
