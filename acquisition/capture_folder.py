@@ -234,6 +234,7 @@ def read_capture(folder: str | Path) -> Capture:
 
 
 LAYOUTS = ("slscan", "opencv-graycode")
+IMAGE_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg")  # frames of plain layouts
 
 
 def _natural_key(path: Path) -> list:
@@ -262,11 +263,7 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
     if not folder.is_dir():
         raise CaptureError(f"capture folder not found: {folder}")
     files = sorted(
-        (
-            p
-            for p in folder.iterdir()
-            if p.suffix.lower() in (".png", ".bmp", ".tif", ".tiff", ".jpg")
-        ),
+        (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
         key=_natural_key,
     )
     width, height = projector

@@ -33,7 +33,7 @@ from .correspondence import Correspondence, confidence_from_sigma
 from .frames import FrameError, to_float_stack
 from .layout import AxisPatterns
 from .noise import NoiseModel, fit_noise_model, noise_from_pairs
-from .response import check_response_lut, precompensate
+from .response import precompensate, response_lut
 from .temporal import PeriodCode
 
 UNWRAPPINGS = ("gray", "heterodyne")
@@ -137,9 +137,7 @@ class PhaseShift(AxisPatterns):
             raise ValueError(f"period must lie in [2, {min(self.width, self.height) / 2}] px")
         if self.gamma <= 0 or not 0 < self.min_modulation < 0.5:
             raise ValueError("gamma must be > 0 and min_modulation in (0, 0.5)")
-        check_response_lut(self.response)
-        if self.response is not None:
-            object.__setattr__(self, "response", tuple(float(x) for x in self.response))
+        object.__setattr__(self, "response", response_lut(self.response))
 
     def params(self) -> dict:
         return {

@@ -94,12 +94,19 @@ def precompensate(value: np.ndarray, gamma: float, response: Sequence[float] | N
     return np.rint(255 * np.asarray(value, dtype=np.float64) ** (1.0 / gamma)).astype(np.uint8)
 
 
-def check_response_lut(response: Sequence[float] | None) -> None:
+def response_lut(response: Sequence[float] | None) -> tuple[float, ...] | None:
+    """A response LUT checked (256 finite, non-decreasing values) and as a tuple (hashable,
+    for frozen codecs); None stays None.
+
+    Raises:
+        ValueError: a malformed LUT.
+    """
     if response is None:
-        return
-    lut = np.asarray(response, dtype=np.float64)
+        return None
+    lut = np.asarray(response, dtype=np.float64).ravel()
     if lut.shape != (LEVELS,) or not np.all(np.isfinite(lut)) or np.any(np.diff(lut) < 0):
         raise ValueError("a response LUT must be 256 finite, non-decreasing values")
+    return tuple(float(x) for x in lut)
 
 
 def fit_response(

@@ -36,7 +36,7 @@ from .correspondence import Correspondence, confidence_from_sigma
 from .frames import to_float_stack
 from .layout import AxisPatterns, lit_pixels
 from .noise import noise_from_pairs
-from .response import check_response_lut, precompensate
+from .response import precompensate, response_lut
 from .temporal import PeriodCode
 
 STEPS = (2, 3, 4, 6)
@@ -108,9 +108,7 @@ class Triangular(AxisPatterns):
             raise ValueError(f"axes must be one of {AXES}, got {self.axes!r}")
         if self.gamma <= 0 or not 0 < self.min_contrast < 1:
             raise ValueError("gamma must be > 0 and min_contrast in (0, 1)")
-        check_response_lut(self.response)
-        if self.response is not None:
-            object.__setattr__(self, "response", tuple(float(x) for x in self.response))
+        object.__setattr__(self, "response", response_lut(self.response))
 
     def params(self) -> dict:
         return {

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from ..acquisition.capture_folder import (
+    IMAGE_SUFFIXES,
     MANIFEST,
     Capture,
     CaptureError,
@@ -44,7 +45,6 @@ from ..triangulate.rig import Rig, RigFileError
 from .jobs import simulate_capture
 
 BOARD_POSE_FILE = "board_pose.json"
-ROBUST_DECODE = False
 
 
 def simulate_board_views(
@@ -87,9 +87,6 @@ def simulate_board_views(
     return folders
 
 
-IMAGE_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg")
-
-
 def _is_view(folder: Path, layout: str) -> bool:
     if layout == "slscan":
         return (folder / MANIFEST).is_file()
@@ -117,7 +114,7 @@ def calibration_codec(capture: Capture) -> GrayCode:
     by the scan decoder's partial-bit rule, which on real boards rejects most of the dark
     squares and of the pixels where stripe edges blur (half of the board in kamino410's
     captures)."""
-    params = {**capture.codec_params, "robust": ROBUST_DECODE}
+    params = {**capture.codec_params, "robust": False}
     return GrayCode(**params)
 
 

@@ -16,30 +16,54 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 
+def neighbours_close(
+    points: np.ndarray, mask: np.ndarray, a: tuple, b: tuple, fx: float, ratio: float
+) -> np.ndarray:
+    """Whether the neighbours selected by slices ``a`` and ``b`` are both valid and closer
+    than ``ratio`` pixel footprints (footprint = z / fx mm): the one depth-discontinuity test
+    that meshing, normals and outlier rejection share."""
+    pa, pb = points[a], points[b]
+    ok = mask[a] & mask[b]
+    dist = np.linalg.norm(np.nan_to_num(pa - pb), axis=-1)
+    z = np.nan_to_num(np.minimum(pa[..., 2], pb[..., 2]))
+    return ok & (dist <= ratio * z / fx)
+
+
 def continuity(
     points: np.ndarray, mask: np.ndarray, fx: float, max_edge_ratio: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which horizontal (``H×(W-1)``) and vertical (``(H-1)×W``) neighbour pairs are both
-    valid and within ``max_edge_ratio`` pixel footprints (``z / fx`` mm) of each other."""
-    P = np.nan_to_num(points)
-
-    def close(a: tuple, b: tuple) -> np.ndarray:
-        ok = mask[a] & mask[b]
-        dist = np.linalg.norm(P[a] - P[b], axis=-1)
-        z = np.minimum(P[a][..., 2], P[b][..., 2])
-        return ok & (dist <= max_edge_ratio * z / fx)
-
-    right = close((slice(None), slice(0, -1)), (slice(None), slice(1, None)))
-    down = close((slice(0, -1), slice(None)), (slice(1, None), slice(None)))
+    valid and within ``max_edge_ratio`` pixel footprints of each other."""
+    right = neighbours_close(
+        points,
+        mask,
+        (slice(None), slice(0, -1)),
+        (slice(None), slice(1, None)),
+        fx,
+        max_edge_ratio,
+    )
+    down = neighbours_close(
+        points,
+        mask,
+        (slice(0, -1), slice(None)),
+        (slice(1, None), slice(None)),
+        fx,
+        max_edge_ratio,
+    )
     return right, down
 
 
 def flying_pixels(
-    points: np.ndarray, mask: np.ndarray, fx: float, max_edge_ratio: float = 8.0
+    points: np.ndarray,
+    mask: np.ndarray,
+    fx: float,
+    max_edge_ratio: float = 8.0,
+    edges: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """``H×W`` bool: valid pixels that, along x or along y, have a valid neighbour they are
-    discontinuous from and no neighbour they are continuous with."""
-    right, down = continuity(points, mask, fx, max_edge_ratio)
+    discontinuous from and no neighbour they are continuous with (``edges``: the
+    :func:`continuity` of ``points`` and ``mask``, when already computed)."""
+    right, down = edges if edges is not None else continuity(points, mask, fx, max_edge_ratio)
     flying = np.zeros(mask.shape, bool)
     for axis, cont in ((1, right), (0, down)):
         valid_pair = _pairs(mask, axis)
@@ -68,11 +92,13 @@ def small_components(
     fx: float,
     min_component: int,
     max_edge_ratio: float = 8.0,
+    edges: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """``H×W`` bool: valid pixels in continuity components of fewer than ``min_component``
-    pixels (4-connected through continuous neighbour pairs)."""
+    pixels (4-connected through continuous neighbour pairs; ``edges`` as in
+    :func:`flying_pixels`)."""
     H, W = mask.shape
-    right, down = continuity(points, mask, fx, max_edge_ratio)
+    right, down = edges if edges is not None else continuity(points, mask, fx, max_edge_ratio)
     idx = np.arange(H * W).reshape(H, W)
     rows = np.concatenate([idx[:, :-1][right], idx[:-1][down]])
     cols = np.concatenate([idx[:, 1:][right], idx[1:][down]])
@@ -92,7 +118,10 @@ def reject_outliers(
 ) -> np.ndarray:
     """The mask without flying pixels and without the components smaller than
     ``min_component`` that remain (0 keeps every component)."""
-    keep = mask & ~flying_pixels(points, mask, fx, max_edge_ratio)
+    right, down = continuity(points, mask, fx, max_edge_ratio)
+    keep = mask & ~flying_pixels(points, mask, fx, max_edge_ratio, (right, down))
     if min_component > 1:
-        keep &= ~small_components(points, keep, fx, min_component, max_edge_ratio)
+        # The continuity of the kept pixels: the same pairs, less those touching a flying one.
+        kept = (right & keep[:, :-1] & keep[:, 1:], down & keep[:-1] & keep[1:])
+        keep &= ~small_components(points, keep, fx, min_component, max_edge_ratio, kept)
     return keep

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..decode.correspondence import Correspondence
-from .outliers import reject_outliers
+from .outliers import neighbours_close, reject_outliers
 from .ply import write_ply
 from .rig import Rig
 from .triangulation import (
@@ -145,18 +145,6 @@ class RangeMap:
         )
 
 
-def _edge_ok(
-    points: np.ndarray, mask: np.ndarray, a: tuple, b: tuple, fx: float, ratio: float
-) -> np.ndarray:
-    """Whether neighbours a and b (slices) are both valid and closer than ``ratio`` pixel
-    footprints (footprint = z / fx)."""
-    pa, pb = points[a], points[b]
-    ok = mask[a] & mask[b]
-    dist = np.linalg.norm(np.nan_to_num(pa - pb), axis=-1)
-    z = np.nan_to_num(np.minimum(pa[..., 2], pb[..., 2]))
-    return ok & (dist <= ratio * z / fx)
-
-
 def grid_faces(
     points: np.ndarray, mask: np.ndarray, fx: float, max_edge_ratio: float = 8.0
 ) -> np.ndarray:
@@ -171,11 +159,11 @@ def grid_faces(
     tl, tr = (slice(0, -1), slice(0, -1)), (slice(0, -1), slice(1, None))
     bl, br = (slice(1, None), slice(0, -1)), (slice(1, None), slice(1, None))
     r = max_edge_ratio
-    e_top = _edge_ok(points, mask, tl, tr, fx, r)
-    e_left = _edge_ok(points, mask, tl, bl, fx, r)
-    e_diag = _edge_ok(points, mask, tr, bl, fx, r)
-    e_bottom = _edge_ok(points, mask, bl, br, fx, r)
-    e_right = _edge_ok(points, mask, tr, br, fx, r)
+    e_top = neighbours_close(points, mask, tl, tr, fx, r)
+    e_left = neighbours_close(points, mask, tl, bl, fx, r)
+    e_diag = neighbours_close(points, mask, tr, bl, fx, r)
+    e_bottom = neighbours_close(points, mask, bl, br, fx, r)
+    e_right = neighbours_close(points, mask, tr, br, fx, r)
     # Image y points down, so (tl, bl, tr) is counter-clockwise as seen by the camera.
     first = e_top & e_left & e_diag
     second = e_diag & e_bottom & e_right
@@ -200,7 +188,7 @@ def grid_normals(
         b = [slice(None)] * 2
         a[axis], b[axis] = slice(0, -1), slice(1, None)
         a, b = tuple(a), tuple(b)
-        edge = _edge_ok(points, mask, a, b, fx, max_edge_ratio)
+        edge = neighbours_close(points, mask, a, b, fx, max_edge_ratio)
         fwd[a] = P[b] - P[a]
         ok_f[a] = edge
         bwd[b] = P[b] - P[a]

@@ -16,6 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..decode.response import response_lut
+
 
 class RigFileError(ValueError):
     """A rig file is missing, unreadable or has a missing or malformed field."""
@@ -129,9 +131,10 @@ class Rig:
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
         if self.projector_response is not None:
-            lut = np.asarray(self.projector_response, dtype=np.float64).ravel()
-            if lut.size != 256 or not np.all(np.isfinite(lut)) or np.any(np.diff(lut) < 0):
-                raise ValueError("projector_response must be 256 finite non-decreasing values")
+            try:
+                lut = np.array(response_lut(self.projector_response))
+            except ValueError as exc:
+                raise ValueError(f"projector_response: {exc}") from None
             object.__setattr__(self, "projector_response", lut)
 
     @property
