@@ -448,15 +448,14 @@ def cmd_calibrate_response(args: argparse.Namespace) -> None:
 def _print_overall(errors) -> None:
     import numpy as np
 
+    from ..triangulate.calibration import rms_px
+
     cam = np.concatenate([e.camera_residuals for e in errors])
     proj = np.concatenate([e.projector_residuals for e in errors])
     both = np.concatenate([cam, proj])
-
-    def rms(r):
-        return float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
-
     print(
-        f"overall: camera {rms(cam):.3f} px, projector {rms(proj):.3f} px, all {rms(both):.3f} px"
+        f"overall: camera {rms_px(cam):.3f} px, projector {rms_px(proj):.3f} px, all "
+        f"{rms_px(both):.3f} px"
     )
 
 

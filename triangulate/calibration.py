@@ -211,7 +211,8 @@ def _project(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, dev: Device) -
     return px.reshape(-1, 2)
 
 
-def _rms(residuals: np.ndarray) -> float:
+def rms_px(residuals: np.ndarray) -> float:
+    """RMS length of 2-D residuals (N, 2), px; NaN for none."""
     return float(np.sqrt(np.mean(np.sum(residuals**2, axis=1)))) if len(residuals) else np.nan
 
 
@@ -232,9 +233,9 @@ def _view_error(obs: ViewObservation, rig: Rig, rvec: np.ndarray, tvec: np.ndarr
         obs.name,
         len(obs.camera_points),
         int(ok.sum()),
-        _rms(cam_res),
-        _rms(proj_res),
-        _rms(both),
+        rms_px(cam_res),
+        rms_px(proj_res),
+        rms_px(both),
         cam_res,
         proj_res,
     )
@@ -393,7 +394,7 @@ def _calibrate_once(
             for e, o in zip(errors, views, strict=True)
         ]
     )
-    return rig, cam_rms, _rms(proj_res), _rms(common), errors, out.std
+    return rig, cam_rms, rms_px(proj_res), rms_px(common), errors, out.std
 
 
 # ---------------------------------------------------------------------------- evaluation
