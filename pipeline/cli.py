@@ -18,6 +18,7 @@ from ..simulate.scene import Scene, SceneError
 from ..triangulate.board import Board, BoardError
 from ..triangulate.calibration import CalibrationError
 from ..triangulate.ply import PlyError
+from ..triangulate.rangemap import RangeMapError
 from ..triangulate.rig import Rig, RigFileError, default_rig
 from ..triangulate.triangulation import TriangulationError
 
@@ -32,6 +33,7 @@ USER_ERRORS = (
     RigFileError,
     SceneError,
     PlyError,
+    RangeMapError,
     TriangulationError,
     ValueError,
     FileNotFoundError,
@@ -356,9 +358,18 @@ def cmd_decode(args: argparse.Namespace) -> None:
 def cmd_reconstruct(args: argparse.Namespace) -> None:
     from .jobs import reconstruct
 
+    out = Path(args.out)
+    if out.suffix.lower() not in (".ply", ".npz"):
+        raise ValueError(f"--out {out}: write a .ply (point cloud or mesh) or an .npz (range map)")
+    if out.suffix.lower() == ".npz" and args.mesh:
+        raise ValueError("--mesh writes a PLY mesh: give --out SCAN.ply")
     rangemap, _, _ = reconstruct(_read(args), args.rig, args.method, not args.keep_outliers)
-    rangemap.save_ply(args.out, mesh=args.mesh)
-    kind = "mesh" if args.mesh else "point cloud"
+    if out.suffix.lower() == ".npz":
+        rangemap.save_npz(out)
+        kind = "range map"
+    else:
+        rangemap.save_ply(out, mesh=args.mesh)
+        kind = "mesh" if args.mesh else "point cloud"
     rejected = 0 if rangemap.rejected is None else int(rangemap.rejected.sum())
     print(
         f"wrote {kind} {args.out} with {rangemap.count} points ({rejected} flying or isolated "
@@ -600,7 +611,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reconstruct", help="decode and triangulate a capture to PLY")
     p.add_argument("capture", help="capture folder")
     p.add_argument("--rig", help="rig file (default: the capture's rig.yml)")
-    p.add_argument("--out", required=True, help="output .ply")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output .ply (point cloud, or mesh with --mesh) or .npz (the organised range map "
+        "with its camera model, for slscan register)",
+    )
     _layout_options(p)
     p.add_argument(
         "--mesh",

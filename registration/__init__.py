@@ -1,1 +1,15 @@
-"""Registration: aligning the range maps of several views and merging them (not built yet)."""
+"""Registration: aligning the scans of an object (coarse and fine, pairwise and multi-view)."""
+
+from .icp import ICPOptions, icp, prepare_target
+from .pointcloud import PointCloud, RegistrationError, voxel_downsample
+from .result import RegistrationResult
+
+__all__ = [
+    "ICPOptions",
+    "PointCloud",
+    "RegistrationError",
+    "RegistrationResult",
+    "icp",
+    "prepare_target",
+    "voxel_downsample",
+]

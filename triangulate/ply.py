@@ -46,6 +46,16 @@ class PlyData:
     scalars: dict[str, np.ndarray] = field(default_factory=dict)
     faces: np.ndarray | None = None
     header: list[str] = field(default_factory=list)
+    range_grid: np.ndarray | None = None
+
+    def obj_info(self, key: str) -> str | None:
+        """The value of an ``obj_info KEY VALUE`` header line (range scans keep their grid size
+        there), or None."""
+        for line in self.header:
+            parts = line.split()
+            if len(parts) >= 3 and parts[0] == "obj_info" and parts[1] == key:
+                return parts[2]
+        return None
 
 
 def write_ply(
@@ -135,8 +145,10 @@ def read_ply(path: str | Path) -> PlyData:
     if fmt != "binary_little_endian":
         raise PlyError(f"{path}: PLY format {fmt!r} is not supported")
     offset = 0
-    vertex = faces = None
+    vertex = faces = grid = None
     for name, count, props in elements:
+        if name == "range_grid":
+            raise PlyError(f"{path}: binary range grids are not supported; convert to ASCII")
         if any(p[0] == "list" for p in props):
             if len(props) != 1:
                 raise PlyError(f"{path}: element {name} mixes lists and scalars")
@@ -158,7 +170,7 @@ def read_ply(path: str | Path) -> PlyData:
                 vertex = data
     if vertex is None:
         raise PlyError(f"{path}: no vertex element")
-    return _to_plydata(vertex, faces, header)
+    return _to_plydata(vertex, faces, header, grid)
 
 
 def _read_ascii(
@@ -169,12 +181,16 @@ def _read_ascii(
 ) -> PlyData:
     lines = body.decode("ascii", "replace").splitlines()
     pos = 0
-    vertex = faces = None
+    vertex = faces = grid = None
     for name, count, props in elements:
         chunk = lines[pos : pos + count]
         pos += count
+        if len(chunk) < count:
+            raise PlyError(f"{path}: element {name} has {len(chunk)} of its {count} rows")
         if any(p[0] == "list" for p in props):
-            if name == "face" and count:
+            if name == "range_grid":
+                grid = _range_grid(chunk)
+            elif name == "face" and count:
                 rows = [list(map(int, ln.split()))[1:] for ln in chunk]
                 tris = [r[:3] for r in rows if len(r) >= 3]
                 faces = np.asarray(tris, dtype=np.int64)
@@ -187,10 +203,25 @@ def _read_ascii(
                 vertex[p[1]] = arr[:, i]
     if vertex is None:
         raise PlyError(f"{path}: no vertex element")
-    return _to_plydata(vertex, faces, header)
+    return _to_plydata(vertex, faces, header, grid)
 
 
-def _to_plydata(vertex: np.ndarray, faces: np.ndarray | None, header: list[str]) -> PlyData:
+def _range_grid(rows: list[str]) -> np.ndarray:
+    """A range scan's ``range_grid`` rows ("0", or "1 INDEX") → the vertex index of each grid
+    cell in row-major order, −1 where empty."""
+    grid = np.full(len(rows), -1, dtype=np.int64)
+    for i, row in enumerate(rows):
+        if row and row[0] != "0":
+            grid[i] = int(row.split()[1])
+    return grid
+
+
+def _to_plydata(
+    vertex: np.ndarray,
+    faces: np.ndarray | None,
+    header: list[str],
+    grid: np.ndarray | None = None,
+) -> PlyData:
     names = vertex.dtype.names or ()
 
     def cols(keys: tuple[str, ...]) -> np.ndarray | None:
@@ -210,4 +241,5 @@ def _to_plydata(vertex: np.ndarray, faces: np.ndarray | None, header: list[str])
         scalars,
         faces,
         header,
+        grid,
     )

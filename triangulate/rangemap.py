@@ -10,7 +10,7 @@ import numpy as np
 from ..decode.correspondence import Correspondence
 from .outliers import neighbours_close, reject_outliers
 from .ply import write_ply
-from .rig import Rig
+from .rig import Device, Rig
 from .triangulation import (
     ray_plane_sigma,
     triangulate_optimal,
@@ -19,6 +19,12 @@ from .triangulation import (
 )
 
 METHODS = ("auto", "ray-ray", "midpoint", "ray-plane")
+_NPZ_FIELDS = ("points", "normals", "colors", "mask", "confidence", "camera_matrix")
+_NPZ_FIELDS += ("camera_distortion", "camera_size")
+
+
+class RangeMapError(ValueError):
+    """A range-map file that cannot be read."""
 
 
 @dataclass
@@ -31,7 +37,9 @@ class RangeMap:
         colors: ``H×W×3`` uint8 (grey texture from the white frame, or black).
         mask: ``H×W`` bool.
         confidence: ``H×W`` float32 decoder confidence (0 where invalid).
-        fx: the camera focal length (px), used to size the pixel footprint for meshing.
+        camera: the camera model that made the map (K, distortion, size): meshing sizes the
+            pixel footprint from its focal length, projective association and volumetric
+            fusion project into it.
         sigma: ``H×W`` float32 standard deviation of each point along its camera ray, mm,
             propagated from the decoder's predicted σ of the projector coordinates (NaN where
             invalid or unknown).
@@ -43,9 +51,22 @@ class RangeMap:
     colors: np.ndarray
     mask: np.ndarray
     confidence: np.ndarray
-    fx: float
+    camera: Device
     sigma: np.ndarray | None = None
     rejected: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        h, w = self.mask.shape
+        if self.points.shape != (h, w, 3) or self.camera.size != (w, h):
+            raise ValueError(
+                f"range map of {w}x{h} pixels does not match its arrays {self.points.shape} "
+                f"or its camera of {self.camera.width}x{self.camera.height}"
+            )
+
+    @property
+    def fx(self) -> float:
+        """The camera focal length, px."""
+        return self.camera.fx
 
     @property
     def depth(self) -> np.ndarray:
@@ -114,7 +135,72 @@ class RangeMap:
             colors = np.zeros(points.shape, np.uint8)
         confidence = np.where(mask, corr.confidence, 0).astype(np.float32)
         normals = grid_normals(points, mask, rig.camera.fx, max_edge_ratio)
-        return cls(points, normals, colors, mask, confidence, rig.camera.fx, sigma, rejected)
+        return cls(points, normals, colors, mask, confidence, rig.camera, sigma, rejected)
+
+    def save_npz(self, path: str | Path) -> None:
+        """The organised map as ``.npz`` (written to a temporary file, then renamed): ``points``
+        (float32, mm), ``normals``, ``colors``, ``mask``, ``confidence``, ``sigma``,
+        ``rejected``, and the camera's ``camera_matrix`` (3×3), ``camera_distortion`` (5),
+        ``camera_size`` (width, height)."""
+        path = Path(path)
+        arrays = {
+            "format": np.array("slscan-rangemap-1"),
+            "points": self.points.astype(np.float32),
+            "normals": self.normals.astype(np.float32),
+            "colors": self.colors,
+            "mask": self.mask,
+            "confidence": self.confidence.astype(np.float32),
+            "camera_matrix": self.camera.K,
+            "camera_distortion": self.camera.dist,
+            "camera_size": np.array(self.camera.size),
+        }
+        if self.sigma is not None:
+            arrays["sigma"] = self.sigma.astype(np.float32)
+        if self.rejected is not None:
+            arrays["rejected"] = self.rejected
+        tmp = path.with_name(path.name + ".part")
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+        tmp.replace(path)
+
+    @classmethod
+    def load_npz(cls, path: str | Path) -> RangeMap:
+        """Read a map written by :meth:`save_npz`.
+
+        Raises:
+            RangeMapError: the file is missing, not an npz, or lacks a field.
+        """
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise RangeMapError(f"range map not found: {path}") from None
+        except (OSError, ValueError) as exc:
+            raise RangeMapError(f"{path} is not a range-map .npz ({exc})") from None
+        missing = [k for k in _NPZ_FIELDS if k not in data]
+        if missing:
+            raise RangeMapError(
+                f"{path} is not a slscan range map: missing {', '.join(missing)} (write one "
+                "with `slscan reconstruct CAPTURE --out scan.npz`)"
+            )
+        size = tuple(int(x) for x in data["camera_size"])
+        camera = Device(data["camera_matrix"], data["camera_distortion"], size)
+        mask = data["mask"].astype(bool)
+        points = np.where(mask[..., None], data["points"].astype(np.float64), np.nan)
+        try:
+            return cls(
+                points,
+                data["normals"].astype(np.float64),
+                data["colors"].astype(np.uint8),
+                mask,
+                data["confidence"].astype(np.float32),
+                camera,
+                data.get("sigma"),
+                data["rejected"].astype(bool) if "rejected" in data else None,
+            )
+        except ValueError as exc:
+            raise RangeMapError(f"{path}: {exc}") from None
 
     def _sigma_scalar(self) -> dict[str, np.ndarray]:
         if self.sigma is None:

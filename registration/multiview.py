@@ -1,0 +1,410 @@
+"""Multi-view registration: every scan of an object into one frame.
+
+1. Candidate pairs: every pair (or those overlapping under the initial poses).
+2. Each edge registered (RANSAC on FPFH without a guess, then ICP) and *judged*: an edge
+   is kept only if its overlap is large enough, its inlier RMSE is in line with the good
+   edges', and it agrees with the poses implied by the other kept edges (a loop check).
+   Open3D's pose graph keeps wrong edges; here they are rejected and reported.
+3. Initial absolute poses from the maximum-overlap spanning tree of the kept edges.
+4. All poses refined together: simultaneous multi-view point-to-plane over every kept edge
+   (Benjemaa & Schmitt; Pulli's "align to all"), anchored to one scan.
+
+Strategies for the comparison table: ``pose-graph`` (steps 1–3, then least squares over the
+kept edges' relative poses weighted by their information matrices, which spreads the loop
+errors), ``simultaneous`` (steps 1–4), ``spanning-tree`` (steps 1–3: chained pairwise
+results) and ``anchor`` (every scan registered to the anchor alone, the classic "all to
+one").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from .coarse import CoarseFeatures, coarse_features
+from .icp import ICPOptions, PreparedTarget, prepare_target
+from .pairwise import register_pair
+from .pointcloud import PointCloud, RegistrationError, voxel_downsample
+from .result import RegistrationResult
+from .transforms import apply, invert, point_rmse, twist_to_transform
+
+STRATEGIES = ("pose-graph", "simultaneous", "spanning-tree", "anchor")
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass
+class Edge:
+    """A registered pair: ``transformation`` carries scan ``source``'s points into scan
+    ``target``'s frame. ``kept`` and ``reason`` say whether multi-view used it and why not;
+    ``residual`` is the median point-to-plane distance between the two scans at the final
+    poses (over their overlap), ``overlap`` the fraction of the source within the final gate."""
+
+    source: int
+    target: int
+    result: RegistrationResult
+    kept: bool = True
+    reason: str = ""
+    residual: float = float("nan")
+    overlap: float = float("nan")
+
+    @property
+    def transformation(self) -> np.ndarray:
+        return self.result.transformation
+
+
+@dataclass
+class MultiviewResult:
+    """``poses[i]`` carries scan ``i`` into the anchor's frame; ``edges`` every pair tried."""
+
+    poses: list[np.ndarray]
+    edges: list[Edge]
+    anchor: int
+    iterations: int = 0
+    unconnected: list[int] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class MultiviewOptions:
+    """Options of :func:`register_all`.
+
+    Attributes:
+        strategy: see :data:`STRATEGIES`.
+        min_overlap: an edge whose ICP fitness is below this is not an overlap.
+        rmse_factor: an edge whose inlier RMSE exceeds this many times the median of the
+            edges with good overlap is wrong.
+        loop_tolerance: an edge that disagrees with the spanning-tree poses by more than this
+            many point spacings (RMS over its source points) is wrong.
+        iterations: joint refinement iterations.
+        gates: the joint refinement's distance gates, multiples of the spacing.
+        samples: points per scan in the joint refinement.
+        icp: the pairwise registration of every edge.
+    """
+
+    strategy: str = "pose-graph"
+    min_overlap: float = 0.25
+    rmse_factor: float = 2.0
+    loop_tolerance: float = 6.0
+    iterations: int = 12
+    gates: tuple[float, ...] = (4.0, 3.0)
+    samples: int = 3000
+    # More points per edge than pairwise ICP's default: edge precision is what the graph
+    # spreads (mean pose error on the bunny 0.21 → 0.19 mm for 5000 instead of 2000).
+    icp: ICPOptions = field(default_factory=lambda: ICPOptions(samples=5000))
+
+    def __post_init__(self) -> None:
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {self.strategy!r}; use one of {STRATEGIES}")
+
+
+def register_all(
+    clouds: list[PointCloud],
+    init: list[np.ndarray] | None = None,
+    anchor: int = 0,
+    options: MultiviewOptions | None = None,
+    progress: Progress | None = None,
+) -> MultiviewResult:
+    """Register every scan into the frame of scan ``anchor``.
+
+    Args:
+        init: initial poses (one 4×4 per scan, into any common frame), e.g. turntable angles
+            or a previous result; pairs then start ICP from them instead of RANSAC.
+
+    Raises:
+        RegistrationError: fewer than two scans, or a scan that overlaps no other (named).
+    """
+    o = options or MultiviewOptions()
+    n = len(clouds)
+    if n < 2:
+        raise RegistrationError("multi-view registration needs at least two scans")
+    if not 0 <= anchor < n:
+        raise RegistrationError(f"anchor {anchor} is not one of the {n} scans")
+    spacing = float(np.median([c.spacing for c in clouds]))
+    prepared = [prepare_target(c, o.icp) for c in clouds]
+    feats: list[CoarseFeatures] | None = None
+    if init is None:
+        feats = []
+        for i, c in enumerate(clouds):
+            feats.append(coarse_features(c))
+            if progress:
+                progress("describe", i + 1, n)
+    if o.strategy == "anchor":
+        pairs = [(i, anchor) for i in range(n) if i != anchor]
+    else:
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    edges = []
+    for k, (i, j) in enumerate(pairs):
+        edge = _register_edge(clouds, prepared, feats, init, i, j, o)
+        if edge is not None:
+            edges.append(edge)
+        if progress:
+            progress("register pairs", k + 1, len(pairs))
+    _judge_edges(edges, o)
+    poses, unconnected = _spanning_tree_poses(n, edges, anchor)
+    _loop_check(clouds, edges, poses, spacing, o)
+    poses, unconnected = _spanning_tree_poses(n, edges, anchor)
+    if unconnected:
+        names = ", ".join(clouds[i].name for i in unconnected)
+        raise RegistrationError(
+            f"no reliable overlap links {names} to {clouds[anchor].name}: the scans do not "
+            "overlap enough (each needs a partner covering a quarter of it)"
+        )
+    iterations = 0
+    if o.strategy == "pose-graph":
+        poses, iterations = optimise_pose_graph(edges, poses, anchor)
+    if o.strategy == "simultaneous":
+        poses, iterations = refine_jointly(clouds, prepared, edges, poses, anchor, o, progress)
+    _edge_residuals(clouds, prepared, edges, poses, o)
+    return MultiviewResult(poses, edges, anchor, iterations, unconnected)
+
+
+def _register_edge(
+    clouds: list[PointCloud],
+    prepared: list[PreparedTarget],
+    feats: list[CoarseFeatures] | None,
+    init: list[np.ndarray] | None,
+    i: int,
+    j: int,
+    o: MultiviewOptions,
+) -> Edge | None:
+    try:
+        if init is not None:
+            start = invert(init[j]) @ init[i]
+            result = register_pair(clouds[i], clouds[j], start, None, o.icp,
+                                   prepared_target=prepared[j])  # fmt: skip
+        else:
+            assert feats is not None
+            result = register_pair(clouds[i], clouds[j], None, "ransac", o.icp, feats[i],
+                                   feats[j], prepared[j], seed=i * 1000 + j)  # fmt: skip
+    except RegistrationError as exc:
+        result = RegistrationResult(np.eye(4), 0.0, np.inf, 0, 0, "failed", np.zeros((6, 6)))
+        return Edge(i, j, result, kept=False, reason=str(exc))
+    return Edge(i, j, result)
+
+
+def _judge_edges(edges: list[Edge], o: MultiviewOptions) -> None:
+    """Reject edges with too little overlap, or with an inlier RMSE far above the good ones'."""
+    for e in edges:
+        if e.kept and e.result.fitness < o.min_overlap:
+            e.kept, e.reason = False, f"overlap {e.result.fitness:.2f} < {o.min_overlap}"
+    good = [e.result.point_to_plane_rmse for e in edges if e.kept and e.result.fitness >= 0.5]
+    if not good:
+        good = [e.result.point_to_plane_rmse for e in edges if e.kept]
+    if not good:
+        return
+    limit = o.rmse_factor * float(np.median(good))
+    for e in edges:
+        rmse = e.result.point_to_plane_rmse
+        if e.kept and not rmse <= limit:
+            e.kept = False
+            e.reason = f"point-to-plane RMSE {rmse:.3g} > {limit:.3g} ({o.rmse_factor}× median)"
+
+
+def _spanning_tree_poses(
+    n: int, edges: list[Edge], anchor: int
+) -> tuple[list[np.ndarray], list[int]]:
+    """Poses by chaining kept edges along the maximum-overlap spanning tree (Prim)."""
+    poses: list[np.ndarray | None] = [None] * n
+    poses[anchor] = np.eye(4)
+    kept = sorted((e for e in edges if e.kept), key=lambda e: -e.result.fitness)
+    grown = True
+    while grown:
+        grown = False
+        for e in kept:
+            a, b = e.source, e.target
+            if poses[b] is not None and poses[a] is None:
+                poses[a] = poses[b] @ e.transformation
+            elif poses[a] is not None and poses[b] is None:
+                poses[b] = poses[a] @ invert(e.transformation)
+            else:
+                continue
+            grown = True
+            break
+    unconnected = [i for i in range(n) if poses[i] is None]
+    return [np.eye(4) if p is None else p for p in poses], unconnected
+
+
+def _loop_check(
+    clouds: list[PointCloud],
+    edges: list[Edge],
+    poses: list[np.ndarray],
+    spacing: float,
+    o: MultiviewOptions,
+) -> None:
+    """Reject kept edges that disagree with the spanning-tree poses."""
+    for e in edges:
+        if not e.kept:
+            continue
+        implied = invert(poses[e.target]) @ poses[e.source]
+        pts = voxel_downsample(clouds[e.source], 5 * clouds[e.source].spacing).points
+        err = point_rmse(pts, implied, e.transformation)
+        if err > o.loop_tolerance * spacing:
+            e.kept = False
+            e.reason = f"disagrees with the other edges by {err:.3g} (RMS over its points)"
+
+
+def _edge_error(T_i: np.ndarray, T_j: np.ndarray, e: Edge) -> np.ndarray:
+    """The 6-vector (rotation vector, translation) of the disagreement between the poses and
+    the edge's measured transform, as a motion of the target frame about the edge's centre."""
+    M = (invert(T_j) @ T_i) @ invert(e.transformation)
+    c = e.result.center
+    R = M[:3, :3]
+    t = M[:3, 3] + R @ c - c
+    return np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])
+
+
+def optimise_pose_graph(
+    edges: list[Edge], poses: list[np.ndarray], anchor: int, iterations: int = 10
+) -> tuple[list[np.ndarray], int]:
+    """Least squares over the kept edges: Σ eᵀ Λ e, with e the disagreement of each edge
+    (:func:`_edge_error`) and Λ its point-to-plane information over its residual variance;
+    Gauss–Newton on left perturbations of every pose but the anchor's."""
+    n = len(poses)
+    kept = [e for e in edges if e.kept]
+    free = [i for i in range(n) if i != anchor]
+    slot = {i: k for k, i in enumerate(free)}
+    sqrt_info = []
+    for e in kept:
+        var = max(e.result.point_to_plane_rmse, 1e-9) ** 2
+        L = np.linalg.cholesky(e.result.information / var + 1e-9 * np.eye(6))
+        sqrt_info.append(L.T)
+    poses = [T.copy() for T in poses]
+    h = 1e-6
+    done = 0
+    for done in range(1, iterations + 1):  # noqa: B007 (the count is returned)
+        A = np.zeros((6 * len(free), 6 * len(free)))
+        b = np.zeros(6 * len(free))
+        for e, W in zip(kept, sqrt_info, strict=True):
+            r0 = W @ _edge_error(poses[e.source], poses[e.target], e)
+            blocks = {}
+            for node in (e.source, e.target):
+                if node == anchor:
+                    continue
+                J = np.zeros((6, 6))
+                for k in range(6):
+                    xi = np.zeros(6)
+                    xi[k] = h
+                    moved = [poses[e.source], poses[e.target]]
+                    which = 0 if node == e.source else 1
+                    moved[which] = twist_to_transform(xi) @ moved[which]
+                    J[:, k] = (W @ _edge_error(moved[0], moved[1], e) - r0) / h
+                blocks[slot[node]] = J
+            for a, Ja in blocks.items():
+                b[6 * a : 6 * a + 6] -= Ja.T @ r0
+                for c, Jc in blocks.items():
+                    A[6 * a : 6 * a + 6, 6 * c : 6 * c + 6] += Ja.T @ Jc
+        try:
+            x = np.linalg.solve(A + 1e-12 * np.trace(A) * np.eye(len(A)), b)
+        except np.linalg.LinAlgError:
+            x = np.linalg.lstsq(A, b, rcond=None)[0]
+        for i in free:
+            k = slot[i]
+            poses[i] = twist_to_transform(x[6 * k : 6 * k + 6]) @ poses[i]
+        if np.abs(x).max() < 1e-10:
+            break
+    return poses, done
+
+
+def refine_jointly(
+    clouds: list[PointCloud],
+    prepared: list[PreparedTarget],
+    edges: list[Edge],
+    poses: list[np.ndarray],
+    anchor: int,
+    o: MultiviewOptions,
+    progress: Progress | None = None,
+) -> tuple[list[np.ndarray], int]:
+    """Simultaneous point-to-plane refinement of all poses over the kept edges.
+
+    Each iteration matches, for every kept edge in both directions, a sample of one scan's
+    points (at its current pose) to the other scan's closest points, and solves one linear
+    least-squares problem for a small motion of every scan but the anchor: the residual
+    n·(pᵢ − qⱼ) is linear in both scans' motions.
+    """
+    n = len(clouds)
+    rng = np.random.default_rng(0)
+    samples = []
+    for p in prepared:
+        pts, nrm = p.cloud.points, p.cloud.normals
+        pick = rng.choice(len(pts), min(o.samples, len(pts)), replace=False)
+        samples.append((pts[pick], nrm[pick]))
+    trees = [cKDTree(p.cloud.points) for p in prepared]
+    spacing = float(np.median([p.spacing for p in prepared]))
+    poses = [T.copy() for T in poses]
+    links = [(e.source, e.target) for e in edges if e.kept]
+    links += [(b, a) for a, b in links]
+    it = 0
+    total = o.iterations
+    for stage, g in enumerate(o.gates):
+        gate = g * spacing
+        per_stage = total // len(o.gates) + (1 if stage < total % len(o.gates) else 0)
+        for _ in range(per_stage):
+            it += 1
+            A = np.zeros((6 * n, 6 * n))
+            b = np.zeros(6 * n)
+            for a, c in links:
+                pa, _ = samples[a]
+                pw = apply(poses[a], pa)  # world
+                local = apply(invert(poses[c]), pw)
+                d, idx = trees[c].query(local, distance_upper_bound=gate)
+                ok = np.isfinite(d)
+                if ok.sum() < 6:
+                    continue
+                qn = prepared[c].cloud.normals[idx[ok]]
+                q = prepared[c].cloud.points[idx[ok]]
+                qw = apply(poses[c], q)
+                nw = qn @ poses[c][:3, :3].T
+                p = pw[ok]
+                r = np.einsum("ij,ij->i", p - qw, nw)
+                # Huber weights at one spacing.
+                w = np.minimum(1.0, spacing / np.maximum(np.abs(r), 1e-12))
+                Ja = np.concatenate([np.cross(p, nw), nw], axis=1)
+                Jc = -np.concatenate([np.cross(qw, nw), nw], axis=1)
+                for (x, Jx), (y, Jy) in (
+                    ((a, Ja), (a, Ja)),
+                    ((a, Ja), (c, Jc)),
+                    ((c, Jc), (a, Ja)),
+                    ((c, Jc), (c, Jc)),
+                ):
+                    A[6 * x : 6 * x + 6, 6 * y : 6 * y + 6] += Jx.T @ (Jy * w[:, None])
+                b[6 * a : 6 * a + 6] -= Ja.T @ (w * r)
+                b[6 * c : 6 * c + 6] -= Jc.T @ (w * r)
+            free = [i for i in range(n) if i != anchor]
+            idx6 = np.concatenate([np.arange(6 * i, 6 * i + 6) for i in free])
+            As = A[np.ix_(idx6, idx6)]
+            try:
+                x = np.linalg.solve(As + 1e-9 * np.trace(As) / len(As) * np.eye(len(As)),
+                                    b[idx6])  # fmt: skip
+            except np.linalg.LinAlgError:
+                x = np.linalg.lstsq(As, b[idx6], rcond=None)[0]
+            for k, i in enumerate(free):
+                poses[i] = twist_to_transform(x[6 * k : 6 * k + 6]) @ poses[i]
+            if progress:
+                progress("refine all poses", it, total)
+    return poses, it
+
+
+def _edge_residuals(
+    clouds: list[PointCloud],
+    prepared: list[PreparedTarget],
+    edges: list[Edge],
+    poses: list[np.ndarray],
+    o: MultiviewOptions,
+) -> None:
+    """Median point-to-plane distance and overlap of every edge at the final poses."""
+    for e in edges:
+        src = prepared[e.source].cloud
+        tgt = prepared[e.target].cloud
+        rel = invert(poses[e.target]) @ poses[e.source]
+        gate = o.gates[-1] * prepared[e.target].spacing
+        d, idx = cKDTree(tgt.points).query(apply(rel, src.points), distance_upper_bound=gate)
+        ok = np.isfinite(d)
+        e.overlap = float(ok.mean())
+        if ok.sum():
+            r = np.einsum(
+                "ij,ij->i", apply(rel, src.points[ok]) - tgt.points[idx[ok]], tgt.normals[idx[ok]]
+            )
+            e.residual = float(np.median(np.abs(r)))

@@ -1,0 +1,44 @@
+"""Pairwise registration: coarse (optional) then ICP, the one call most users want."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .coarse import COARSE_METHODS, CoarseFeatures, coarse_features, pca_align, ransac
+from .icp import ICPOptions, PreparedTarget, icp, prepare_target
+from .pointcloud import PointCloud
+from .result import RegistrationResult
+
+
+def register_pair(
+    source: PointCloud,
+    target: PointCloud,
+    init: np.ndarray | None = None,
+    coarse: str | None = None,
+    options: ICPOptions | None = None,
+    source_features: CoarseFeatures | None = None,
+    target_features: CoarseFeatures | None = None,
+    prepared_target: PreparedTarget | None = None,
+    seed: int = 0,
+) -> RegistrationResult:
+    """Align ``source`` to ``target``.
+
+    Args:
+        init: initial 4×4 guess; with ``coarse`` None it is where ICP starts.
+        coarse: ``ransac`` (FPFH matches; needs no guess) or ``pca``, run first and always
+            followed by ICP; None to start ICP from ``init`` (identity by default).
+        source_features, target_features: precomputed :func:`coarse_features` (multi-view
+            registration computes them once per scan).
+        prepared_target: a target already prepared for ICP with the same options.
+    """
+    options = options or ICPOptions()
+    start = np.eye(4) if init is None else np.asarray(init, float)
+    if coarse is not None:
+        if coarse not in COARSE_METHODS:
+            raise ValueError(f"unknown coarse method {coarse!r}; use one of {COARSE_METHODS}")
+        fs = source_features or coarse_features(source)
+        ft = target_features or coarse_features(target)
+        found = ransac(fs, ft, seed=seed) if coarse == "ransac" else pca_align(fs, ft)
+        start = found.transformation
+    tgt = prepared_target or prepare_target(target, options)
+    return icp(source, tgt, start, options)

@@ -1,0 +1,172 @@
+"""Rigid transforms as 4×4 matrices, and the closed-form fits of one point set to another.
+
+A transform ``T`` carries points ``p`` (N×3, any length unit) to ``T[:3, :3] @ p + T[:3, 3]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The 4×4 matrix of rotation ``R`` (3×3) and translation ``t`` (3)."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.ravel(t)
+    return T
+
+
+def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``points`` (N×3) carried by ``T``."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def rotate(T: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """Directions (normals, N×3) carried by ``T``'s rotation."""
+    return vectors @ T[:3, :3].T
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid transform."""
+    R = T[:3, :3]
+    return make_transform(R.T, -R.T @ T[:3, 3])
+
+
+def rotation_from_vector(omega: np.ndarray) -> np.ndarray:
+    """Rodrigues: the rotation by ``|omega|`` radians about ``omega``'s direction."""
+    theta = float(np.linalg.norm(omega))
+    if theta < 1e-12:
+        K = _skew(omega)
+        return np.eye(3) + K
+    k = omega / theta
+    K = _skew(k)
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
+
+
+def twist_to_transform(xi: np.ndarray) -> np.ndarray:
+    """A 6-vector ``(omega, t)`` (radians, length) to a transform: rotation by Rodrigues, then
+    translation — the update of the linearised solvers."""
+    return make_transform(rotation_from_vector(xi[:3]), xi[3:])
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=float)
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle of a rotation matrix, radians."""
+    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+
+
+def fit_rigid(
+    source: np.ndarray,
+    target: np.ndarray,
+    weights: np.ndarray | None = None,
+    with_scale: bool = False,
+) -> tuple[np.ndarray, float]:
+    """Least-squares rigid (or similarity) transform carrying ``source`` onto ``target``.
+
+    Kabsch/Umeyama by SVD of the weighted cross-covariance, with the reflection case fixed.
+
+    Args:
+        source, target: N×3 matched points (N ≥ 3, not collinear).
+        weights: N non-negative weights (default all 1).
+        with_scale: also estimate a uniform scale ``s`` (Umeyama 1991); the transform then
+            carries ``p`` to ``s R p + t`` and ``T[:3, :3]`` holds ``s R``.
+
+    Returns:
+        ``(T, s)``: the 4×4 transform and the scale (1 without ``with_scale``).
+    """
+    w = np.ones(len(source)) if weights is None else np.asarray(weights, float)
+    wsum = w.sum()
+    if wsum <= 0:
+        raise ValueError("fit_rigid: the weights sum to zero")
+    mu_s = w @ source / wsum
+    mu_t = w @ target / wsum
+    S = source - mu_s
+    D = target - mu_t
+    H = (S * w[:, None]).T @ D / wsum
+    U, sig, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    E = np.diag([1.0, 1.0, d])
+    R = Vt.T @ E @ U.T
+    s = 1.0
+    if with_scale:
+        var_s = float(w @ np.sum(S * S, axis=1) / wsum)
+        s = float(np.sum(sig * np.diag(E)) / var_s)
+    return make_transform(s * R, mu_t - s * R @ mu_s), s
+
+
+def fit_rigid_horn(
+    source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """Horn's closed-form absolute orientation by unit quaternions (1987): the rotation is the
+    eigenvector of the largest eigenvalue of a 4×4 symmetric matrix. Same optimum as
+    :func:`fit_rigid`; kept as an independent solver."""
+    w = np.ones(len(source)) if weights is None else np.asarray(weights, float)
+    wsum = w.sum()
+    mu_s = w @ source / wsum
+    mu_t = w @ target / wsum
+    M = ((source - mu_s) * w[:, None]).T @ (target - mu_t)
+    (Sxx, Sxy, Sxz), (Syx, Syy, Syz), (Szx, Szy, Szz) = M
+    N = np.array(
+        [
+            [Sxx + Syy + Szz, Syz - Szy, Szx - Sxz, Sxy - Syx],
+            [Syz - Szy, Sxx - Syy - Szz, Sxy + Syx, Szx + Sxz],
+            [Szx - Sxz, Sxy + Syx, -Sxx + Syy - Szz, Syz + Szy],
+            [Sxy - Syx, Szx + Sxz, Syz + Szy, -Sxx - Syy + Szz],
+        ]
+    )
+    _, vecs = np.linalg.eigh(N)
+    q0, qx, qy, qz = vecs[:, -1]
+    R = np.array(
+        [
+            [
+                q0 * q0 + qx * qx - qy * qy - qz * qz,
+                2 * (qx * qy - q0 * qz),
+                2 * (qx * qz + q0 * qy),
+            ],
+            [
+                2 * (qy * qx + q0 * qz),
+                q0 * q0 - qx * qx + qy * qy - qz * qz,
+                2 * (qy * qz - q0 * qx),
+            ],
+            [
+                2 * (qz * qx - q0 * qy),
+                2 * (qz * qy + q0 * qx),
+                q0 * q0 - qx * qx - qy * qy + qz * qz,
+            ],
+        ]
+    )
+    return make_transform(R, mu_t - R @ mu_s)
+
+
+def fit_rigid_batch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Kabsch for many small problems at once: ``source``, ``target`` B×k×3 → B×4×4."""
+    mu_s = source.mean(axis=1, keepdims=True)
+    mu_t = target.mean(axis=1, keepdims=True)
+    H = np.einsum("bki,bkj->bij", source - mu_s, target - mu_t)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", Vt, U)))
+    d[d == 0] = 1.0
+    Vt[:, 2, :] *= d[:, None]
+    R = np.einsum("bji,bkj->bik", Vt, U)
+    T = np.zeros((len(source), 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = mu_t[:, 0] - np.einsum("bij,bj->bi", R, mu_s[:, 0])
+    T[:, 3, 3] = 1
+    return T
+
+
+def random_rotation(rng: np.random.Generator, angle: float) -> np.ndarray:
+    """A rotation by ``angle`` radians about a uniformly random axis."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return rotation_from_vector(axis * angle)
+
+
+def point_rmse(points: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """RMS distance between ``points`` carried by ``T_a`` and by ``T_b`` — the pose error
+    measure of the benchmarks (independent of where the origin is)."""
+    d = apply(T_a, points) - apply(T_b, points)
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
