@@ -12,6 +12,7 @@ import cv2
 from ..acquisition.capture_folder import LAYOUTS, CaptureError, open_capture
 from ..decode import CODECS, Codec, CodecError, make_codec
 from ..decode.frames import FrameError
+from ..registration.pointcloud import RegistrationError
 from ..simulate.radiometry import ProjectorResponse, SensorModel
 from ..simulate.renderer import RenderSettings
 from ..simulate.scene import Scene, SceneError
@@ -34,6 +35,7 @@ USER_ERRORS = (
     SceneError,
     PlyError,
     RangeMapError,
+    RegistrationError,
     TriangulationError,
     ValueError,
     FileNotFoundError,
@@ -314,10 +316,58 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         return
     scene = Scene.load(args.scene)
     codec = _make_codec(args.codec, args, rig.projector.size)
+    motions = _view_motions(args, scene)
+    if motions is not None:
+        from .jobs import simulate_views
+
+        folders = simulate_views(
+            scene, rig, codec, args.out, motions, settings, show_progress=True, resume=args.resume
+        )
+        print(
+            f"wrote {len(folders)} views under {args.out} ({codec.frame_count} frames each, "
+            "ground truth with each view's pose; true_poses.json)"
+        )
+        return
     out = simulate_capture(
         scene, rig, codec, args.out, settings, show_progress=True, resume=args.resume
     )
     print(f"wrote capture {out} ({codec.frame_count} frames, ground truth, rig)")
+
+
+def _view_motions(args: argparse.Namespace, scene: Scene):
+    """The object motions of a multi-view simulation, or None for one view."""
+    import numpy as np
+
+    from ..simulate.views import parse_axis, turntable_motions
+
+    if args.view_poses is not None:
+        from ..registration.poses import load_poses
+        from ..simulate.views import view_pose
+
+        if args.turntable is not None:
+            raise ValueError("give --turntable or --view-poses, not both")
+        poses = load_poses(args.view_poses)
+        # A pose carries the view into the common frame; its motion is the inverse.
+        return [view_pose(T) for T in poses.values()]
+    if args.turntable is None:
+        if args.views != 1:
+            raise ValueError("--views N needs --turntable AXIS (or give --view-poses FILE)")
+        return None
+    if args.views < 2:
+        raise ValueError(f"--views must be at least 2 for a turntable, got {args.views}")
+    axis = parse_axis(args.turntable)
+    if args.turntable_center is not None:
+        try:
+            center = np.asarray([float(x) for x in args.turntable_center.split(",")])
+        except ValueError:
+            center = np.zeros(0)
+        if center.shape != (3,):
+            raise ValueError(
+                f"--turntable-center must be X,Y,Z in mm, got {args.turntable_center!r}"
+            )
+    else:
+        center = scene.center()
+    return turntable_motions(args.views, axis, center)
 
 
 def _read(args: argparse.Namespace):
@@ -456,6 +506,53 @@ def cmd_calibrate_response(args: argparse.Namespace) -> None:
     print(f"wrote {rig_path} (projector_gamma, projector_response)")
 
 
+def cmd_register(args: argparse.Namespace) -> None:
+    from ..registration.icp import ICPOptions
+    from .progress import progress_bar
+    from .register import register_scans
+
+    icp_options = ICPOptions(
+        metric=args.method,
+        selection=args.selection,
+        matching=args.matching,
+        samples=args.samples if args.samples is not None else 5000,
+        voxel=args.voxel,
+    )
+    bars: dict[str, object] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        if stage not in bars:
+            bars[stage] = progress_bar(stage)
+        bars[stage](done, total)  # type: ignore[operator]
+
+    outcome = register_scans(
+        args.scans,
+        args.out,
+        init=args.init,
+        pairs=args.pairs,
+        anchor=args.anchor,
+        icp_options=icp_options,
+        strategy=args.strategy,
+        meshlab=not args.no_meshlab,
+        progress=progress,
+    )
+    result = outcome.result
+    names = outcome.names
+    kept = [e for e in result.edges if e.kept]
+    print(f"{len(kept)} of {len(result.edges)} pairs kept as edges:")
+    for e in result.edges:
+        status = (
+            f"kept: overlap {e.overlap:.2f}, median residual {e.residual:.3g}"
+            if e.kept
+            else f"rejected: {e.reason}"
+        )
+        print(f"  {names[e.source]} -> {names[e.target]}: {status}")
+        if e.kept and e.result.unconstrained:
+            print(f"    warning: unconstrained {', '.join(e.result.unconstrained)}")
+    print(f"wrote {outcome.poses_path} (poses into the frame of {names[result.anchor]})", end="")
+    print(f" and {outcome.project_path}" if outcome.project_path else "")
+
+
 def _print_overall(errors) -> None:
     import numpy as np
 
@@ -535,6 +632,28 @@ def build_parser() -> argparse.ArgumentParser:
         help="with a ChArUco board: every other view shows only part of the board",
     )
     p.add_argument("--rig", help="rig file (default: the built-in rig)")
+    p.add_argument(
+        "--views",
+        type=int,
+        default=1,
+        help="with --turntable: N views, view k turned by k*360/N degrees (folders view_00 …)",
+    )
+    p.add_argument(
+        "--turntable",
+        metavar="AXIS",
+        help="turntable axis in the camera frame: x, y, z (signed, e.g. -y) or X,Y,Z",
+    )
+    p.add_argument(
+        "--turntable-center",
+        metavar="X,Y,Z",
+        help="a point on the turntable axis, mm (default: the scene's centre)",
+    )
+    p.add_argument(
+        "--view-poses",
+        metavar="POSES",
+        help="render one view per pose of this poses.json (each the view's pose into the "
+        "scene's frame, as slscan register writes them)",
+    )
     p.add_argument(
         "--codec",
         choices=sorted(PATTERN_FAMILIES),
@@ -700,6 +819,53 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_calibrate_response)
 
+    p = sub.add_parser(
+        "register",
+        help="align scans (PLY or range-map .npz) into one frame",
+        description="Align the scans of an object into the frame of one of them (the first "
+        "unless --anchor), with no initial guess needed: FPFH + RANSAC for every pair, ICP, "
+        "wrong pairs rejected, then all poses optimised together. Writes poses.json (file "
+        "name -> 4x4 row-major matrix into the common frame, plus every pair's overlap and "
+        "residual) and a MeshLab project beside it. Sizes follow the scans' point spacing, "
+        "so any length unit works.",
+    )
+    p.add_argument("scans", nargs="+", help="scan files (.ply, or .npz from slscan reconstruct)")
+    p.add_argument("--out", required=True, help="poses file to write (.json)")
+    p.add_argument("--init", help="initial poses (poses.json or a Stanford .conf): no RANSAC")
+    p.add_argument(
+        "--pairs",
+        help="initial poses from picked point pairs (JSON, at least 3 pairs per scan pair)",
+    )
+    p.add_argument("--anchor", help="file name of the scan whose frame is the common frame")
+    from ..registration.icp import METRICS
+    from ..registration.matching import MATCHINGS
+    from ..registration.multiview import STRATEGIES
+    from ..registration.sampling import SELECTIONS
+
+    p.add_argument(
+        "--method",
+        choices=METRICS,
+        default="plane-to-plane",
+        help="ICP metric (default plane-to-plane: generalised ICP)",
+    )
+    p.add_argument(
+        "--strategy",
+        choices=STRATEGIES,
+        default="pose-graph",
+        help="multi-view strategy (default pose-graph)",
+    )
+    p.add_argument("--selection", choices=SELECTIONS, default="subset", help="ICP point selection")
+    p.add_argument("--matching", choices=MATCHINGS, default="kdtree", help="ICP matching")
+    p.add_argument("--samples", type=int, help="ICP points per pair (default 5000)")
+    p.add_argument(
+        "--voxel",
+        type=float,
+        default=3.0,
+        help="downsampling voxel in point spacings (default 3)",
+    )
+    p.add_argument("--no-meshlab", action="store_true", help="do not write the .mlp project")
+    p.set_defaults(func=cmd_register)
+
     p = sub.add_parser("demo", help="synthetic scan of the built-in bunny scene, end to end")
     p.add_argument("--out", default="demo-out", help="output folder (default demo-out)")
     p.add_argument(
@@ -727,6 +893,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except USER_ERRORS as exc:
         print(f"slscan: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("\nslscan: error: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
+
+import numpy as np
 
 from ..acquisition.capture_folder import Capture, CaptureError, CaptureWriter, read_capture
 from ..decode import Codec, CodecError, Correspondence, make_codec
@@ -26,11 +29,13 @@ def simulate_capture(
     settings: RenderSettings | None = None,
     show_progress: bool = False,
     resume: bool = False,
+    pose: np.ndarray | None = None,
 ) -> Path:
     """Render ``codec``'s patterns through the virtual rig into a capture folder (frames, rig
     file, ground truth). With ``resume``, frames already in the folder are kept.
 
-    ``show_progress`` draws progress bars on stderr.
+    ``show_progress`` draws progress bars on stderr. ``pose`` is the view's pose stored in
+    the ground truth (4×4 camera → common frame; identity for a single view).
     """
     if codec.width != rig.projector.width or codec.height != rig.projector.height:
         raise CodecError(
@@ -61,7 +66,10 @@ def simulate_capture(
     )
     rig.save(out / RIG_FILE)
     writer.set_rig(RIG_FILE)
-    vr.ground_truth().save(out / GROUND_TRUTH_FILE)
+    gt = vr.ground_truth()
+    if pose is not None:
+        gt.pose = np.asarray(pose, float)
+    gt.save(out / GROUND_TRUTH_FILE)
     writer.set_ground_truth(GROUND_TRUTH_FILE)
     patterns = codec.patterns()
     todo = writer.missing_frames()
@@ -72,6 +80,41 @@ def simulate_capture(
             progress(n + 1, len(todo))
     writer.finish()
     return out
+
+
+def simulate_views(
+    scene: Scene,
+    rig: Rig,
+    codec: Codec,
+    out: str | Path,
+    motions: list[np.ndarray],
+    settings: RenderSettings | None = None,
+    show_progress: bool = False,
+    resume: bool = False,
+) -> list[Path]:
+    """One capture folder per view, ``out/view_00`` …: the scene's objects carried by each
+    motion (see :mod:`slscan.simulate.views`), each view's pose in its ground truth, and
+    ``out/true_poses.json`` (view name → pose, the answer registration should give)."""
+    from ..registration.poses import save_poses
+    from ..simulate.views import view_pose
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    folders = []
+    poses = {}
+    for k, motion in enumerate(motions):
+        name = f"view_{k:02d}"
+        if show_progress:
+            print(f"view {k + 1}/{len(motions)}", file=sys.stderr)
+        pose = view_pose(motion)
+        folders.append(
+            simulate_capture(
+                scene.moved(motion), rig, codec, out / name, settings, show_progress, resume, pose
+            )
+        )
+        poses[name] = pose
+    save_poses(out / "true_poses.json", poses, "view_00", {"source": "slscan simulate"})
+    return folders
 
 
 def codec_for(capture: Capture) -> Codec:

@@ -64,6 +64,8 @@ class ICPOptions:
             ``tolerance`` relative to itself (or came back to its value of two iterations
             before: the correspondences flip between two sets).
         seed: for random selection.
+        workers: threads for the closest-point queries (−1: all cores). The result does not
+            depend on it.
     """
 
     metric: str = "plane-to-plane"
@@ -89,6 +91,7 @@ class ICPOptions:
     sparse_p: float = 0.5
     color_weight: float = 0.1
     seed: int = 0
+    workers: int = 1
 
     def __post_init__(self) -> None:
         for name, value, allowed in (
@@ -134,7 +137,7 @@ def prepare_target(target: PointCloud, options: ICPOptions) -> PreparedTarget:
     else:
         cloud = voxel_downsample(target, options.voxel * spacing).with_normals()
     cloud.require(10, "a registration target after downsampling")
-    prepared = PreparedTarget(cloud, Matcher(cloud, options.matching), spacing)
+    prepared = PreparedTarget(cloud, Matcher(cloud, options.matching, options.workers), spacing)
     if options.matching == "projective" and cloud.grid is not None:
         # The cloud holds the grid's valid pixels in row-major order (PointCloud.from_rangemap).
         lookup = np.full(cloud.grid.mask.size, -1)
@@ -160,12 +163,16 @@ def prepare_source(source: PointCloud, options: ICPOptions, spacing: float) -> P
 
 
 def icp(
-    source: PointCloud,
+    source: PointCloud | PreparedTarget,
     target: PointCloud | PreparedTarget,
     init: np.ndarray | None = None,
     options: ICPOptions | None = None,
 ) -> RegistrationResult:
     """Align ``source`` to ``target`` starting from ``init`` (4×4, default identity).
+
+    Either may be given prepared (:func:`prepare_target` with the same options, as
+    multi-view registration does once per scan); a prepared source's downsampled cloud is
+    used as it is.
 
     Raises:
         RegistrationError: clouds too small, or no correspondences at the first gate (the
@@ -174,7 +181,10 @@ def icp(
     options = options or ICPOptions()
     prepared = target if isinstance(target, PreparedTarget) else prepare_target(target, options)
     spacing = prepared.spacing
-    src = prepare_source(source, options, spacing)
+    if isinstance(source, PreparedTarget):
+        src = source.cloud
+    else:
+        src = prepare_source(source, options, spacing)
     return _run(src, prepared, np.eye(4) if init is None else np.asarray(init, float), options)
 
 
@@ -535,12 +545,10 @@ def _result(
     src_cov: np.ndarray | None,
     neighbours: np.ndarray | None,
 ) -> RegistrationResult:
-    """Fitness, residual and information at the final pose over all matched source points
-    (the random subset only chose what to solve on)."""
+    """Fitness, residual and information at the final pose over all the (downsampled) source
+    points: the selection only chose what to solve on."""
     gate = o.gates[-1] * tgt.spacing
-    sel = (
-        np.arange(len(src)) if o.selection == "random" else select(src, o.selection, o.samples, rng)
-    )
+    sel = np.arange(len(src))
     p = apply(T, src.points[sel])
     n_s = None if src.normals is None else rotate(T, src.normals[sel])
     m = tgt.matcher.match(p, n_s, gate)

@@ -36,11 +36,12 @@ class Matches:
 class Matcher:
     """A target prepared once (k-d tree, or its organised grid) for many queries."""
 
-    def __init__(self, target: PointCloud, method: str = "kdtree") -> None:
+    def __init__(self, target: PointCloud, method: str = "kdtree", workers: int = 1) -> None:
         if method not in MATCHINGS:
             raise ValueError(f"unknown matching {method!r}; use one of {MATCHINGS}")
         self.target = target
         self.method = method
+        self.workers = workers
         self.tree: cKDTree | None = None
         self.grid: OrganisedGrid | None = None
         if method == "projective":
@@ -64,7 +65,7 @@ class Matcher:
 
     def _closest(self, points: np.ndarray, max_distance: float) -> Matches:
         assert self.tree is not None
-        d, idx = self.tree.query(points, distance_upper_bound=max_distance)
+        d, idx = self.tree.query(points, distance_upper_bound=max_distance, workers=self.workers)
         return self._result(idx, d, len(self.target))
 
     def _normal_shooting(
@@ -73,7 +74,9 @@ class Matcher:
         """The target point nearest to the line through the source point along its normal,
         among its ``k`` nearest target points within the gate (Chen & Medioni's matching)."""
         assert self.tree is not None
-        d, idx = self.tree.query(points, k=k, distance_upper_bound=max_distance)
+        d, idx = self.tree.query(
+            points, k=k, distance_upper_bound=max_distance, workers=self.workers
+        )
         n_t = len(self.target)
         ok = idx < n_t
         q = self.target.points[np.where(ok, idx, 0)]

@@ -25,9 +25,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from .coarse import CoarseFeatures, coarse_features
-from .icp import ICPOptions, PreparedTarget, prepare_target
-from .pairwise import register_pair
+from .coarse import CoarseFeatures, coarse_features, ransac
+from .icp import ICPOptions, PreparedTarget, icp, prepare_target
 from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .result import RegistrationResult
 from .transforms import apply, invert, point_rmse, twist_to_transform
@@ -91,9 +90,12 @@ class MultiviewOptions:
     iterations: int = 12
     gates: tuple[float, ...] = (4.0, 3.0)
     samples: int = 3000
-    # More points per edge than pairwise ICP's default: edge precision is what the graph
-    # spreads (mean pose error on the bunny 0.21 → 0.19 mm for 5000 instead of 2000).
-    icp: ICPOptions = field(default_factory=lambda: ICPOptions(samples=5000))
+    # Finer and more points per edge than pairwise ICP's default: edge precision is what the
+    # graph spreads (Stanford bunny, mean pose error 0.21 → 0.18 mm; simulated turntable,
+    # worst rotation 0.007° → 0.005°).
+    icp: ICPOptions = field(
+        default_factory=lambda: ICPOptions(samples=5000, voxel=1.5, tolerance=1e-3)
+    )
 
     def __post_init__(self) -> None:
         if self.strategy not in STRATEGIES:
@@ -137,12 +139,10 @@ def register_all(
         pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     edges = []
     for k, (i, j) in enumerate(pairs):
-        edge = _register_edge(clouds, prepared, feats, init, i, j, o)
-        if edge is not None:
-            edges.append(edge)
+        edges.append(_register_edge(prepared, feats, init, i, j, o))
         if progress:
             progress("register pairs", k + 1, len(pairs))
-    _judge_edges(edges, o)
+    _judge_edges(edges, o, spacing)
     poses, unconnected = _spanning_tree_poses(n, edges, anchor)
     _loop_check(clouds, edges, poses, spacing, o)
     poses, unconnected = _spanning_tree_poses(n, edges, anchor)
@@ -162,30 +162,39 @@ def register_all(
 
 
 def _register_edge(
-    clouds: list[PointCloud],
     prepared: list[PreparedTarget],
     feats: list[CoarseFeatures] | None,
     init: list[np.ndarray] | None,
     i: int,
     j: int,
     o: MultiviewOptions,
-) -> Edge | None:
+) -> Edge:
+    """Scan ``i`` registered to scan ``j``: ICP from the initial poses, or from RANSAC.
+
+    A pair whose best coarse pose overlaps by less than half ``min_overlap`` is not refined:
+    most pairs of a 360° set do not overlap, and ICP would only confirm it slowly.
+    """
     try:
         if init is not None:
             start = invert(init[j]) @ init[i]
-            result = register_pair(clouds[i], clouds[j], start, None, o.icp,
-                                   prepared_target=prepared[j])  # fmt: skip
         else:
             assert feats is not None
-            result = register_pair(clouds[i], clouds[j], None, "ransac", o.icp, feats[i],
-                                   feats[j], prepared[j], seed=i * 1000 + j)  # fmt: skip
+            found = ransac(feats[i], feats[j], seed=i * 1000 + j)
+            if found.fitness < o.min_overlap / 2:
+                return _failed(i, j, f"no overlap (coarse overlap {found.fitness:.2f})")
+            start = found.transformation
+        result = icp(prepared[i], prepared[j], start, o.icp)
     except RegistrationError as exc:
-        result = RegistrationResult(np.eye(4), 0.0, np.inf, 0, 0, "failed", np.zeros((6, 6)))
-        return Edge(i, j, result, kept=False, reason=str(exc))
+        return _failed(i, j, str(exc))
     return Edge(i, j, result)
 
 
-def _judge_edges(edges: list[Edge], o: MultiviewOptions) -> None:
+def _failed(i: int, j: int, reason: str) -> Edge:
+    result = RegistrationResult(np.eye(4), 0.0, np.inf, 0, 0, "failed", np.zeros((6, 6)))
+    return Edge(i, j, result, kept=False, reason=reason)
+
+
+def _judge_edges(edges: list[Edge], o: MultiviewOptions, spacing: float) -> None:
     """Reject edges with too little overlap, or with an inlier RMSE far above the good ones'."""
     for e in edges:
         if e.kept and e.result.fitness < o.min_overlap:
@@ -195,7 +204,9 @@ def _judge_edges(edges: list[Edge], o: MultiviewOptions) -> None:
         good = [e.result.point_to_plane_rmse for e in edges if e.kept]
     if not good:
         return
-    limit = o.rmse_factor * float(np.median(good))
+    # A floor of half a point spacing: on clean (simulated) scans the good edges' residuals are
+    # tiny and a plain multiple of their median would reject good loop closures.
+    limit = max(o.rmse_factor * float(np.median(good)), 0.5 * spacing)
     for e in edges:
         rmse = e.result.point_to_plane_rmse
         if e.kept and not rmse <= limit:
@@ -376,8 +387,7 @@ def refine_jointly(
             idx6 = np.concatenate([np.arange(6 * i, 6 * i + 6) for i in free])
             As = A[np.ix_(idx6, idx6)]
             try:
-                x = np.linalg.solve(As + 1e-9 * np.trace(As) / len(As) * np.eye(len(As)),
-                                    b[idx6])  # fmt: skip
+                x = np.linalg.solve(As + 1e-9 * np.trace(As) / len(As) * np.eye(len(As)), b[idx6])
             except np.linalg.LinAlgError:
                 x = np.linalg.lstsq(As, b[idx6], rcond=None)[0]
             for k, i in enumerate(free):
@@ -400,7 +410,8 @@ def _edge_residuals(
         tgt = prepared[e.target].cloud
         rel = invert(poses[e.target]) @ poses[e.source]
         gate = o.gates[-1] * prepared[e.target].spacing
-        d, idx = cKDTree(tgt.points).query(apply(rel, src.points), distance_upper_bound=gate)
+        tree = prepared[e.target].matcher.tree or cKDTree(tgt.points)
+        d, idx = tree.query(apply(rel, src.points), distance_upper_bound=gate)
         ok = np.isfinite(d)
         e.overlap = float(ok.mean())
         if ok.sum():

@@ -19,6 +19,7 @@ def register_pair(
     source_features: CoarseFeatures | None = None,
     target_features: CoarseFeatures | None = None,
     prepared_target: PreparedTarget | None = None,
+    prepared_source: PreparedTarget | None = None,
     seed: int = 0,
 ) -> RegistrationResult:
     """Align ``source`` to ``target``.
@@ -29,7 +30,8 @@ def register_pair(
             followed by ICP; None to start ICP from ``init`` (identity by default).
         source_features, target_features: precomputed :func:`coarse_features` (multi-view
             registration computes them once per scan).
-        prepared_target: a target already prepared for ICP with the same options.
+        prepared_target, prepared_source: clouds already prepared for ICP with the same
+            options (:func:`prepare_target`), reused across pairs.
     """
     options = options or ICPOptions()
     start = np.eye(4) if init is None else np.asarray(init, float)
@@ -41,4 +43,4 @@ def register_pair(
         found = ransac(fs, ft, seed=seed) if coarse == "ransac" else pca_align(fs, ft)
         start = found.transformation
     tgt = prepared_target or prepare_target(target, options)
-    return icp(source, tgt, start, options)
+    return icp(prepared_source or source, tgt, start, options)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import quoteattr
@@ -39,7 +40,12 @@ def save_poses(
         "poses": {name: np.asarray(T, float).round(12).tolist() for name, T in poses.items()},
     }
     data.update(extra or {})
-    _atomic_write_text(Path(path), json.dumps(data, indent=1))
+    text = json.dumps(data, indent=1)
+    # One matrix row per line: collapse the innermost lists of numbers.
+    text = re.sub(
+        r"\[\s*([-0-9.eE+,\s]+?)\s*\]", lambda m: "[" + " ".join(m[1].split()) + "]", text
+    )
+    _atomic_write_text(Path(path), text)
 
 
 def load_poses(path: str | Path) -> dict[str, np.ndarray]:

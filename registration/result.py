@@ -13,9 +13,10 @@ class RegistrationResult:
 
     Attributes:
         transformation: 4×4 rigid transform carrying source points into the target's frame.
-        fitness: inlier fraction *of the source*: the share of the source points used for
-            matching (after downsampling and selection) whose correspondence survived every
-            rejection test at the final distance gate. 1 means all of them lie on the target.
+        fitness: inlier fraction *of the source*: the share of the source points (after
+            downsampling; all of them, whatever the selection solved on) whose
+            correspondence survives every rejection test at the final distance gate and
+            pose. 1 means all of them lie on the target.
         inlier_rmse: RMS of the residual actually minimised, over the inliers, in the input's
             length unit: point-to-plane distance for point-to-plane (and its robust or sparse
             variants), point-to-point distance for point-to-point, the Mahalanobis length
@@ -97,9 +98,11 @@ def unconstrained_directions(
     for k in np.flatnonzero(weak):
         v = vecs[:, k]
         rot, trans = v[:3], v[3:]
-        kind, axis = ("rotation about", rot) if rot @ rot > trans @ trans else (
-            "translation along", trans)  # fmt: skip
+        kind, axis = (
+            ("rotation about", rot) if rot @ rot > trans @ trans else ("translation along", trans)
+        )
         axis = axis / np.linalg.norm(axis)
-        axis = axis * np.sign(axis[np.argmax(np.abs(axis))])
+        axis = axis * np.sign(axis[np.argmax(np.abs(axis))]) + 0.0  # no "-0.00"
+        axis[np.abs(axis) < 0.005] = 0.0
         names.append(f"{kind} ({axis[0]:.2f}, {axis[1]:.2f}, {axis[2]:.2f})")
     return names

@@ -102,6 +102,38 @@ class Scene:
     def all_diffuse(self) -> bool:
         return all(o.material.is_diffuse for o in self.objects)
 
+    def center(self) -> np.ndarray:
+        """The mean of the objects' reference points (sphere and box centres, plane points,
+        mesh and bunny origins), mm: where a turntable axis passes by default."""
+        refs = []
+        for o in self.objects:
+            p = o.params
+            if o.shape in ("sphere", "box"):
+                refs.append(p["center"])
+            elif o.shape == "plane":
+                refs.append(p["point"])
+            else:
+                refs.append(np.asarray(p["pose"])[:3, 3])
+        return np.mean(np.asarray(refs, float), axis=0)
+
+    def moved(self, motion: np.ndarray) -> Scene:
+        """Every object carried by the rigid 4×4 ``motion`` (camera frame, mm)."""
+        M = np.asarray(motion, float)
+        R, t = M[:3, :3], M[:3, 3]
+        objects = []
+        for o in self.objects:
+            p = dict(o.params)
+            if o.shape == "sphere":
+                p["center"] = (R @ p["center"] + t).tolist()
+            elif o.shape == "plane":
+                p["point"] = (R @ p["point"] + t).tolist()
+                p["normal"] = (R @ p["normal"]).tolist()
+                p["up"] = (R @ p["up"]).tolist()
+            else:
+                p["pose"] = (M @ np.asarray(p["pose"], float)).tolist()
+            objects.append(SceneObject(o.shape, p, o.material))
+        return Scene(tuple(objects), self.ambient)
+
 
 def _number(value: Any, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):

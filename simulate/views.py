@@ -1,0 +1,57 @@
+"""Several views of one scene: a turntable, or arbitrary object poses.
+
+A view's *motion* is the rigid transform (camera frame, mm) applied to the scene's objects;
+its *pose* is the inverse, the transform carrying that view's camera-frame points into the
+frame of the scene as given (view 0 of a turntable): what registration must recover.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+
+
+def parse_axis(text: str) -> np.ndarray:
+    """``x``, ``y``, ``z`` (optionally signed, e.g. ``-y``) or ``X,Y,Z``: a unit vector."""
+    t = text.strip().lower()
+    sign = -1.0 if t.startswith("-") else 1.0
+    key = t.lstrip("+-")
+    if key in AXES:
+        return sign * np.asarray(AXES[key])
+    try:
+        v = np.asarray([float(x) for x in text.split(",")])
+    except ValueError:
+        v = np.zeros(0)
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
+        raise ValueError(
+            f"turntable axis must be x, y, z or X,Y,Z (a non-zero vector), got {text!r}"
+        )
+    return v / np.linalg.norm(v)
+
+
+def turntable_motions(views: int, axis: np.ndarray, center: np.ndarray) -> list[np.ndarray]:
+    """Motions of ``views`` turntable steps: view k turned by k·360°/views about ``axis``
+    through ``center`` (right-handed)."""
+    if views < 1:
+        raise ValueError(f"the number of views must be at least 1, got {views}")
+    out = []
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    for k in range(views):
+        th = 2 * np.pi * k / views
+        R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+        M = np.eye(4)
+        M[:3, :3] = R
+        M[:3, 3] = center - R @ center
+        out.append(M)
+    return out
+
+
+def view_pose(motion: np.ndarray) -> np.ndarray:
+    """The pose of a view (its points into the common frame) from its motion."""
+    R, t = motion[:3, :3], motion[:3, 3]
+    P = np.eye(4)
+    P[:3, :3] = R.T
+    P[:3, 3] = -R.T @ t
+    return P
