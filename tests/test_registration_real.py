@@ -1,0 +1,185 @@
+"""Registration on the real Stanford bunny range scans (Cyberware, metres; converted to mm
+here), against the poses of Stanford's ``bun.conf`` (good to about 0.3 mm).
+
+The full protocol (270 starts, timings, Open3D and small_gicp beside) is
+``benchmarks/bench_registration.py``; these tests run a sample of it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import SHARED_DATA
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from slscan.registration import PointCloud, icp
+from slscan.registration.multiview import register_all
+from slscan.registration.pairwise import register_pair
+from slscan.registration.poses import read_stanford_conf
+from slscan.registration.transforms import apply, invert, make_transform, point_rmse
+
+BUNNY = SHARED_DATA / "stanford-bunny-scans"
+pytestmark = pytest.mark.skipif(not BUNNY.is_dir(), reason="shared data not present")
+
+# The protocol's pairs, 59–90 % overlap (registration notes §1.1).
+PAIRS = [
+    ("bun045", "bun000"),
+    ("bun315", "bun000"),
+    ("ear_back", "bun180"),
+    ("top3", "bun045"),
+    ("bun315", "bun270"),
+    ("bun090", "bun045"),
+]
+
+
+@pytest.fixture(scope="module")
+def bunny():
+    """All ten scans in mm, with the reference poses (scan → common frame, mm)."""
+    conf = read_stanford_conf(BUNNY / "bun.conf")
+    clouds, poses = {}, {}
+    for name, T in conf.items():
+        c = PointCloud.from_ply(BUNNY / name)
+        c.points *= 1000
+        c.spacing *= 1000
+        clouds[name[:-4]] = c
+        T = T.copy()
+        T[:3, 3] *= 1000
+        poses[name[:-4]] = T
+    return clouds, poses
+
+
+def _reference(poses, source, target):
+    return invert(poses[target]) @ poses[source]
+
+
+def test_stanford_conf_convention(bunny):
+    """Under the loader's convention bun045 lies on bun000 (median NN distance < 0.5 mm);
+    under the naive R(q)·p + t it is centimetres off."""
+    clouds, poses = bunny
+    a, b = clouds["bun045"], clouds["bun000"]
+    tree = cKDTree(apply(poses["bun000"], b.points))
+    d, _ = tree.query(apply(poses["bun045"], a.points))
+    assert np.median(d) < 0.5
+    q = np.array([0.00548449, -0.294635, -0.0038555, 0.955586])
+    naive = make_transform(Rotation.from_quat(q).as_matrix(), poses["bun045"][:3, 3])
+    d, _ = tree.query(apply(naive, a.points))
+    assert np.median(d) > 5
+
+
+def test_range_grid_gives_spacing_normals_and_boundary(bunny):
+    clouds, _ = bunny
+    c = clouds["bun000"]
+    assert len(c) == 40256
+    assert 0.5 < c.spacing < 0.6  # 0.5 mm scan increments
+    assert c.normals is not None and np.isfinite(c.normals).all()
+    assert np.allclose(np.linalg.norm(c.normals, axis=1), 1)
+    assert 0.02 < c.boundary.mean() < 0.2
+
+
+def test_fine_icp_from_perturbed_starts(bunny):
+    """5 starts per pair at 5–30° (≤ 5 mm) and 3 at 30–60° (≤ 10 mm) about the source's
+    centroid: all of the first within 1 mm of the reference (the issue's success rule), at a
+    median error ≤ 0.15 mm; at most one miss among the wide starts."""
+    clouds, poses = bunny
+    rng = np.random.default_rng(11)
+    errors, misses_wide = [], 0
+    for source, target in PAIRS:
+        src, tgt = clouds[source], clouds[target]
+        ref = _reference(poses, source, target)
+        for lo, hi, shift, n in ((5, 30, 5, 5), (30, 60, 10, 3)):
+            for _ in range(n):
+                R = Rotation.from_rotvec(_unit(rng) * np.radians(rng.uniform(lo, hi))).as_matrix()
+                c = src.centroid
+                P = make_transform(R, c - R @ c + _unit(rng) * rng.uniform(0, shift))
+                err = point_rmse(src.points, icp(src, tgt, ref @ P).transformation, ref)
+                if lo == 5:
+                    assert err < 1.0, f"{source}->{target}: {err:.2f} mm"
+                    errors.append(err)
+                else:
+                    misses_wide += err >= 1.0
+    assert np.median(errors) <= 0.15
+    assert misses_wide <= 1
+
+
+def _unit(rng):
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def test_coarse_then_fine_from_random_poses(bunny):
+    """No initial guess: each protocol pair from two random poses (any rotation, ±100 mm)."""
+    clouds, poses = bunny
+    rng = np.random.default_rng(12)
+    for source, target in PAIRS:
+        ref = _reference(poses, source, target)
+        for k in range(2):
+            P = make_transform(
+                Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
+                rng.normal(size=3) * 100,
+            )
+            moved = clouds[source].transformed(P)
+            result = register_pair(moved, clouds[target], coarse="ransac", seed=k)
+            err = point_rmse(moved.points, result.transformation, ref @ invert(P))
+            assert err < 1.0, f"{source}->{target} try {k}: {err:.2f} mm"
+
+
+def test_all_ten_scans_from_random_poses(bunny):
+    """Multi-view with no reference and no initial pose: mean pose error ≤ 0.20 mm, max ≤ 0.35
+    (point RMSE against Stanford's poses, bun000 fixed), no wrong edge kept, and the median
+    point-to-plane residual over the overlapping pairs no worse than Stanford's own poses'
+    (measured the same way, the same run)."""
+    clouds, poses = bunny
+    names = list(clouds)
+    rng = np.random.default_rng(3)
+    moves = [
+        make_transform(
+            Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
+            rng.normal(size=3) * 100,
+        )
+        for _ in names
+    ]
+    moved = [clouds[n].transformed(P) for n, P in zip(names, moves, strict=True)]
+    for m, n in zip(moved, names, strict=True):
+        m.name = n
+    result = register_all(moved)
+    # Truth: moved scan i → the anchor's (moved bun000) frame.
+    truth = [
+        moves[0] @ invert(poses[names[0]]) @ poses[n] @ invert(moves[i])
+        for i, n in enumerate(names)
+    ]
+    errors = [
+        point_rmse(m.points, T, t) for m, T, t in zip(moved, result.poses, truth, strict=True)
+    ]
+    print("pose errors (mm):", np.round(errors, 3))
+    assert np.mean(errors[1:]) <= 0.20
+    assert max(errors) <= 0.35
+    for e in result.edges:
+        if e.kept:
+            rel = invert(truth[e.target]) @ truth[e.source]
+            assert point_rmse(moved[e.source].points, e.transformation, rel) < 2.0, (
+                f"wrong edge kept: {names[e.source]} -> {names[e.target]}"
+            )
+    ours = _median_pair_residual([m.points for m in moved], result.poses, moved)
+    stanford = _median_pair_residual([m.points for m in moved], truth, moved)
+    print(f"median point-to-plane residual: slscan {ours:.4f} mm, Stanford {stanford:.4f} mm")
+    assert ours <= stanford
+
+
+def _median_pair_residual(points, poses, clouds, gate=1.5, min_overlap=0.3):
+    """Median |point-to-plane distance| over every pair overlapping by ≥ 30 % at these poses
+    (full-resolution points, target normals from the range grid, 1.5 mm gate)."""
+    world = [apply(T, p) for T, p in zip(poses, points, strict=True)]
+    normals = [c.normals @ T[:3, :3].T for c, T in zip(clouds, poses, strict=True)]
+    trees = [cKDTree(w) for w in world]
+    meds = []
+    for i in range(len(world)):
+        for j in range(len(world)):
+            if i == j:
+                continue
+            d, idx = trees[j].query(world[i][::4], distance_upper_bound=gate)
+            ok = np.isfinite(d)
+            if ok.mean() < min_overlap:
+                continue
+            r = np.einsum("ij,ij->i", world[i][::4][ok] - world[j][idx[ok]], normals[j][idx[ok]])
+            meds.append(np.median(np.abs(r)))
+    return float(np.median(meds))
