@@ -19,6 +19,7 @@ sys.path.insert(0, str(HERE))
 import bench_accuracy  # noqa: E402
 import bench_calibration  # noqa: E402
 import bench_decode  # noqa: E402
+import bench_registration  # noqa: E402
 import bench_render  # noqa: E402
 import bench_triangulate  # noqa: E402
 from harness import fill_ratios, markdown  # noqa: E402
@@ -30,6 +31,7 @@ BENCHMARKS = {
     "triangulate": bench_triangulate,
     "accuracy": bench_accuracy,
     "calibration": bench_calibration,
+    "registration": bench_registration,
 }
 
 
@@ -56,7 +58,9 @@ def main() -> int:
         "row's time (above 1: slower)."
     )
     text = markdown(rows, header) + "".join("\n" + sec for sec in sections)
-    (HERE / "RESULTS.md").write_text(text)
+    # A partial run (--only) writes its own file and leaves the full table as it is.
+    name = "RESULTS.md" if not args.only else f"RESULTS-{'-'.join(args.only)}.md"
+    (HERE / name).write_text(text)
     print(text)
     return 0
 

@@ -507,16 +507,21 @@ def cmd_calibrate_response(args: argparse.Namespace) -> None:
 
 
 def cmd_register(args: argparse.Namespace) -> None:
-    from ..registration.icp import ICPOptions
+    from dataclasses import replace
+
+    from ..registration.multiview import MultiviewOptions
     from .progress import progress_bar
     from .register import register_scans
 
-    icp_options = ICPOptions(
-        metric=args.method,
-        selection=args.selection,
-        matching=args.matching,
-        samples=args.samples if args.samples is not None else 5000,
-        voxel=args.voxel,
+    chosen = {
+        "metric": args.method,
+        "selection": args.selection,
+        "matching": args.matching,
+        "samples": args.samples,
+        "voxel": args.voxel,
+    }
+    icp_options = replace(
+        MultiviewOptions().icp, **{k: v for k, v in chosen.items() if v is not None}
     )
     bars: dict[str, object] = {}
 
@@ -533,6 +538,7 @@ def cmd_register(args: argparse.Namespace) -> None:
         anchor=args.anchor,
         icp_options=icp_options,
         strategy=args.strategy,
+        coarse=args.coarse,
         meshlab=not args.no_meshlab,
         progress=progress,
     )
@@ -843,10 +849,7 @@ def build_parser() -> argparse.ArgumentParser:
     from ..registration.sampling import SELECTIONS
 
     p.add_argument(
-        "--method",
-        choices=METRICS,
-        default="plane-to-plane",
-        help="ICP metric (default plane-to-plane: generalised ICP)",
+        "--method", choices=METRICS, help="ICP metric (default plane-to-plane: generalised ICP)"
     )
     p.add_argument(
         "--strategy",
@@ -854,15 +857,21 @@ def build_parser() -> argparse.ArgumentParser:
         default="pose-graph",
         help="multi-view strategy (default pose-graph)",
     )
-    p.add_argument("--selection", choices=SELECTIONS, default="subset", help="ICP point selection")
-    p.add_argument("--matching", choices=MATCHINGS, default="kdtree", help="ICP matching")
-    p.add_argument("--samples", type=int, help="ICP points per pair (default 5000)")
     p.add_argument(
-        "--voxel",
-        type=float,
-        default=3.0,
-        help="downsampling voxel in point spacings (default 3)",
+        "--coarse",
+        choices=["ransac", "pca"],
+        default="ransac",
+        help="coarse alignment of each pair without --init: FPFH + RANSAC (default) or "
+        "principal axes (whole objects with distinct axes only)",
     )
+    p.add_argument("--selection", choices=SELECTIONS, help="ICP point selection (default subset)")
+    p.add_argument(
+        "--matching",
+        choices=MATCHINGS,
+        help="ICP matching (default kdtree; projective needs range-map .npz scans)",
+    )
+    p.add_argument("--samples", type=int, help="ICP points per pair (default 5000)")
+    p.add_argument("--voxel", type=float, help="downsampling voxel in point spacings (default 1.5)")
     p.add_argument("--no-meshlab", action="store_true", help="do not write the .mlp project")
     p.set_defaults(func=cmd_register)
 

@@ -119,6 +119,7 @@ def register_scans(
     anchor: str | None = None,
     icp_options: ICPOptions | None = None,
     strategy: str = "pose-graph",
+    coarse: str = "ransac",
     meshlab: bool = True,
     progress: Callable[[str, int, int], None] | None = None,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
@@ -142,6 +143,12 @@ def register_scans(
             )
         a = names.index(anchor)
     warnings = unit_warnings(clouds)
+    warnings += [
+        f"{c.name} has no normals: estimated from its 12 nearest neighbours, oriented towards "
+        "the origin (the sensor of a scan in its own frame)"
+        for c in clouds
+        if c.normals is None
+    ]
     for w in warnings:
         log(f"warning: {w}")
     start = None
@@ -149,9 +156,9 @@ def register_scans(
         start = initial_poses_from_file(init, names)
     elif pairs is not None:
         start = initial_poses_from_pairs(pairs, names, a)
-    options = MultiviewOptions(strategy=strategy)
+    options = MultiviewOptions(strategy=strategy, coarse=coarse)
     if icp_options is not None:
-        options = MultiviewOptions(strategy=strategy, icp=icp_options)
+        options = MultiviewOptions(strategy=strategy, coarse=coarse, icp=icp_options)
     result = register_all(clouds, start, a, options, progress)
     poses = {n: T for n, T in zip(names, result.poses, strict=True)}
     edges = [

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from .coarse import CoarseFeatures, coarse_features, ransac
+from .coarse import COARSE_METHODS, CoarseFeatures, coarse_features, pca_align, ransac
 from .icp import ICPOptions, PreparedTarget, icp, prepare_target
 from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .result import RegistrationResult
@@ -72,6 +72,8 @@ class MultiviewOptions:
 
     Attributes:
         strategy: see :data:`STRATEGIES`.
+        coarse: the coarse alignment of each pair when no initial poses are given:
+            ``ransac`` (FPFH matches) or ``pca`` (principal axes; whole, distinct shapes only).
         min_overlap: an edge whose ICP fitness is below this is not an overlap.
         rmse_factor: an edge whose inlier RMSE exceeds this many times the median of the
             edges with good overlap is wrong.
@@ -84,6 +86,7 @@ class MultiviewOptions:
     """
 
     strategy: str = "pose-graph"
+    coarse: str = "ransac"
     min_overlap: float = 0.25
     rmse_factor: float = 2.0
     loop_tolerance: float = 6.0
@@ -100,6 +103,8 @@ class MultiviewOptions:
     def __post_init__(self) -> None:
         if self.strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {self.strategy!r}; use one of {STRATEGIES}")
+        if self.coarse not in COARSE_METHODS:
+            raise ValueError(f"unknown coarse method {self.coarse!r}; use one of {COARSE_METHODS}")
 
 
 def register_all(
@@ -179,7 +184,10 @@ def _register_edge(
             start = invert(init[j]) @ init[i]
         else:
             assert feats is not None
-            found = ransac(feats[i], feats[j], seed=i * 1000 + j)
+            if o.coarse == "pca":
+                found = pca_align(feats[i], feats[j])
+            else:
+                found = ransac(feats[i], feats[j], seed=i * 1000 + j)
             if found.fitness < o.min_overlap / 2:
                 return _failed(i, j, f"no overlap (coarse overlap {found.fitness:.2f})")
             start = found.transformation

@@ -242,3 +242,27 @@ def test_multiview_names_a_scan_that_overlaps_nothing(bunny_pair):
     lone = PointCloud(rng.normal(size=(3000, 3)) * 40 + 2000, name="lone.ply")
     with pytest.raises(RegistrationError, match=r"lone\.ply"):
         register_all([target, source, lone])
+
+
+def test_colored_icp_fixes_what_geometry_leaves_free():
+    """A textured plane shifted 1.2 mm along itself: geometry alone cannot see the shift
+    (point-to-plane reports the free directions and leaves it); coloured ICP (Park, Zhou &
+    Koltun) recovers it from the texture."""
+    xs, ys = np.meshgrid(np.arange(-60, 60, 1.0), np.arange(-50, 50, 1.0))
+    pts = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 500.0)])
+
+    def texture(p):
+        g = 0.5 + 0.4 * np.sin(2 * np.pi * p[:, 0] / 25) * np.cos(2 * np.pi * p[:, 1] / 30)
+        return np.repeat((255 * g)[:, None], 3, axis=1).astype(np.uint8)
+
+    normals = np.tile([0.0, 0.0, -1.0], (len(pts), 1))
+    target = PointCloud(pts, normals, texture(pts))
+    shift = np.array([1.2, -0.8, 0.0])
+    src_pts = pts[::2] - shift  # the same surface points, moved by −shift
+    source = PointCloud(src_pts, normals[::2], texture(pts[::2]))
+    truth = make_transform(np.eye(3), shift)
+    geometric = icp(source, target, None, ICPOptions(metric="point-to-plane", voxel=0))
+    assert len(geometric.unconstrained) == 3
+    assert point_rmse(src_pts, geometric.transformation, truth) > 1.0
+    colored = icp(source, target, None, ICPOptions(metric="colored", voxel=0, color_weight=0.5))
+    assert point_rmse(src_pts, colored.transformation, truth) < 0.05
