@@ -357,7 +357,7 @@ def projective_table(quick: bool) -> list[str]:
         )
         maps = [reconstruct(f)[0] for f in folders]
         truth = load_poses(Path(tmp) / "v" / "true_poses.json")
-    a, b = (PointCloud.from_rangemap(m) for m in maps)
+    b, a = (PointCloud.from_rangemap(m) for m in maps)  # view 1 (source) onto view 0
     ref = invert(truth["view_00"]) @ truth["view_01"]
     start = ref @ make_transform(rotation_from_vector(np.radians([2.0, 2.0, 1.0])), [2, 2, 1])
     lines = [

@@ -17,8 +17,15 @@ from .matching import MATCHINGS, Matcher, Matches
 from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .result import RegistrationResult, point_to_plane_jacobian, unconstrained_directions
 from .sampling import SELECTIONS, select
-from .transforms import apply, fit_rigid, rotate, twist_to_transform
+from .transforms import apply, fit_rigid, mean_point, rotate, row_norms, twist_to_transform
 
+try:  # compiled GICP step; the NumPy twin is used without Numba
+    from . import gicp_kernel as _gicp_kernel
+except ImportError:  # pragma: no cover - Numba is a dependency
+    _gicp_kernel = None
+
+# Source points on which the final fitness and RMSE are measured (all, when fewer).
+EVALUATION_POINTS = 5000
 METRICS = ("point-to-plane", "point-to-point", "plane-to-plane", "colored", "sparse")
 WEIGHTINGS = ("constant", "distance", "normals", "confidence")
 KERNELS = ("none", "huber", "cauchy", "tukey", "welsch")
@@ -122,14 +129,13 @@ class PreparedTarget:
     cloud: PointCloud
     matcher: Matcher
     spacing: float
-    covariances: np.ndarray | None = None
     color_gradient: np.ndarray | None = None
     grid_to_cloud: np.ndarray | None = None  # projective: flat pixel → cloud point (or −1)
 
 
 def prepare_target(target: PointCloud, options: ICPOptions) -> PreparedTarget:
     """Downsample the target, make sure it has normals, build its matcher (and GICP
-    covariances or colour gradients where the metric needs them)."""
+    colour gradients where the metric needs them)."""
     target.require(10, "a registration target")
     spacing = target.spacing
     if options.matching == "projective":
@@ -143,8 +149,6 @@ def prepare_target(target: PointCloud, options: ICPOptions) -> PreparedTarget:
         lookup = np.full(cloud.grid.mask.size, -1)
         lookup[np.flatnonzero(cloud.grid.mask.ravel())] = np.arange(len(cloud))
         prepared.grid_to_cloud = lookup
-    if options.metric == "plane-to-plane":
-        prepared.covariances = _plane_covariances(cloud)
     if options.metric == "colored":
         if cloud.colors is None:
             raise RegistrationError(f"{target.name}: coloured ICP needs colours on the target")
@@ -153,9 +157,11 @@ def prepare_target(target: PointCloud, options: ICPOptions) -> PreparedTarget:
 
 
 def prepare_source(source: PointCloud, options: ICPOptions, spacing: float) -> PointCloud:
-    """Downsample the source (same voxel as its target) and give it normals."""
+    """Downsample the source (same voxel as its target) and give it normals; projective
+    matching samples the full-resolution source directly (its target is the full grid)."""
     source.require(10, "a registration source")
-    cloud = voxel_downsample(source, options.voxel * spacing)
+    voxel = 0.0 if options.matching == "projective" else options.voxel * spacing
+    cloud = voxel_downsample(source, voxel)
     if options.metric != "point-to-point" or options.selection in ("normal-space", "stable"):
         cloud = cloud.with_normals()
     cloud.require(6, "a registration source after downsampling")
@@ -197,7 +203,6 @@ def _run(src: PointCloud, tgt: PreparedTarget, T: np.ndarray, o: ICPOptions) -> 
         coarse_fixed = fixed[rng.permutation(len(fixed))[: o.coarse_samples]]
     refined = o.metric in ("plane-to-plane", "colored", "sparse")
     coarse = replace(o, metric="point-to-plane") if refined else o
-    src_cov = _plane_covariances(src) if o.metric == "plane-to-plane" else None
     neighbours = None
     if o.neighbour_consistency:
         _, neighbours = cKDTree(src.points).query(src.points, k=min(5, len(src)))
@@ -233,7 +238,7 @@ def _run(src: PointCloud, tgt: PreparedTarget, T: np.ndarray, o: ICPOptions) -> 
                 stop = "too-few-correspondences"
                 break
             w = _weights(m, p, n_s, sel, src, tgt, keep, gate, so)
-            dT, residual = _solve(p[keep], m, keep, w, n_s, sel, src, src_cov, tgt, T, so)
+            dT, residual = _solve(p[keep], m, keep, w, n_s, sel, src, tgt, so)
             last = (sel, m, keep, p)
             history.append(residual)
             T = dT @ T
@@ -243,7 +248,7 @@ def _run(src: PointCloud, tgt: PreparedTarget, T: np.ndarray, o: ICPOptions) -> 
                 break
         if stop == "too-few-correspondences" or iterations >= o.max_iterations:
             break
-    return _result(src, tgt, T, o, iterations, stop, history, rng, src_cov, neighbours)
+    return _result(src, tgt, T, o, iterations, stop, history, neighbours)
 
 
 def _settled(dT: np.ndarray, history: list[float], tol: float, spacing: float) -> bool:
@@ -360,15 +365,15 @@ def _target_weights(tgt: PreparedTarget, m: Matches) -> np.ndarray:
     return values[index]
 
 
-def _kernel_weights(r: np.ndarray, o: ICPOptions, scale: float) -> np.ndarray:
+def _kernel_weights(r: np.ndarray, kernel: str, scale: float) -> np.ndarray:
     a = np.abs(r) / scale
-    if o.kernel == "huber":
+    if kernel == "huber":
         return np.where(a <= 1, 1.0, 1.0 / np.maximum(a, 1e-12))
-    if o.kernel == "cauchy":
+    if kernel == "cauchy":
         return 1.0 / (1.0 + a * a)
-    if o.kernel == "tukey":
+    if kernel == "tukey":
         return np.where(a < 1, (1 - a * a) ** 2, 0.0)
-    if o.kernel == "welsch":
+    if kernel == "welsch":
         return np.exp(-0.5 * a * a)
     return np.ones_like(r)
 
@@ -381,9 +386,7 @@ def _solve(
     n_s: np.ndarray | None,
     sel: np.ndarray,
     src: PointCloud,
-    src_cov: np.ndarray | None,
     tgt: PreparedTarget,
-    T: np.ndarray,
     o: ICPOptions,
 ) -> tuple[np.ndarray, float]:
     """One minimisation step: the update ``dT`` (applied on the left) and the RMS of the
@@ -391,14 +394,14 @@ def _solve(
     q = m.points[keep]
     spacing = tgt.spacing
     if o.metric == "point-to-point":
-        r = np.linalg.norm(q - p, axis=1)
-        w = w * _kernel_weights(r, o, o.kernel_scale * spacing)
+        r = row_norms(q - p)
+        w = w * _kernel_weights(r, o.kernel, o.kernel_scale * spacing)
         dT, _ = fit_rigid(p, q, w, with_scale=o.with_scale)
         return dT, _rms(r)
     if o.metric == "plane-to-plane":
-        return _solve_gicp(p, q, m, keep, w, sel, src_cov, tgt, T, o)
+        return _solve_gicp(p, q, n_s[keep], m.normals[keep], w, tgt, o)
     nq = m.normals[keep]
-    centre = p.mean(axis=0)
+    centre = mean_point(p)
     pc = p - centre
     r = np.einsum("ij,ij->i", p - q, nq)
     J = point_to_plane_jacobian(pc, nq)
@@ -406,7 +409,7 @@ def _solve(
         # ℓp by iteratively reweighted least squares: w = |r|^(p−2), floored near zero.
         floor = 0.05 * spacing
         w = w * np.maximum(np.abs(r), floor) ** (o.sparse_p - 2) * floor ** (2 - o.sparse_p)
-    w = w * _kernel_weights(r, o, o.kernel_scale * spacing)
+    w = w * _kernel_weights(r, o.kernel, o.kernel_scale * spacing)
     A = J.T @ (J * w[:, None])
     b = -J.T @ (w * r)
     if o.metric == "colored":
@@ -435,49 +438,65 @@ def _rms(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(r * r))) if len(r) else float("nan")
 
 
-def _plane_covariances(cloud: PointCloud, eps: float = 1e-3) -> np.ndarray:
-    """GICP's plane-like covariances (Segal et al.): a neighbourhood's covariance with its
-    eigenvalues replaced by (ε, 1, 1) times the squared spacing. Only the smallest
-    eigenvector survives that, and it is the normal, so C = s² (I − (1 − ε) n nᵀ)."""
-    n = cloud.normals
-    s2 = cloud.spacing**2 if cloud.spacing > 0 else 1.0
-    return s2 * (np.eye(3) - (1 - eps) * np.einsum("ni,nj->nij", n, n))
+# GICP's plane-like covariances (Segal et al.): a neighbourhood's covariance with its
+# eigenvalues replaced by (ε, 1, 1) times the squared spacing. Only the smallest eigenvector
+# survives that, and it is the normal, so C = s² (I − (1 − ε) n nᵀ): built from the normals.
+GICP_EPSILON = 1e-3
 
 
-def _solve_gicp(
-    p: np.ndarray,
-    q: np.ndarray,
-    m: Matches,
-    keep: np.ndarray,
+def gicp_normal_equations_numpy(
+    pc: np.ndarray,
+    d: np.ndarray,
+    ns: np.ndarray,
+    nq: np.ndarray,
     w: np.ndarray,
-    sel: np.ndarray,
-    src_cov: np.ndarray | None,
-    tgt: PreparedTarget,
-    T: np.ndarray,
-    o: ICPOptions,
-) -> tuple[np.ndarray, float]:
-    """Gauss–Newton step of plane-to-plane ICP: residual d = q − p with covariance
-    C_q + R C_p Rᵀ."""
-    assert src_cov is not None and tgt.covariances is not None
-    R = T[:3, :3]
-    Cp = R @ src_cov[sel][keep] @ R.T
-    Cq = tgt.covariances[np.maximum(m.index, 0)][keep]
-    M = np.linalg.inv(Cp + Cq)
-    centre = p.mean(axis=0)
-    pc = p - centre
-    d = q - p
+    s2: float,
+    kernel: str,
+    kscale: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The NumPy twin of :func:`slscan.registration.gicp_kernel.gicp_normal_equations`."""
+    k = 1 - GICP_EPSILON
+    C = s2 * (
+        2 * np.eye(3) - k * (ns[:, :, None] * ns[:, None, :] + nq[:, :, None] * nq[:, None, :])
+    )
+    M = np.linalg.inv(C)
     # p moves by ω × p + t, so d = q − p changes by J x with J = [[p]×, −I] (N×3×6).
-    J = np.zeros((len(p), 3, 6))
+    J = np.zeros((len(pc), 3, 6))
     J[:, 0, 1], J[:, 0, 2] = -pc[:, 2], pc[:, 1]
     J[:, 1, 0], J[:, 1, 2] = pc[:, 2], -pc[:, 0]
     J[:, 2, 0], J[:, 2, 1] = -pc[:, 1], pc[:, 0]
     J[:, :, 3:] = -np.eye(3)
     maha = np.einsum("ni,nij,nj->n", d, M, d)
-    s2 = tgt.spacing**2
-    w = w * _kernel_weights(np.sqrt(maha * s2), o, o.kernel_scale * tgt.spacing)
+    w = w * _kernel_weights(np.sqrt(np.maximum(maha, 0) * s2), kernel, kscale)
     MJ = np.einsum("nij,njk->nik", M, J)
     A = np.einsum("n,nji,njk->ik", w, J, MJ)
     b = -np.einsum("n,nji,nj->i", w, MJ, d)
+    return A, b, maha
+
+
+def _solve_gicp(
+    p: np.ndarray,
+    q: np.ndarray,
+    ns: np.ndarray,
+    nq: np.ndarray,
+    w: np.ndarray,
+    tgt: PreparedTarget,
+    o: ICPOptions,
+) -> tuple[np.ndarray, float]:
+    """Gauss–Newton step of plane-to-plane ICP: residual d = q − p with covariance
+    C_q + R C_p Rᵀ (``ns``: the source normals already rotated by R)."""
+    centre = mean_point(p)
+    pc = p - centre
+    d = q - p
+    s2 = tgt.spacing**2
+    kscale = o.kernel_scale * tgt.spacing
+    if _gicp_kernel is not None:
+        code = _gicp_kernel.KERNEL_CODES[o.kernel]
+        A, b, maha = _gicp_kernel.gicp_normal_equations(
+            pc, d, ns, nq, w.astype(np.float64), s2, GICP_EPSILON, code, kscale
+        )
+    else:
+        A, b, maha = gicp_normal_equations_numpy(pc, d, ns, nq, w, s2, o.kernel, kscale)
     xi = _solve_6x6(A, b)
     dT = twist_to_transform(xi)
     C = np.eye(4)
@@ -541,35 +560,36 @@ def _result(
     iterations: int,
     stop: str,
     history: list[float],
-    rng: np.random.Generator,
-    src_cov: np.ndarray | None,
     neighbours: np.ndarray | None,
 ) -> RegistrationResult:
-    """Fitness, residual and information at the final pose over all the (downsampled) source
-    points: the selection only chose what to solve on."""
+    """Fitness, residual and information at the final pose over the (downsampled) source
+    points — all of them up to :data:`EVALUATION_POINTS`, else a fixed random subset of that
+    many (a fitness known to ±1 %) — whatever subset the iterations solved on."""
     gate = o.gates[-1] * tgt.spacing
     sel = np.arange(len(src))
+    if len(src) > EVALUATION_POINTS:
+        sel = np.sort(np.random.default_rng(0).choice(len(src), EVALUATION_POINTS, replace=False))
     p = apply(T, src.points[sel])
     n_s = None if src.normals is None else rotate(T, src.normals[sel])
     m = tgt.matcher.match(p, n_s, gate)
     keep = _reject(m, p, n_s, sel, src, tgt, gate, o, neighbours, T)
     q, nq = m.points[keep], m.normals[keep]
     if o.metric == "point-to-point":
-        rmse = _rms(np.linalg.norm(q - p[keep], axis=1))
+        rmse = _rms(row_norms(q - p[keep]))
     elif o.metric == "plane-to-plane" and keep.sum() >= 6:
         ones = np.ones(int(keep.sum()))
-        _, rmse = _solve_gicp(p[keep], q, m, keep, ones, sel, src_cov, tgt, T, o)
+        _, rmse = _solve_gicp(p[keep], q, n_s[keep], nq, ones, tgt, o)
     else:
         rmse = _rms(np.einsum("ij,ij->i", p[keep] - q, nq))
     info = np.zeros((6, 6))
     unconstrained: list[str] = []
-    centre = p[keep].mean(axis=0) if keep.any() else np.zeros(3)
+    centre = mean_point(p[keep])
     plane_rmse = float("nan")
     if keep.sum() >= 6 and np.isfinite(nq).all():
         plane_rmse = _rms(np.einsum("ij,ij->i", p[keep] - q, nq))
         J = point_to_plane_jacobian(p[keep] - centre, nq)
         info = J.T @ J
-        lever = float(np.sqrt(np.mean(np.sum((p[keep] - centre) ** 2, axis=1))))
+        lever = float(np.sqrt(np.mean(row_norms(p[keep] - centre) ** 2)))
         unconstrained = unconstrained_directions(info, lever)
     scale = float(np.cbrt(np.linalg.det(T[:3, :3]))) if o.with_scale else 1.0
     return RegistrationResult(

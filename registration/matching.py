@@ -14,6 +14,7 @@ from scipy.spatial import cKDTree
 
 from ..triangulate.lens import project
 from .pointcloud import OrganisedGrid, PointCloud
+from .transforms import row_norms
 
 MATCHINGS = ("kdtree", "normal-shooting", "projective")
 
@@ -116,7 +117,7 @@ class Matcher:
         ok = inside & grid.mask[ri, ci]
         q = np.where(ok[:, None], grid.points[ri, ci], np.nan)
         nq = np.where(ok[:, None], grid.normals[ri, ci], np.nan)
-        d = np.linalg.norm(q - points, axis=1)
+        d = row_norms(q - points)
         ok &= d <= max_distance
         flat = np.where(ok, ri * w + ci, -1)
         return Matches(

@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from ..triangulate.ply import PlyError, read_ply
 from ..triangulate.rangemap import RangeMap
 from ..triangulate.rig import Device
+from .transforms import mean_point, row_norms
 
 
 class RegistrationError(ValueError):
@@ -102,7 +103,7 @@ class PointCloud:
 
     @property
     def centroid(self) -> np.ndarray:
-        return self.points.mean(axis=0)
+        return mean_point(self.points)
 
     def require(self, minimum: int, what: str) -> None:
         if len(self) < minimum:
@@ -229,8 +230,10 @@ def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
     (renormalised) normals and colours, the largest weight, and boundary if any point is."""
     if voxel <= 0 or len(cloud) == 0:
         return cloud
-    keys = np.floor((cloud.points - cloud.points.min(axis=0)) / voxel).astype(np.int64)
-    dims = keys.max(axis=0) + 1
+    P = cloud.points
+    low = np.array([P[:, k].min() for k in range(3)])  # see transforms.row_norms
+    keys = np.floor((P - low) * (1.0 / voxel)).astype(np.int64)
+    dims = np.array([keys[:, k].max() for k in range(3)]) + 1
     flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
     uniq, inverse = np.unique(flat, return_inverse=True)
     n = len(uniq)
@@ -245,7 +248,7 @@ def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
     normals = None
     if cloud.normals is not None:
         normals = mean(cloud.normals)
-        norm = np.linalg.norm(normals, axis=1)
+        norm = row_norms(normals)
         normals /= np.where(norm > 0, norm, 1)[:, None]
     colors = None if cloud.colors is None else mean(cloud.colors.astype(float)).astype(np.uint8)
     weights = None

@@ -14,9 +14,9 @@ class RegistrationResult:
     Attributes:
         transformation: 4×4 rigid transform carrying source points into the target's frame.
         fitness: inlier fraction *of the source*: the share of the source points (after
-            downsampling; all of them, whatever the selection solved on) whose
-            correspondence survives every rejection test at the final distance gate and
-            pose. 1 means all of them lie on the target.
+            downsampling; all of them whatever the selection solved on, or a fixed random
+            5000 of larger clouds) whose correspondence survives every rejection test at the
+            final distance gate and pose. 1 means all of them lie on the target.
         inlier_rmse: RMS of the residual actually minimised, over the inliers, in the input's
             length unit: point-to-plane distance for point-to-plane (and its robust or sparse
             variants), point-to-point distance for point-to-point, the Mahalanobis length

@@ -11,6 +11,7 @@ import numpy as np
 
 from .pointcloud import PointCloud
 from .result import point_to_plane_jacobian
+from .transforms import mean_point
 
 SELECTIONS = ("all", "subset", "random", "normal-space", "stable")
 
@@ -62,7 +63,7 @@ def stable_sample(points: np.ndarray, normals: np.ndarray | None, count: int) ->
     points. Greedy: repeatedly serve the direction with the least accumulated constraint."""
     if normals is None:
         raise ValueError("stable sampling needs normals")
-    centred = points - points.mean(axis=0)
+    centred = points - mean_point(points)
     J = point_to_plane_jacobian(centred, normals)
     scale = np.sqrt(np.mean(np.sum(centred * centred, axis=1)))
     J[:, :3] /= max(scale, 1e-12)  # rotations in comparable units
