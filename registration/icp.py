@@ -194,6 +194,25 @@ def icp(
     return _run(src, prepared, np.eye(4) if init is None else np.asarray(init, float), options)
 
 
+def evaluate(
+    source: PointCloud | PreparedTarget,
+    target: PointCloud | PreparedTarget,
+    transformation: np.ndarray,
+    options: ICPOptions | None = None,
+) -> RegistrationResult:
+    """Fitness, inlier RMSE, information and unconstrained directions of a given pose,
+    measured exactly as :func:`icp` measures its own result (at the last gate), without
+    iterating."""
+    options = options or ICPOptions()
+    prepared = target if isinstance(target, PreparedTarget) else prepare_target(target, options)
+    if isinstance(source, PreparedTarget):
+        src = source.cloud
+    else:
+        src = prepare_source(source, options, prepared.spacing)
+    T = np.asarray(transformation, float)
+    return _result(src, prepared, T, options, 0, "evaluated", [], None)
+
+
 def _run(src: PointCloud, tgt: PreparedTarget, T: np.ndarray, o: ICPOptions) -> RegistrationResult:
     rng = np.random.default_rng(o.seed)
     spacing = tgt.spacing

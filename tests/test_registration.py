@@ -266,3 +266,25 @@ def test_colored_icp_fixes_what_geometry_leaves_free():
     assert point_rmse(src_pts, geometric.transformation, truth) > 1.0
     colored = icp(source, target, None, ICPOptions(metric="colored", voxel=0, color_weight=0.5))
     assert point_rmse(src_pts, colored.transformation, truth) < 0.05
+
+
+@pytest.mark.parametrize("method", ["em-icp", "softassign"])
+def test_probabilistic_alternatives_converge(bunny_points, method):
+    """EM-ICP and softassign (soft correspondences, annealed) bring a part of the surface
+    back from 10° / 4 mm off to within 0.3 point spacings (they fit 4-spacing voxels; EM-ICP
+    measured 0.15 mm, softassign 0.30 mm on a 1.3 mm spacing). They need the source to
+    lie on the target: on the 60 %-overlap halves above they stall (the benchmark table
+    shows them on the real scans)."""
+    from slscan.registration.probabilistic import em_icp, softassign
+
+    rng = np.random.default_rng(8)
+    target = PointCloud(bunny_points, estimate_normals(bunny_points))
+    T = make_transform(random_rotation(rng, np.radians(10)), [2, -3, 2])
+    src = bunny_points[rng.choice(len(bunny_points), 8000, replace=False)]
+    source = PointCloud((src - T[:3, 3]) @ T[:3, :3])
+    fn = em_icp if method == "em-icp" else softassign
+    result = fn(source, target)
+    err = point_rmse(source.points, result.transformation, T)
+    print(f"{method}: {err:.3f} mm")
+    assert err < 0.3 * target.spacing, f"{method}: {err:.3f} mm"
+    assert result.metric == method and result.fitness > 0.9
