@@ -859,10 +859,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--coarse",
-        choices=["ransac", "pca"],
+        choices=["ransac", "4pcs", "pca"],
         default="ransac",
-        help="coarse alignment of each pair without --init: FPFH + RANSAC (default) or "
-        "principal axes (whole objects with distinct axes only)",
+        help="coarse alignment of each pair without --init: FPFH + RANSAC (default), "
+        "4-points congruent sets, or principal axes (whole objects with distinct axes only)",
     )
     p.add_argument("--selection", choices=SELECTIONS, help="ICP point selection (default subset)")
     p.add_argument(

@@ -1,4 +1,5 @@
-"""Coarse alignment with no initial guess: PCA frames, and RANSAC on descriptor matches.
+"""Coarse alignment with no initial guess: PCA frames, RANSAC on descriptor matches, and
+4-Points Congruent Sets.
 
 Both return a pose good enough for ICP to finish (within its basin: tens of degrees), scored
 by the fraction of source points that land within a few spacings of the target.
@@ -15,7 +16,7 @@ from .features import DESCRIPTORS, describe, match_features
 from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .transforms import apply, fit_rigid, fit_rigid_batch, make_transform
 
-COARSE_METHODS = ("ransac", "pca")
+COARSE_METHODS = ("ransac", "4pcs", "pca")
 
 
 @dataclass
@@ -164,3 +165,154 @@ def pca_align(source: CoarseFeatures, target: CoarseFeatures) -> CoarseResult:
             best = CoarseResult(T, fit, eps)
     assert best is not None
     return best
+
+
+def four_pcs(
+    source: CoarseFeatures,
+    target: CoarseFeatures,
+    overlap: float = 0.5,
+    bases: int = 40,
+    samples: int = 200,
+    seed: int = 0,
+) -> CoarseResult:
+    """4-Points Congruent Sets (Aiger, Mitra & Cohen-Or 2008): no descriptors, only
+    distances and affine invariants.
+
+    For each of ``bases`` wide, coplanar 4-point bases {a, b, c, d} of the source (lines ab
+    and cd meeting at e with ratios r₁ = |ae|/|ab|, r₂ = |ce|/|cd|), every target pair at
+    distance |ab| gives candidate points q₁ + r₁(q₂ − q₁), every pair at |cd| gives
+    q₃ + r₂(q₄ − q₃); where the two coincide (and the lines meet at the base's angle) the
+    four target points are congruent to the base. Each congruent set's rigid fit is scored by
+    its largest common point set (the fitness); the best is kept. ``overlap`` bounds the
+    base's width to the part the scans share. The target is searched through ``samples``
+    random points within two coarse voxels: a dense scan's coarse cloud (5 spacings) suits
+    it; a thin overlap band or a sparse cloud does not (use RANSAC).
+    """
+    rng = np.random.default_rng(seed)
+    P = source.cloud.points
+    Qs = target.cloud.points[
+        rng.choice(len(target.cloud), min(samples, len(target.cloud)), replace=False)
+    ]
+    delta = 2.0 * max(source.voxel, target.voxel)
+    diameter = float(np.sqrt(np.max(np.ptp(P, axis=0) ** 2 * 3)))
+    width = overlap * diameter / np.sqrt(3)
+    tree_q = cKDTree(Qs)
+    probe = P[rng.choice(len(P), min(600, len(P)), replace=False)]
+    best = CoarseResult(np.eye(4), 0.0, delta)
+    tried = 0
+    for _ in range(bases):
+        base = _coplanar_base(P, width, delta, rng)
+        if base is None:
+            continue
+        a, b, c, d = base
+        r1, r2, angle = _invariants(a, b, c, d)
+        pairs1 = _pairs_at(tree_q, Qs, np.linalg.norm(b - a), delta)
+        pairs2 = _pairs_at(tree_q, Qs, np.linalg.norm(d - c), delta)
+        if not len(pairs1) or not len(pairs2):
+            continue
+        e1 = Qs[pairs1[:, 0]] + r1 * (Qs[pairs1[:, 1]] - Qs[pairs1[:, 0]])
+        e2 = Qs[pairs2[:, 0]] + r2 * (Qs[pairs2[:, 1]] - Qs[pairs2[:, 0]])
+        cand = cKDTree(e1).sparse_distance_matrix(cKDTree(e2), delta, output_type="ndarray")
+        if not len(cand):
+            continue
+        cand = np.stack([cand["i"], cand["j"]], axis=1).astype(np.int64)
+        if len(cand) > 2000:
+            cand = cand[rng.choice(len(cand), 2000, replace=False)]
+        u = Qs[pairs1[cand[:, 0], 1]] - Qs[pairs1[cand[:, 0], 0]]
+        v = Qs[pairs2[cand[:, 1], 1]] - Qs[pairs2[cand[:, 1], 0]]
+        cos = np.einsum("ij,ij->i", u, v) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+        cand = cand[np.abs(cos - np.cos(angle)) < 0.1]
+        if not len(cand):
+            continue
+        quads = np.stack(
+            [
+                Qs[pairs1[cand[:, 0], 0]],
+                Qs[pairs1[cand[:, 0], 1]],
+                Qs[pairs2[cand[:, 1], 0]],
+                Qs[pairs2[cand[:, 1], 1]],
+            ],
+            axis=1,
+        )
+        Ts = fit_rigid_batch(np.broadcast_to(base, quads.shape), quads)
+        moved = np.einsum("bij,bkj->bki", Ts[:, :3, :3], np.broadcast_to(base, quads.shape))
+        moved += Ts[:, None, :3, 3]
+        ok = np.all(np.linalg.norm(moved - quads, axis=-1) < delta, axis=1)
+        Ts = Ts[ok]
+        tried += len(Ts)
+        if not len(Ts):
+            continue
+        # Score every congruent set on a few points at once; the best three on more.
+        few = probe[:60]
+        pts = np.einsum("bij,kj->bki", Ts[:, :3, :3], few) + Ts[:, None, :3, 3]
+        dist, _ = tree_q.query(pts.reshape(-1, 3), distance_upper_bound=delta)
+        quick = np.isfinite(dist).reshape(len(Ts), -1).mean(axis=1)
+        for k in np.argsort(-quick)[:3]:
+            fit = _fitness(probe, tree_q, Ts[k], delta)
+            if fit > best.fitness:
+                best = CoarseResult(Ts[k], fit, delta, 0, tried, 0)
+    if best.fitness == 0:
+        raise RegistrationError(
+            f"{source.cloud.name}: 4PCS found no congruent 4-point set in {target.cloud.name} "
+            "(raise overlap, or use RANSAC)"
+        )
+    best.trials = tried
+    best.fitness = _fitness(P, target.tree, best.transformation, delta)
+    return best
+
+
+def _coplanar_base(
+    P: np.ndarray, width: float, delta: float, rng: np.random.Generator, tries: int = 50
+) -> np.ndarray | None:
+    """Four points, pairwise about ``width`` apart at most, the fourth within ``delta`` of
+    the plane of the first three (and not near their lines)."""
+    for _ in range(tries):
+        a = P[rng.integers(len(P))]
+        near = P[np.linalg.norm(P - a, axis=1) < width]
+        if len(near) < 4:
+            continue
+        b, c = near[rng.choice(len(near), 2, replace=False)]
+        n = np.cross(b - a, c - a)
+        area = np.linalg.norm(n)
+        if area < (0.25 * width) ** 2:
+            continue
+        n /= area
+        dist = np.abs((near - a) @ n)
+        spread = np.minimum(np.linalg.norm(near - a, axis=1), np.linalg.norm(near - b, axis=1))
+        ok = (
+            (dist < 0.5 * delta)
+            & (spread > 0.3 * width)
+            & (np.linalg.norm(near - c, axis=1) > 0.3 * width)
+        )
+        if not ok.any():
+            continue
+        d = near[rng.choice(np.flatnonzero(ok))]
+        # Pair the points so that the segments ab and cd cross: try the three pairings.
+        for pa, pb, pc, pd in ((a, b, c, d), (a, c, b, d), (a, d, b, c)):
+            r1, r2, _ = _invariants(pa, pb, pc, pd)
+            if 0.05 < r1 < 0.95 and 0.05 < r2 < 0.95:
+                return np.stack([pa, pb, pc, pd])
+    return None
+
+
+def _invariants(a, b, c, d) -> tuple[float, float, float]:
+    """Where lines ab and cd pass closest: r₁ along ab, r₂ along cd, and their angle."""
+    u, v, w0 = b - a, d - c, a - c
+    A, B, C = u @ u, u @ v, v @ v
+    D, E = u @ w0, v @ w0
+    den = A * C - B * B
+    if den <= 1e-12:
+        return -1.0, -1.0, 0.0
+    r1 = (B * E - C * D) / den
+    r2 = (A * E - B * D) / den
+    angle = float(np.arccos(np.clip(B / np.sqrt(A * C), -1, 1)))
+    return float(r1), float(r2), angle
+
+
+def _pairs_at(tree: cKDTree, Q: np.ndarray, distance: float, delta: float) -> np.ndarray:
+    """Ordered index pairs (both orders) of points ``distance`` ± ``delta`` apart."""
+    close = tree.query_pairs(distance + delta, output_type="ndarray")
+    if not len(close):
+        return np.zeros((0, 2), int)
+    d = np.linalg.norm(Q[close[:, 0]] - Q[close[:, 1]], axis=1)
+    close = close[d > distance - delta]
+    return np.concatenate([close, close[:, ::-1]])

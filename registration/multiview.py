@@ -25,7 +25,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from .coarse import COARSE_METHODS, CoarseFeatures, coarse_features, pca_align, ransac
+from .coarse import (
+    COARSE_METHODS,
+    CoarseFeatures,
+    coarse_features,
+    four_pcs,
+    pca_align,
+    ransac,
+)
 from .icp import ICPOptions, PreparedTarget, icp, prepare_target
 from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .result import RegistrationResult
@@ -73,7 +80,8 @@ class MultiviewOptions:
     Attributes:
         strategy: see :data:`STRATEGIES`.
         coarse: the coarse alignment of each pair when no initial poses are given:
-            ``ransac`` (FPFH matches) or ``pca`` (principal axes; whole, distinct shapes only).
+            ``ransac`` (FPFH matches), ``4pcs`` (congruent 4-point sets) or ``pca``
+            (principal axes; whole, distinct shapes only).
         min_overlap: an edge whose ICP fitness is below this is not an overlap.
         rmse_factor: an edge whose inlier RMSE exceeds this many times the median of the
             edges with good overlap is wrong.
@@ -186,6 +194,8 @@ def _register_edge(
             assert feats is not None
             if o.coarse == "pca":
                 found = pca_align(feats[i], feats[j])
+            elif o.coarse == "4pcs":
+                found = four_pcs(feats[i], feats[j], seed=i * 1000 + j)
             else:
                 found = ransac(feats[i], feats[j], seed=i * 1000 + j)
             if found.fitness < o.min_overlap / 2:

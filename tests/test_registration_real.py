@@ -123,6 +123,24 @@ def test_coarse_then_fine_from_random_poses(bunny):
             assert err < 1.0, f"{source}->{target} try {k}: {err:.2f} mm"
 
 
+def test_four_points_congruent_sets_from_random_poses(bunny):
+    """4PCS (no descriptors) then ICP on the 90 %- and 63 %-overlap pairs, two random poses
+    each."""
+    clouds, poses = bunny
+    rng = np.random.default_rng(13)
+    for source, target in (("bun045", "bun000"), ("bun090", "bun045")):
+        ref = _reference(poses, source, target)
+        for k in range(2):
+            P = make_transform(
+                Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
+                rng.normal(size=3) * 100,
+            )
+            moved = clouds[source].transformed(P)
+            result = register_pair(moved, clouds[target], coarse="4pcs", seed=k)
+            err = point_rmse(moved.points, result.transformation, ref @ invert(P))
+            assert err < 1.0, f"{source}->{target} try {k}: {err:.2f} mm"
+
+
 def test_all_ten_scans_from_random_poses(bunny):
     """Multi-view with no reference and no initial pose: mean pose error ≤ 0.20 mm, max ≤ 0.35
     (point RMSE against Stanford's poses, bun000 fixed), no wrong edge kept, and the median
