@@ -144,25 +144,84 @@ def fine_table(clouds, poses, quick) -> list[str]:
         "|---|---:|---:|---:|---:|",
     ]
     for name, fn in methods.items():
-        ok = {"5-30": [], "30-60": []}
-        errors, times = [], []
-        for s, t, block, ref, init in starts:
-            src, tgt = clouds[s], clouds[t]
-            t0 = time.perf_counter()
-            try:
-                T = np.asarray(fn(src, tgt, init))
-            except Exception:
-                T = init
-            times.append(time.perf_counter() - t0)
-            e = point_rmse(src.points, T, ref)
-            ok[block].append(e < 1.0)
-            if e < 1.0:
-                errors.append(e)
-        lines.append(
-            f"| {name} | {100 * np.mean(ok['5-30']):.1f} % | {100 * np.mean(ok['30-60']):.1f} % | "
-            f"{statistics.median(errors):.3f} mm | {1000 * statistics.median(times):.1f} ms |"
-        )
+        lines.append(_protocol_row(name, fn, starts, clouds))
     return lines
+
+
+VARIANTS = {
+    "point-to-point, trimmed 80 %": ICPOptions(metric="point-to-point", trim=0.8),
+    "point-to-plane, normal-space sampling": ICPOptions(
+        metric="point-to-plane", selection="normal-space"
+    ),
+    "point-to-plane, stable sampling": ICPOptions(metric="point-to-plane", selection="stable"),
+    "point-to-plane, random per iteration": ICPOptions(metric="point-to-plane", selection="random"),
+    "point-to-plane, normal shooting": ICPOptions(
+        metric="point-to-plane", matching="normal-shooting"
+    ),
+    "point-to-plane, trimmed 80 %": ICPOptions(metric="point-to-plane", trim=0.8),
+    "point-to-plane, FICP": ICPOptions(metric="point-to-plane", fractional=True),
+    "point-to-plane, Huber": ICPOptions(metric="point-to-plane", kernel="huber"),
+    "point-to-plane, weights 1 − d/dmax": ICPOptions(metric="point-to-plane", weighting="distance"),
+    "point-to-plane, Dorai neighbour test": ICPOptions(
+        metric="point-to-plane", neighbour_consistency=True
+    ),
+    "sparse ICP (ℓ0.5)": ICPOptions(metric="sparse"),
+    "GICP, with boundary rejection": ICPOptions(reject_boundary=True),
+    "GICP, no normal-angle gate": ICPOptions(max_normal_angle=0),
+    "GICP, one gate (4 spacings)": ICPOptions(gates=(4.0,)),
+}
+
+
+def variants_table(clouds, poses, quick) -> list[str]:
+    """Rusinkiewicz & Levoy's comparison: one choice changed at a time from the default, on
+    the same starts; EM-ICP and softassign on every fifth start (they take 0.2–0.5 s)."""
+    from slscan.registration.probabilistic import em_icp, softassign
+
+    starts = _starts(clouds, poses, quick)
+    lines = [
+        "",
+        "## Registration: ICP variants on the same starts (one choice changed at a time)",
+        "",
+        "| variant | success 5–30° | success 30–60° | median error of successes | median time |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    methods = {
+        name: (lambda s, t, i, o=o: icp(s, t, i, o).transformation, starts)
+        for name, o in VARIANTS.items()
+    }
+    methods["EM-ICP (every 5th start)"] = (
+        lambda s, t, i: em_icp(s, t, i).transformation,
+        starts[::5],
+    )
+    methods["softassign (every 5th start)"] = (
+        lambda s, t, i: softassign(s, t, i).transformation,
+        starts[::5],
+    )
+    for name, (fn, subset) in methods.items():
+        lines.append(_protocol_row(name, fn, subset, clouds))
+    return lines
+
+
+def _protocol_row(name, fn, starts, clouds) -> str:
+    ok = {"5-30": [], "30-60": []}
+    errors, times = [], []
+    for s, t, block, ref, init in starts:
+        src, tgt = clouds[s], clouds[t]
+        t0 = time.perf_counter()
+        try:
+            T = np.asarray(fn(src, tgt, init))
+        except Exception:
+            T = init
+        times.append(time.perf_counter() - t0)
+        e = point_rmse(src.points, T, ref)
+        ok[block].append(e < 1.0)
+        if e < 1.0:
+            errors.append(e)
+    med = f"{statistics.median(errors):.3f} mm" if errors else "—"
+    return (
+        f"| {name} | {100 * np.mean(ok['5-30']):.1f} % | {100 * np.mean(ok['30-60']):.1f} % | "
+        f"{med} | {1000 * statistics.median(times):.1f} ms |"
+    )
 
 
 def coarse_table(clouds, poses, quick) -> list[str]:
@@ -177,7 +236,12 @@ def coarse_table(clouds, poses, quick) -> list[str]:
                 rng.normal(size=3) * 100,
             )
             cases.append((s, t, ref @ invert(P), P))
-    methods = {"slscan FPFH + RANSAC + ICP": _slscan_coarse}
+    methods = {
+        "slscan FPFH + RANSAC + ICP": _slscan_coarse,
+        "slscan 4PCS + ICP": lambda s, t, k: (
+            register_pair(s, t, coarse="4pcs", seed=k).transformation
+        ),
+    }
     o3d = _o3d_coarse()
     if o3d:
         methods["Open3D FPFH + RANSAC + ICP"] = o3d
@@ -290,7 +354,11 @@ def multiview_table(clouds, poses) -> list[str]:
         "",
         "Pose error: RMSE of each scan's points, estimate vs Stanford's poses (bun000 fixed; "
         "the reference is itself good to about 0.3 mm). Wrong kept: edges kept more than 2 mm "
-        "from the reference.",
+        "from the reference. Open3D is run as its multiway tutorial builds the graph: "
+        "consecutive scans (in bun.conf's order) as certain odometry edges, the other pairs "
+        "as uncertain loop closures that its line process may prune; chin → ear_back overlap "
+        "by 9 %, so one certain edge is wrong, which the tutorial's scheme cannot recover "
+        "from (the registration notes measured 0.20 mm mean with a graph built differently).",
         "",
         "| strategy | mean pose error | max | edges kept | wrong kept | time |",
         "|---|---:|---:|---:|---:|---:|",
@@ -320,7 +388,94 @@ def multiview_table(clouds, poses) -> list[str]:
             f"| slscan {strategy} | {np.mean(errs[1:]):.3f} mm | {max(errs):.3f} mm | "
             f"{len(kept)} of {len(res.edges)} | {wrong} | {dt:.1f} s |"
         )
+    row = _o3d_pose_graph(moved, truth)
+    if row:
+        lines.append(row)
     return lines
+
+
+def _o3d_pose_graph(moved, truth) -> str | None:
+    """Open3D's multiway registration as its tutorial builds it: FPFH + RANSAC then GICP for
+    every pair, a pose graph with the odometry chain and the other pairs as uncertain loop
+    closures, global optimisation with its line process (it prunes edges itself)."""
+    try:
+        import open3d as o3d
+    except Exception:
+        return None
+    reg = o3d.pipelines.registration
+    t0 = time.perf_counter()
+    fine, coarse = [], []
+    for c in moved:
+        p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.points)).voxel_down_sample(1.5)
+        p.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=5, max_nn=30))
+        fine.append(p)
+        q = p.voxel_down_sample(3.0)
+        q.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=6, max_nn=30))
+        f = reg.compute_fpfh_feature(q, o3d.geometry.KDTreeSearchParamHybrid(radius=15, max_nn=100))
+        coarse.append((q, f))
+    n = len(moved)
+    graph = reg.PoseGraph()
+    odometry = np.eye(4)
+    graph.nodes.append(reg.PoseGraphNode(odometry))
+    for i in range(n):
+        for j in range(i + 1, n):
+            # As Open3D's multiway tutorial: scan i registered onto scan j, the chain i → i+1
+            # as odometry, the other pairs as uncertain loop closures.
+            o3d.utility.random.seed(i * 100 + j)
+            r = reg.registration_ransac_based_on_feature_matching(
+                coarse[i][0],
+                coarse[j][0],
+                coarse[i][1],
+                coarse[j][1],
+                True,
+                4.5,
+                reg.TransformationEstimationPointToPoint(False),
+                3,
+                [
+                    reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                    reg.CorrespondenceCheckerBasedOnDistance(4.5),
+                ],
+                reg.RANSACConvergenceCriteria(100000, 0.999),
+            )
+            g = reg.registration_generalized_icp(
+                fine[i],
+                fine[j],
+                5,
+                r.transformation,
+                reg.TransformationEstimationForGeneralizedICP(),
+                reg.ICPConvergenceCriteria(max_iteration=50),
+            )
+            info = reg.get_information_matrix_from_point_clouds(
+                fine[i], fine[j], 5, g.transformation
+            )
+            if j == i + 1:
+                odometry = g.transformation @ odometry
+                graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(odometry)))
+            graph.edges.append(
+                reg.PoseGraphEdge(i, j, g.transformation, info, uncertain=j != i + 1)
+            )
+    option = reg.GlobalOptimizationOption(
+        max_correspondence_distance=5, edge_prune_threshold=0.25, reference_node=0
+    )
+    reg.global_optimization(
+        graph,
+        reg.GlobalOptimizationLevenbergMarquardt(),
+        reg.GlobalOptimizationConvergenceCriteria(),
+        option,
+    )
+    dt = time.perf_counter() - t0
+    poses = [np.asarray(node.pose) for node in graph.nodes]
+    errs = [point_rmse(m.points, T, t) for m, T, t in zip(moved, poses, truth, strict=True)]
+    wrong = 0
+    for e in graph.edges:
+        s, t = e.source_node_id, e.target_node_id  # transformation: s into t
+        rel = invert(truth[t]) @ truth[s]
+        if point_rmse(moved[s].points, np.asarray(e.transformation), rel) > 2:
+            wrong += 1
+    return (
+        f"| Open3D pose graph (GICP edges) | {np.mean(errs[1:]):.3f} mm | {max(errs):.3f} mm | "
+        f"{len(graph.edges)} of {n * (n - 1) // 2} | {wrong} | {dt:.1f} s |"
+    )
 
 
 def projective_table(quick: bool) -> list[str]:
@@ -390,10 +545,20 @@ def run(quick: bool = False) -> list[str]:
     if not DATA.is_dir():
         return ["## Registration", "", f"skipped: {DATA} not present"]
     clouds, poses = _load()
-    lines = fine_table(clouds, poses, quick)
-    lines += coarse_table(clouds, poses, quick)
-    lines += multiview_table(clouds, poses)
-    lines += projective_table(quick)
+    lines: list[str] = []
+    for section in (
+        lambda: fine_table(clouds, poses, quick),
+        lambda: variants_table(clouds, poses, quick),
+        lambda: coarse_table(clouds, poses, quick),
+        lambda: multiview_table(clouds, poses),
+        lambda: projective_table(quick),
+    ):
+        try:
+            part = section()
+        except Exception as exc:  # a peer's API change must not lose the other tables
+            part = ["", f"(a registration table failed: {type(exc).__name__}: {exc})"]
+        lines += part
+        print("\n".join(part), file=sys.stderr, flush=True)
     return lines
 
 

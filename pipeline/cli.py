@@ -557,6 +557,12 @@ def cmd_register(args: argparse.Namespace) -> None:
             print(f"    warning: unconstrained {', '.join(e.result.unconstrained)}")
     print(f"wrote {outcome.poses_path} (poses into the frame of {names[result.anchor]})", end="")
     print(f" and {outcome.project_path}" if outcome.project_path else "")
+    if args.pictures:
+        from .registration_pictures import save_registration_pictures
+
+        unit = "mm" if all(Path(p).suffix.lower() == ".npz" for p in args.scans) else ""
+        written = save_registration_pictures(args.pictures, outcome.clouds, result.poses, unit)
+        print(f"wrote {len(written)} residual pictures to {args.pictures}")
 
 
 def _print_overall(errors) -> None:
@@ -873,6 +879,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, help="ICP points per pair (default 5000)")
     p.add_argument("--voxel", type=float, help="downsampling voxel in point spacings (default 1.5)")
     p.add_argument("--no-meshlab", action="store_true", help="do not write the .mlp project")
+    p.add_argument(
+        "--pictures",
+        metavar="DIR",
+        help="write a PNG per scan of its distance to the other scans (registration residuals)",
+    )
     p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("demo", help="synthetic scan of the built-in bunny scene, end to end")

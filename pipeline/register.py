@@ -23,6 +23,7 @@ from ..triangulate.ply import write_ply
 @dataclass
 class RegisterOutcome:
     result: MultiviewResult
+    clouds: list[PointCloud]
     names: list[str]
     poses_path: Path
     project_path: Path | None
@@ -180,7 +181,7 @@ def register_scans(
     if meshlab:
         project = out.with_suffix(".mlp")
         save_meshlab_project(project, _meshlab_files(paths, clouds, project, poses))
-    return RegisterOutcome(result, names, out, project, warnings)
+    return RegisterOutcome(result, clouds, names, out, project, warnings)
 
 
 def _finite(x: float) -> float | None:

@@ -55,7 +55,10 @@ class ICPOptions:
         fractional: FICP (Phillips, Liu & Tomasi 2007): keep the fraction f that minimises
             RMSD(f)/f^λ with λ = ``fractional_lambda``, estimating the overlap every iteration.
         max_normal_angle: reject pairs whose normals differ by more (degrees; 0: off).
-        reject_boundary: reject pairs whose target point is on the scan's boundary.
+        reject_boundary: reject pairs whose target point is on the scan's boundary. Off by
+            default: on the real-scan benchmark it costs capture range (30–60° starts 94 % →
+            88 % success) for 0.01 mm of accuracy; multi-view registration, whose edges start
+            from RANSAC, turns it on (mean pose error 0.20 → 0.19 mm).
         neighbour_consistency: Dorai et al.: reject a pair when its distances to the pairs of
             its nearest source neighbours change by more than the current gate.
         voxel: downsampling of both clouds, multiples of the spacing (0: none; the
@@ -87,7 +90,7 @@ class ICPOptions:
     fractional: bool = False
     fractional_lambda: float = 3.0
     max_normal_angle: float = 60.0
-    reject_boundary: bool = True
+    reject_boundary: bool = False
     neighbour_consistency: bool = False
     voxel: float = 3.0
     coarse_samples: int = 800

@@ -101,11 +101,13 @@ class MultiviewOptions:
     iterations: int = 12
     gates: tuple[float, ...] = (4.0, 3.0)
     samples: int = 3000
-    # Finer and more points per edge than pairwise ICP's default: edge precision is what the
-    # graph spreads (Stanford bunny, mean pose error 0.21 → 0.18 mm; simulated turntable,
-    # worst rotation 0.007° → 0.005°).
+    # Finer and more points per edge than pairwise ICP's default, with boundary rejection:
+    # edge precision is what the graph spreads (Stanford bunny, mean pose error 0.21 → 0.19
+    # mm; simulated turntable, worst rotation 0.007° → 0.005°).
     icp: ICPOptions = field(
-        default_factory=lambda: ICPOptions(samples=5000, voxel=1.5, tolerance=1e-3)
+        default_factory=lambda: ICPOptions(
+            samples=5000, voxel=1.5, tolerance=1e-3, reject_boundary=True
+        )
     )
 
     def __post_init__(self) -> None:

@@ -49,6 +49,9 @@ class PointCloud:
         grid: the organised view, when the cloud came from a range map with a camera.
         boundary: N bool, points on the edge of the scanned region (range-map borders and
             holes); None where unknown.
+        pixels: N×2 int (row, column) of each point in its organised grid, for pictures;
+            None for unorganised clouds (and after downsampling).
+        grid_shape: (rows, columns) of that grid.
         name: where the cloud came from (file name), for messages.
     """
 
@@ -59,6 +62,8 @@ class PointCloud:
     spacing: float = 0.0
     grid: OrganisedGrid | None = None
     boundary: np.ndarray | None = None
+    pixels: np.ndarray | None = None
+    grid_shape: tuple[int, int] | None = None
     name: str = "cloud"
 
     def __post_init__(self) -> None:
@@ -71,7 +76,7 @@ class PointCloud:
 
     def _keep(self, keep: np.ndarray) -> None:
         self.points = self.points[keep]
-        for attr in ("normals", "colors", "weights", "boundary"):
+        for attr in ("normals", "colors", "weights", "boundary", "pixels"):
             value = getattr(self, attr)
             if value is not None:
                 setattr(self, attr, value[keep])
@@ -92,6 +97,7 @@ class PointCloud:
             colors=pick(self.colors),
             weights=pick(self.weights),
             boundary=pick(self.boundary),
+            pixels=pick(self.pixels),
         )
 
     def transformed(self, T: np.ndarray) -> PointCloud:
@@ -139,6 +145,8 @@ class PointCloud:
             spacing=_grid_spacing(grid.points, mask),
             grid=grid,
             boundary=_grid_boundary(mask)[mask],
+            pixels=np.argwhere(mask),
+            grid_shape=mask.shape,
             name=name,
         )
 
@@ -265,6 +273,8 @@ def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
         colors=colors,
         weights=weights,
         boundary=boundary,
+        pixels=None,
+        grid_shape=None,
     )
 
 
@@ -304,6 +314,10 @@ def _attach_range_grid(cloud: PointCloud, grid_index: np.ndarray) -> None:
     boundary[grid_index[_grid_boundary(mask)]] = True
     cloud.boundary = boundary
     cloud.spacing = spacing
+    pixels = np.zeros((len(cloud), 2), np.int64)
+    pixels[grid_index[mask]] = np.argwhere(mask)
+    cloud.pixels = pixels
+    cloud.grid_shape = grid_index.shape
 
 
 def _grid_normals(P: np.ndarray, mask: np.ndarray, max_step: float) -> np.ndarray:

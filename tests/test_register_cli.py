@@ -149,10 +149,16 @@ def test_simulate_turntable_cli_bad_input(tmp_path):
 
 @pytest.mark.skipif(not BUNNY.is_dir(), reason="shared data not present")
 def test_register_cli_on_real_scans_and_bad_input(tmp_path):
+    import cv2
+
     scans = [str(BUNNY / f"{n}.ply") for n in ("bun000", "bun045", "bun315")]
-    r = run_cli("register", *scans, "--out", str(tmp_path / "poses.json"))
+    pics = tmp_path / "pics"
+    r = run_cli("register", *scans, "--out", str(tmp_path / "poses.json"), "--pictures", str(pics))
     assert r.returncode == 0, r.stderr
     assert "3 of 3 pairs kept" in r.stdout
+    for n in ("bun000", "bun045", "bun315"):
+        img = cv2.imread(str(pics / f"residual_{n}.png"))
+        assert img is not None and img.shape[0] >= 400  # the 400-row range grid, plus a bar
     # --init from the result, and from Stanford's .conf.
     r = run_cli(
         "register",
