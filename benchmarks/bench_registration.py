@@ -365,7 +365,7 @@ def multiview_table(clouds, poses) -> list[str]:
     ]
     from slscan.registration.multiview import MultiviewOptions
 
-    for strategy in ("pose-graph", "spanning-tree", "simultaneous", "anchor"):
+    for strategy in ("pose-graph", "one-at-a-time", "spanning-tree", "simultaneous", "anchor"):
         t0 = time.perf_counter()
         try:
             res = register_all(moved, options=MultiviewOptions(strategy=strategy))

@@ -11,7 +11,9 @@
 
 Strategies for the comparison table: ``pose-graph`` (steps 1–3, then least squares over the
 kept edges' relative poses weighted by their information matrices, which spreads the loop
-errors), ``simultaneous`` (steps 1–4), ``spanning-tree`` (steps 1–3: chained pairwise
+errors), ``one-at-a-time`` (steps 1–3, then each scan in turn re-registered to the union
+of all the others at their current poses, repeated: Bergevin et al., Pulli's "align to
+all"), ``simultaneous`` (steps 1–4), ``spanning-tree`` (steps 1–3: chained pairwise
 results) and ``anchor`` (every scan registered to the anchor alone, the classic "all to
 one").
 """
@@ -19,7 +21,7 @@ one").
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -38,7 +40,7 @@ from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .result import RegistrationResult
 from .transforms import apply, invert, point_rmse, twist_to_transform
 
-STRATEGIES = ("pose-graph", "simultaneous", "spanning-tree", "anchor")
+STRATEGIES = ("pose-graph", "one-at-a-time", "simultaneous", "spanning-tree", "anchor")
 Progress = Callable[[str, int, int], None]
 
 
@@ -172,6 +174,8 @@ def register_all(
         poses, iterations = optimise_pose_graph(edges, poses, anchor)
     if o.strategy == "simultaneous":
         poses, iterations = refine_jointly(clouds, prepared, edges, poses, anchor, o, progress)
+    if o.strategy == "one-at-a-time":
+        poses, iterations = one_at_a_time(prepared, edges, poses, anchor, o, progress)
     _edge_residuals(clouds, prepared, edges, poses, o)
     return MultiviewResult(poses, edges, anchor, iterations, unconnected)
 
@@ -336,6 +340,45 @@ def optimise_pose_graph(
             poses[i] = twist_to_transform(x[6 * k : 6 * k + 6]) @ poses[i]
         if np.abs(x).max() < 1e-10:
             break
+    return poses, done
+
+
+def one_at_a_time(
+    prepared: list[PreparedTarget],
+    edges: list[Edge],
+    poses: list[np.ndarray],
+    anchor: int,
+    o: MultiviewOptions,
+    progress: Progress | None = None,
+    sweeps: int = 3,
+) -> tuple[list[np.ndarray], int]:
+    """Each scan but the anchor, in turn, registered by ICP (the edges' options) to the union
+    of its kept neighbours at their current poses; ``sweeps`` passes over all scans."""
+    n = len(prepared)
+    neighbours = {i: set() for i in range(n)}
+    for e in edges:
+        if e.kept:
+            neighbours[e.source].add(e.target)
+            neighbours[e.target].add(e.source)
+    poses = [T.copy() for T in poses]
+    done = 0
+    for _ in range(sweeps):
+        for i in range(n):
+            if i == anchor or not neighbours[i]:
+                continue
+            others = [prepared[j].cloud.transformed(poses[j]) for j in sorted(neighbours[i])]
+            union = PointCloud(
+                np.concatenate([c.points for c in others]),
+                np.concatenate([c.normals for c in others]),
+                spacing=prepared[i].spacing,
+                name=f"the neighbours of {prepared[i].cloud.name}",
+            )
+            options = replace(o.icp, voxel=0.0, gates=o.gates)
+            result = icp(prepared[i], union, poses[i], options)
+            poses[i] = result.transformation
+            done += 1
+            if progress:
+                progress("one at a time", done, sweeps * (n - 1))
     return poses, done
 
 

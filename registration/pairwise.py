@@ -28,6 +28,7 @@ def register_pair(
     prepared_target: PreparedTarget | None = None,
     prepared_source: PreparedTarget | None = None,
     seed: int = 0,
+    descriptor: str = "fpfh",
 ) -> RegistrationResult:
     """Align ``source`` to ``target``.
 
@@ -40,14 +41,15 @@ def register_pair(
             registration computes them once per scan).
         prepared_target, prepared_source: clouds already prepared for ICP with the same
             options (:func:`prepare_target`), reused across pairs.
+        descriptor: ``fpfh`` or ``spin`` (spin images) for RANSAC's matches.
     """
     options = options or ICPOptions()
     start = np.eye(4) if init is None else np.asarray(init, float)
     if coarse is not None:
         if coarse not in COARSE_METHODS:
             raise ValueError(f"unknown coarse method {coarse!r}; use one of {COARSE_METHODS}")
-        fs = source_features or coarse_features(source)
-        ft = target_features or coarse_features(target)
+        fs = source_features or coarse_features(source, descriptor=descriptor)
+        ft = target_features or coarse_features(target, descriptor=descriptor)
         if coarse == "ransac":
             found = ransac(fs, ft, seed=seed)
         elif coarse == "4pcs":
