@@ -213,7 +213,7 @@ def evaluate(
     else:
         src = prepare_source(source, options, prepared.spacing)
     T = np.asarray(transformation, float)
-    return _result(src, prepared, T, options, 0, "evaluated", [], None)
+    return _result(src, prepared, T, options, 0, "evaluated", [])
 
 
 def _run(src: PointCloud, tgt: PreparedTarget, T: np.ndarray, o: ICPOptions) -> RegistrationResult:
@@ -225,14 +225,9 @@ def _run(src: PointCloud, tgt: PreparedTarget, T: np.ndarray, o: ICPOptions) -> 
         coarse_fixed = fixed[rng.permutation(len(fixed))[: o.coarse_samples]]
     refined = o.metric in ("plane-to-plane", "colored", "sparse")
     coarse = replace(o, metric="point-to-plane") if refined else o
-    neighbours = None
-    if o.neighbour_consistency:
-        _, neighbours = cKDTree(src.points).query(src.points, k=min(5, len(src)))
-        neighbours = neighbours[:, 1:]
     history: list[float] = []
     iterations = 0
     stop = "max-iterations"
-    last: tuple[np.ndarray, Matches, np.ndarray, np.ndarray] | None = None
     for stage, gate_factor in enumerate(o.gates):
         gate = gate_factor * spacing
         final_stage = stage == len(o.gates) - 1
@@ -249,9 +244,9 @@ def _run(src: PointCloud, tgt: PreparedTarget, T: np.ndarray, o: ICPOptions) -> 
             p = apply(T, src.points[sel])
             n_s = None if src.normals is None else rotate(T, src.normals[sel])
             m = tgt.matcher.match(p, n_s, gate)
-            keep = _reject(m, p, n_s, sel, src, tgt, gate, so, neighbours, T)
+            keep = _reject(m, p, sel, n_s, src, tgt, gate, so, T)
             if keep.sum() < 6:
-                if last is None:
+                if not history:
                     raise RegistrationError(
                         f"{src.name}: no overlap with {tgt.cloud.name} within "
                         f"{gate:.4g} (the distance gate) from the initial pose: align them "
@@ -261,7 +256,6 @@ def _run(src: PointCloud, tgt: PreparedTarget, T: np.ndarray, o: ICPOptions) -> 
                 break
             w = _weights(m, p, n_s, sel, src, tgt, keep, gate, so)
             dT, residual = _solve(p[keep], m, keep, w, n_s, sel, src, tgt, so)
-            last = (sel, m, keep, p)
             history.append(residual)
             T = dT @ T
             if _settled(dT, history[stage_start:], o.tolerance, spacing):
@@ -270,7 +264,7 @@ def _run(src: PointCloud, tgt: PreparedTarget, T: np.ndarray, o: ICPOptions) -> 
                 break
         if stop == "too-few-correspondences" or iterations >= o.max_iterations:
             break
-    return _result(src, tgt, T, o, iterations, stop, history, neighbours)
+    return _result(src, tgt, T, o, iterations, stop, history)
 
 
 def _settled(dT: np.ndarray, history: list[float], tol: float, spacing: float) -> bool:
@@ -285,13 +279,12 @@ def _settled(dT: np.ndarray, history: list[float], tol: float, spacing: float) -
 def _reject(
     m: Matches,
     p: np.ndarray,
-    n_s: np.ndarray | None,
     sel: np.ndarray,
+    n_s: np.ndarray | None,
     src: PointCloud,
     tgt: PreparedTarget,
     gate: float,
     o: ICPOptions,
-    neighbours: np.ndarray | None,
     T: np.ndarray,
 ) -> np.ndarray:
     keep = m.found.copy()
@@ -305,7 +298,7 @@ def _reject(
         if tgt.grid_to_cloud is not None:
             index = np.maximum(tgt.grid_to_cloud[index], 0)
         keep &= ~tgt.cloud.boundary[index]
-    if neighbours is not None and keep.any():
+    if o.neighbour_consistency and keep.any():
         keep &= _consistent_with_neighbours(m, sel, src, T, gate)
     if o.trim < 1 or o.fractional:
         d = np.where(keep, m.distance, np.inf)
@@ -326,9 +319,6 @@ def _consistent_with_neighbours(
 ) -> np.ndarray:
     """Dorai's test on the pairs of ``sel``: a pair (p, q) is consistent when, for the source
     neighbours of p that are also matched, |‖p − p'‖ − ‖q − q'‖| stays within the gate."""
-    n = len(src)
-    slot = np.full(n, -1)
-    slot[sel] = np.arange(len(sel))
     _, nb = cKDTree(src.points[sel]).query(src.points[sel], k=min(5, len(sel)))
     nb = nb[:, 1:]
     p = apply(T, src.points[sel])
@@ -582,7 +572,6 @@ def _result(
     iterations: int,
     stop: str,
     history: list[float],
-    neighbours: np.ndarray | None,
 ) -> RegistrationResult:
     """Fitness, residual and information at the final pose over the (downsampled) source
     points — all of them up to :data:`EVALUATION_POINTS`, else a fixed random subset of that
@@ -594,7 +583,7 @@ def _result(
     p = apply(T, src.points[sel])
     n_s = None if src.normals is None else rotate(T, src.normals[sel])
     m = tgt.matcher.match(p, n_s, gate)
-    keep = _reject(m, p, n_s, sel, src, tgt, gate, o, neighbours, T)
+    keep = _reject(m, p, sel, n_s, src, tgt, gate, o, T)
     q, nq = m.points[keep], m.normals[keep]
     if o.metric == "point-to-point":
         rmse = _rms(row_norms(q - p[keep]))

@@ -141,6 +141,22 @@ def test_four_points_congruent_sets_from_random_poses(bunny):
             assert err < 1.0, f"{source}->{target} try {k}: {err:.2f} mm"
 
 
+def test_spin_images_from_random_poses(bunny):
+    """RANSAC on spin-image matches (Johnson & Hebert) instead of FPFH, two random poses."""
+    clouds, poses = bunny
+    rng = np.random.default_rng(14)
+    ref = _reference(poses, "bun045", "bun000")
+    for k in range(2):
+        P = make_transform(
+            Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
+            rng.normal(size=3) * 100,
+        )
+        moved = clouds["bun045"].transformed(P)
+        result = register_pair(moved, clouds["bun000"], coarse="ransac", seed=k, descriptor="spin")
+        err = point_rmse(moved.points, result.transformation, ref @ invert(P))
+        assert err < 1.0, f"spin try {k}: {err:.2f} mm"
+
+
 def test_all_ten_scans_from_random_poses(bunny):
     """Multi-view with no reference and no initial pose: mean pose error ≤ 0.20 mm, max ≤ 0.35
     (point RMSE against Stanford's poses, bun000 fixed), no wrong edge kept, and the median
