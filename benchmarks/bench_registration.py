@@ -25,8 +25,8 @@ from scipy.spatial.transform import Rotation
 from slscan.registration import ICPOptions, PointCloud, icp
 from slscan.registration.multiview import register_all
 from slscan.registration.pairwise import register_pair
-from slscan.registration.poses import read_stanford_conf
-from slscan.registration.transforms import invert, make_transform, point_rmse
+from slscan.registration.poses import load_stanford_scans
+from slscan.registration.transforms import invert, make_transform, point_rmse, random_pose
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "stanford-bunny-scans"
 PAIRS = [
@@ -40,17 +40,7 @@ PAIRS = [
 
 
 def _load():
-    conf = read_stanford_conf(DATA / "bun.conf")
-    clouds, poses = {}, {}
-    for name, T in conf.items():
-        c = PointCloud.from_ply(DATA / name)
-        c.points *= 1000
-        c.spacing *= 1000
-        clouds[name[:-4]] = c
-        T = T.copy()
-        T[:3, 3] *= 1000
-        poses[name[:-4]] = T
-    return clouds, poses
+    return load_stanford_scans(DATA, scale=1000)
 
 
 def _unit(rng):
@@ -231,10 +221,7 @@ def coarse_table(clouds, poses, quick) -> list[str]:
     for s, t in PAIRS:
         ref = invert(poses[t]) @ poses[s]
         for _ in range(trials):
-            P = make_transform(
-                Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
-                rng.normal(size=3) * 100,
-            )
+            P = random_pose(rng, 100)
             cases.append((s, t, ref @ invert(P), P))
     methods = {
         "slscan FPFH + RANSAC + ICP": _slscan_coarse,
@@ -332,13 +319,7 @@ def _o3d_coarse():
 def multiview_table(clouds, poses) -> list[str]:
     names = list(clouds)
     rng = np.random.default_rng(3)
-    moves = [
-        make_transform(
-            Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
-            rng.normal(size=3) * 100,
-        )
-        for _ in names
-    ]
+    moves = [random_pose(rng, 100) for _ in names]
     moved = []
     for n, P in zip(names, moves, strict=True):
         m = clouds[n].transformed(P)

@@ -429,14 +429,8 @@ def _solve(
         lam = o.color_weight
         A = (1 - lam) * A + lam * A_c
         b = (1 - lam) * b + lam * b_c
-    xi = _solve_6x6(A, b)
-    dT = twist_to_transform(xi)
-    # The twist was solved about the centroid: conjugate it back to the frame's origin.
-    C = np.eye(4)
-    C[:3, 3] = centre
-    Ci = np.eye(4)
-    Ci[:3, 3] = -centre
-    return C @ dT @ Ci, _rms(r)
+    # The twist was solved about the centroid.
+    return twist_to_transform(_solve_6x6(A, b), centre), _rms(r)
 
 
 def _solve_6x6(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -509,13 +503,7 @@ def _solve_gicp(
         )
     else:
         A, b, maha = gicp_normal_equations_numpy(pc, d, ns, nq, w, s2, o.kernel, kscale)
-    xi = _solve_6x6(A, b)
-    dT = twist_to_transform(xi)
-    C = np.eye(4)
-    C[:3, 3] = centre
-    Ci = np.eye(4)
-    Ci[:3, 3] = -centre
-    return C @ dT @ Ci, float(np.sqrt(np.mean(maha) * s2))
+    return twist_to_transform(_solve_6x6(A, b), centre), float(np.sqrt(np.mean(maha) * s2))
 
 
 def _color_gradients(cloud: PointCloud, k: int = 12) -> np.ndarray:

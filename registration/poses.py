@@ -15,7 +15,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .pointcloud import RegistrationError
+from .pointcloud import PointCloud, RegistrationError
 
 POSES_FORMAT = "slscan-poses-1"
 
@@ -107,6 +107,27 @@ def read_stanford_conf(path: str | Path) -> dict[str, np.ndarray]:
     if not poses:
         raise RegistrationError(f"{path}: no 'bmesh FILE tx ty tz qx qy qz qw' lines")
     return poses
+
+
+def load_stanford_scans(
+    folder: str | Path, scale: float = 1.0
+) -> tuple[dict[str, PointCloud], dict[str, np.ndarray]]:
+    """Every scan of a Stanford ``.conf`` folder (``bun.conf`` and its PLYs) and its pose, keyed
+    by file stem, lengths multiplied by ``scale`` (1000: the bunny's metres to mm)."""
+    folder = Path(folder)
+    confs = sorted(folder.glob("*.conf"))
+    if not confs:
+        raise RegistrationError(f"{folder}: no Stanford .conf file")
+    clouds, poses = {}, {}
+    for name, T in read_stanford_conf(confs[0]).items():
+        cloud = PointCloud.from_ply(folder / name)
+        cloud.points *= scale
+        cloud.spacing *= scale
+        T = T.copy()
+        T[:3, 3] *= scale
+        clouds[Path(name).stem] = cloud
+        poses[Path(name).stem] = T
+    return clouds, poses
 
 
 def save_meshlab_project(path: str | Path, poses: dict[str, np.ndarray]) -> None:

@@ -56,10 +56,14 @@ def rotation_from_vector(omega: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
 
 
-def twist_to_transform(xi: np.ndarray) -> np.ndarray:
+def twist_to_transform(xi: np.ndarray, center: np.ndarray | None = None) -> np.ndarray:
     """A 6-vector ``(omega, t)`` (radians, length) to a transform: rotation by Rodrigues, then
-    translation — the update of the linearised solvers."""
-    return make_transform(rotation_from_vector(xi[:3]), xi[3:])
+    translation — the update of the linearised solvers. With ``center``, the rotation is about
+    that point (the twist was solved in coordinates centred there)."""
+    T = make_transform(rotation_from_vector(xi[:3]), xi[3:])
+    if center is not None:
+        T[:3, 3] += center - T[:3, :3] @ center
+    return T
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -176,6 +180,22 @@ def random_rotation(rng: np.random.Generator, angle: float) -> np.ndarray:
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     return rotation_from_vector(axis * angle)
+
+
+def random_pose(rng: np.random.Generator, translation_sigma: float) -> np.ndarray:
+    """A uniformly random rotation with a normal random translation of ``translation_sigma``
+    per axis (the "any starting pose" of the coarse-alignment tests and benchmarks)."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    R = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    return make_transform(R, rng.normal(size=3) * translation_sigma)
 
 
 def point_rmse(points: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> float:

@@ -12,11 +12,11 @@ import pytest
 from conftest import SHARED_DATA
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
-from slscan.registration import PointCloud, icp
+from slscan.registration import icp
 from slscan.registration.multiview import register_all
 from slscan.registration.pairwise import register_pair
-from slscan.registration.poses import read_stanford_conf
-from slscan.registration.transforms import apply, invert, make_transform, point_rmse
+from slscan.registration.poses import load_stanford_scans
+from slscan.registration.transforms import apply, invert, make_transform, point_rmse, random_pose
 
 BUNNY = SHARED_DATA / "stanford-bunny-scans"
 pytestmark = pytest.mark.skipif(not BUNNY.is_dir(), reason="shared data not present")
@@ -35,17 +35,7 @@ PAIRS = [
 @pytest.fixture(scope="module")
 def bunny():
     """All ten scans in mm, with the reference poses (scan → common frame, mm)."""
-    conf = read_stanford_conf(BUNNY / "bun.conf")
-    clouds, poses = {}, {}
-    for name, T in conf.items():
-        c = PointCloud.from_ply(BUNNY / name)
-        c.points *= 1000
-        c.spacing *= 1000
-        clouds[name[:-4]] = c
-        T = T.copy()
-        T[:3, 3] *= 1000
-        poses[name[:-4]] = T
-    return clouds, poses
+    return load_stanford_scans(BUNNY, scale=1000)
 
 
 def _reference(poses, source, target):
@@ -113,10 +103,7 @@ def test_coarse_then_fine_from_random_poses(bunny):
     for source, target in PAIRS:
         ref = _reference(poses, source, target)
         for k in range(2):
-            P = make_transform(
-                Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
-                rng.normal(size=3) * 100,
-            )
+            P = random_pose(rng, 100)
             moved = clouds[source].transformed(P)
             result = register_pair(moved, clouds[target], coarse="ransac", seed=k)
             err = point_rmse(moved.points, result.transformation, ref @ invert(P))
@@ -131,10 +118,7 @@ def test_four_points_congruent_sets_from_random_poses(bunny):
     for source, target in (("bun045", "bun000"), ("bun090", "bun045")):
         ref = _reference(poses, source, target)
         for k in range(2):
-            P = make_transform(
-                Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
-                rng.normal(size=3) * 100,
-            )
+            P = random_pose(rng, 100)
             moved = clouds[source].transformed(P)
             result = register_pair(moved, clouds[target], coarse="4pcs", seed=k)
             err = point_rmse(moved.points, result.transformation, ref @ invert(P))
@@ -147,10 +131,7 @@ def test_spin_images_from_random_poses(bunny):
     rng = np.random.default_rng(14)
     ref = _reference(poses, "bun045", "bun000")
     for k in range(2):
-        P = make_transform(
-            Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
-            rng.normal(size=3) * 100,
-        )
+        P = random_pose(rng, 100)
         moved = clouds["bun045"].transformed(P)
         result = register_pair(moved, clouds["bun000"], coarse="ransac", seed=k, descriptor="spin")
         err = point_rmse(moved.points, result.transformation, ref @ invert(P))
@@ -165,13 +146,7 @@ def test_all_ten_scans_from_random_poses(bunny):
     clouds, poses = bunny
     names = list(clouds)
     rng = np.random.default_rng(3)
-    moves = [
-        make_transform(
-            Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
-            rng.normal(size=3) * 100,
-        )
-        for _ in names
-    ]
+    moves = [random_pose(rng, 100) for _ in names]
     moved = [clouds[n].transformed(P) for n, P in zip(names, moves, strict=True)]
     for m, n in zip(moved, names, strict=True):
         m.name = n
