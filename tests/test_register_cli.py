@@ -173,6 +173,24 @@ def test_register_cli_on_real_scans_and_bad_input(tmp_path):
         "register", *scans, "--out", str(tmp_path / "p3.json"), "--init", str(BUNNY / "bun.conf")
     )
     assert r.returncode == 0, r.stderr
+    # A rough start from four picked point pairs (MeshLab's manual alignment), 2 mm off each.
+    from slscan.registration import PointCloud as Cloud
+    from slscan.registration.poses import read_stanford_conf
+
+    conf = read_stanford_conf(BUNNY / "bun.conf")
+    ref = np.linalg.inv(conf["bun000.ply"]) @ conf["bun045.ply"]
+    src = Cloud.from_ply(scans[1]).points[::9000][:4]
+    dst = src @ ref[:3, :3].T + ref[:3, 3] + np.random.default_rng(0).normal(size=(4, 3)) * 0.002
+    picked = tmp_path / "pairs.json"
+    entry = {"source": "bun045.ply", "target": "bun000.ply", "points": np.stack([src, dst], 1)}
+    entry["points"] = entry["points"].tolist()
+    picked.write_text(json.dumps({"pairs": [entry]}))
+    r = run_cli("register", *scans[:2], "--out", str(tmp_path / "p4.json"), "--pairs", str(picked))
+    assert r.returncode == 0, r.stderr
+    got = load_poses(tmp_path / "p4.json")["bun045.ply"]
+    from slscan.registration.transforms import point_rmse
+
+    assert point_rmse(Cloud.from_ply(scans[1]).points, got, ref) < 1e-3  # 1 mm (metres here)
     partial = tmp_path / "partial.json"
     save_poses(partial, {"bun000.ply": np.eye(4)}, "bun000.ply")
     text = tmp_path / "notaply.ply"
