@@ -184,6 +184,8 @@ class PointCloud:
     def load(cls, path: str | Path) -> PointCloud:
         """A ``.ply`` file or a range-map ``.npz`` (``slscan reconstruct --out scan.npz``)."""
         path = Path(path)
+        if path.is_dir():
+            raise RegistrationError(f"{path} is a folder: give the scan files (e.g. {path}/*.ply)")
         if not path.is_file():
             raise RegistrationError(f"scan not found: {path}")
         if path.suffix.lower() == ".npz":
