@@ -265,6 +265,25 @@ def _slscan_coarse(src, tgt, seed):
     return register_pair(src, tgt, coarse="ransac", seed=seed).transformation
 
 
+def _o3d_ransac(reg, ps, pt, fs, ft):
+    """Open3D's FPFH + RANSAC with its mutual filter and both checkers (4.5 mm, 0.9)."""
+    return reg.registration_ransac_based_on_feature_matching(
+        ps,
+        pt,
+        fs,
+        ft,
+        True,
+        4.5,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
+        [
+            reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+            reg.CorrespondenceCheckerBasedOnDistance(4.5),
+        ],
+        reg.RANSACConvergenceCriteria(100000, 0.999),
+    )
+
+
 def _o3d_coarse():
     try:
         import open3d as o3d
@@ -284,21 +303,7 @@ def _o3d_coarse():
             )
             out.append((p, f))
         (ps, fs), (pt, ft) = out
-        r = reg.registration_ransac_based_on_feature_matching(
-            ps,
-            pt,
-            fs,
-            ft,
-            True,
-            4.5,
-            reg.TransformationEstimationPointToPoint(False),
-            3,
-            [
-                reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-                reg.CorrespondenceCheckerBasedOnDistance(4.5),
-            ],
-            reg.RANSACConvergenceCriteria(100000, 0.999),
-        )
+        r = _o3d_ransac(reg, ps, pt, fs, ft)
         fine = []
         for c in (src, tgt):
             p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.points)).voxel_down_sample(1.5)
@@ -403,21 +408,7 @@ def _o3d_pose_graph(moved, truth) -> str | None:
             # As Open3D's multiway tutorial: scan i registered onto scan j, the chain i → i+1
             # as odometry, the other pairs as uncertain loop closures.
             o3d.utility.random.seed(i * 100 + j)
-            r = reg.registration_ransac_based_on_feature_matching(
-                coarse[i][0],
-                coarse[j][0],
-                coarse[i][1],
-                coarse[j][1],
-                True,
-                4.5,
-                reg.TransformationEstimationPointToPoint(False),
-                3,
-                [
-                    reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-                    reg.CorrespondenceCheckerBasedOnDistance(4.5),
-                ],
-                reg.RANSACConvergenceCriteria(100000, 0.999),
-            )
+            r = _o3d_ransac(reg, coarse[i][0], coarse[j][0], coarse[i][1], coarse[j][1])
             g = reg.registration_generalized_icp(
                 fine[i],
                 fine[j],
