@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from ..registration.icp import ICPOptions
-from ..registration.multiview import MultiviewOptions, MultiviewResult, register_all
+from ..registration.multiview import MultiviewOptions, MultiviewResult, chain_poses, register_all
 from ..registration.pointcloud import PointCloud, RegistrationError
 from ..registration.poses import load_poses, save_meshlab_project, save_poses
-from ..registration.transforms import fit_rigid, invert
+from ..registration.transforms import fit_rigid
 from ..triangulate.ply import write_ply
 
 
@@ -96,20 +96,11 @@ def initial_poses_from_pairs(path: str | Path, names: list[str], anchor: int) ->
         raise RegistrationError(
             f'{path}: expected {{"pairs": [{{"source", "target", "points"}}]}} ({exc})'
         ) from None
-    poses: list[np.ndarray | None] = [None] * len(names)
-    poses[anchor] = np.eye(4)
-    changed = True
-    while changed:
-        changed = False
-        for s, t, T in links:
-            if poses[t] is not None and poses[s] is None:
-                poses[s], changed = poses[t] @ T, True
-            elif poses[s] is not None and poses[t] is None:
-                poses[t], changed = poses[s] @ invert(T), True
-    missing = [names[i] for i, p in enumerate(poses) if p is None]
-    if missing:
-        raise RegistrationError(f"{path}: no picked pairs connect {', '.join(missing)}")
-    return [p for p in poses if p is not None]
+    poses, unconnected = chain_poses(len(names), links, anchor)
+    if unconnected:
+        missing = ", ".join(names[i] for i in unconnected)
+        raise RegistrationError(f"{path}: no picked pairs connect {missing}")
+    return poses
 
 
 def register_scans(

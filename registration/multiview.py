@@ -238,28 +238,37 @@ def _judge_edges(edges: list[Edge], o: MultiviewOptions, spacing: float) -> None
             e.reason = f"point-to-plane RMSE {rmse:.3g} > {limit:.3g} ({o.rmse_factor}× median)"
 
 
-def _spanning_tree_poses(
-    n: int, edges: list[Edge], anchor: int
+def chain_poses(
+    n: int, links: list[tuple[int, int, np.ndarray]], anchor: int
 ) -> tuple[list[np.ndarray], list[int]]:
-    """Poses by chaining kept edges along the maximum-overlap spanning tree (Prim)."""
+    """Absolute poses grown from the anchor along ``links`` (source, target, transform carrying
+    the source into the target's frame), taking at each step the first link in the list that
+    reaches a new scan — with links sorted by quality, Prim's spanning tree. Scans no link
+    reaches keep the identity and are listed."""
     poses: list[np.ndarray | None] = [None] * n
     poses[anchor] = np.eye(4)
-    kept = sorted((e for e in edges if e.kept), key=lambda e: -e.result.fitness)
     grown = True
     while grown:
         grown = False
-        for e in kept:
-            a, b = e.source, e.target
+        for a, b, T in links:
             if poses[b] is not None and poses[a] is None:
-                poses[a] = poses[b] @ e.transformation
+                poses[a] = poses[b] @ T
             elif poses[a] is not None and poses[b] is None:
-                poses[b] = poses[a] @ invert(e.transformation)
+                poses[b] = poses[a] @ invert(T)
             else:
                 continue
             grown = True
             break
     unconnected = [i for i in range(n) if poses[i] is None]
     return [np.eye(4) if p is None else p for p in poses], unconnected
+
+
+def _spanning_tree_poses(
+    n: int, edges: list[Edge], anchor: int
+) -> tuple[list[np.ndarray], list[int]]:
+    """Poses by chaining kept edges along the maximum-overlap spanning tree."""
+    kept = sorted((e for e in edges if e.kept), key=lambda e: -e.result.fitness)
+    return chain_poses(n, [(e.source, e.target, e.transformation) for e in kept], anchor)
 
 
 def _loop_check(
@@ -270,11 +279,15 @@ def _loop_check(
     o: MultiviewOptions,
 ) -> None:
     """Reject kept edges that disagree with the spanning-tree poses."""
+    coarse: dict[int, np.ndarray] = {}  # each scan's 5-spacing points, computed once
     for e in edges:
         if not e.kept:
             continue
         implied = invert(poses[e.target]) @ poses[e.source]
-        pts = voxel_downsample(clouds[e.source], 5 * clouds[e.source].spacing).points
+        if e.source not in coarse:
+            c = clouds[e.source]
+            coarse[e.source] = voxel_downsample(c, 5 * c.spacing).points
+        pts = coarse[e.source]
         err = point_rmse(pts, implied, e.transformation)
         if err > o.loop_tolerance * spacing:
             e.kept = False

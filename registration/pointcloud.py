@@ -226,15 +226,6 @@ def estimate_normals(
     return normals
 
 
-def local_covariances(points: np.ndarray, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
-    """N×3×3 covariance of each point's ``k`` nearest neighbours (for GICP and sampling)."""
-    tree = tree or cKDTree(points)
-    _, idx = tree.query(points, k=min(k, len(points)))
-    nb = points[idx]
-    centred = nb - nb.mean(axis=1, keepdims=True)
-    return np.einsum("nki,nkj->nij", centred, centred) / idx.shape[1]
-
-
 def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
     """One point per occupied cube of side ``voxel``: the mean of its points, with mean
     (renormalised) normals and colours, the largest weight, and boundary if any point is."""
