@@ -96,46 +96,36 @@ def _unit(rng):
     return v / np.linalg.norm(v)
 
 
-def test_coarse_then_fine_from_random_poses(bunny):
-    """No initial guess: each protocol pair from two random poses (any rotation, ±100 mm)."""
+def _coarse_from_random_poses(bunny, pairs, seed, **kwargs):
+    """Each pair from two random poses (any rotation, ±100 mm) through ``register_pair``
+    with ``kwargs``: within 1 mm of the reference every time."""
     clouds, poses = bunny
-    rng = np.random.default_rng(12)
-    for source, target in PAIRS:
+    rng = np.random.default_rng(seed)
+    for source, target in pairs:
         ref = _reference(poses, source, target)
         for k in range(2):
             P = random_pose(rng, 100)
             moved = clouds[source].transformed(P)
-            result = register_pair(moved, clouds[target], coarse="ransac", seed=k)
+            result = register_pair(moved, clouds[target], seed=k, **kwargs)
             err = point_rmse(moved.points, result.transformation, ref @ invert(P))
             assert err < 1.0, f"{source}->{target} try {k}: {err:.2f} mm"
+
+
+def test_coarse_then_fine_from_random_poses(bunny):
+    """No initial guess: each protocol pair from two random poses, FPFH + RANSAC + ICP."""
+    _coarse_from_random_poses(bunny, PAIRS, 12, coarse="ransac")
 
 
 def test_four_points_congruent_sets_from_random_poses(bunny):
-    """4PCS (no descriptors) then ICP on the 90 %- and 63 %-overlap pairs, two random poses
-    each."""
-    clouds, poses = bunny
-    rng = np.random.default_rng(13)
-    for source, target in (("bun045", "bun000"), ("bun090", "bun045")):
-        ref = _reference(poses, source, target)
-        for k in range(2):
-            P = random_pose(rng, 100)
-            moved = clouds[source].transformed(P)
-            result = register_pair(moved, clouds[target], coarse="4pcs", seed=k)
-            err = point_rmse(moved.points, result.transformation, ref @ invert(P))
-            assert err < 1.0, f"{source}->{target} try {k}: {err:.2f} mm"
+    """4PCS (no descriptors) then ICP on the 90 %- and 63 %-overlap pairs."""
+    _coarse_from_random_poses(
+        bunny, [("bun045", "bun000"), ("bun090", "bun045")], 13, coarse="4pcs"
+    )
 
 
 def test_spin_images_from_random_poses(bunny):
-    """RANSAC on spin-image matches (Johnson & Hebert) instead of FPFH, two random poses."""
-    clouds, poses = bunny
-    rng = np.random.default_rng(14)
-    ref = _reference(poses, "bun045", "bun000")
-    for k in range(2):
-        P = random_pose(rng, 100)
-        moved = clouds["bun045"].transformed(P)
-        result = register_pair(moved, clouds["bun000"], coarse="ransac", seed=k, descriptor="spin")
-        err = point_rmse(moved.points, result.transformation, ref @ invert(P))
-        assert err < 1.0, f"spin try {k}: {err:.2f} mm"
+    """RANSAC on spin-image matches (Johnson & Hebert) instead of FPFH."""
+    _coarse_from_random_poses(bunny, [("bun045", "bun000")], 14, coarse="ransac", descriptor="spin")
 
 
 def test_all_ten_scans_from_random_poses(bunny):
