@@ -23,7 +23,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # the peers' OpenMP: one thread, 
 import numpy as np
 from scipy.spatial.transform import Rotation
 from slscan.registration import ICPOptions, PointCloud, icp
-from slscan.registration.multiview import register_all
+from slscan.registration.multiview import median_pair_residual, register_all
 from slscan.registration.pairwise import register_pair
 from slscan.registration.poses import load_stanford_scans
 from slscan.registration.transforms import invert, make_transform, point_rmse, random_pose
@@ -225,8 +225,23 @@ def coarse_table(clouds, poses, quick) -> list[str]:
             cases.append((s, t, ref @ invert(P), P))
     methods = {
         "slscan FPFH + RANSAC + ICP": _slscan_coarse,
+        "slscan spin images + RANSAC + ICP": lambda s, t, k: (
+            register_pair(s, t, coarse="ransac", descriptor="spin", seed=k).transformation
+        ),
+        "slscan FPFH + RANSAC on surfel pairs + ICP": lambda s, t, k: (
+            register_pair(s, t, coarse="surfels", seed=k).transformation
+        ),
+        "slscan FPFH + RANSAC on one pair with local frames + ICP": lambda s, t, k: (
+            register_pair(s, t, coarse="frames", seed=k).transformation
+        ),
         "slscan 4PCS + ICP": lambda s, t, k: (
             register_pair(s, t, coarse="4pcs", seed=k).transformation
+        ),
+        "slscan EGI rotation search + ICP": lambda s, t, k: (
+            register_pair(s, t, coarse="egi", seed=k).transformation
+        ),
+        "slscan PCA + ICP": lambda s, t, k: (
+            register_pair(s, t, coarse="pca", seed=k).transformation
         ),
     }
     o3d = _o3d_coarse()
@@ -340,23 +355,28 @@ def multiview_table(clouds, poses) -> list[str]:
         "",
         "Pose error: RMSE of each scan's points, estimate vs Stanford's poses (bun000 fixed; "
         "the reference is itself good to about 0.3 mm). Wrong kept: edges kept more than 2 mm "
-        "from the reference. Open3D is run as its multiway tutorial builds the graph: "
-        "consecutive scans (in bun.conf's order) as certain odometry edges, the other pairs "
-        "as uncertain loop closures that its line process may prune; chin → ear_back overlap "
-        "by 9 %, so one certain edge is wrong, which the tutorial's scheme cannot recover "
-        "from (the registration notes measured 0.20 mm mean with a graph built differently).",
+        "from the reference. Open3D's pose graph is built from the same pair results two ways: "
+        "as its multiway tutorial builds it (consecutive scans in bun.conf's order as certain "
+        "odometry edges, the other pairs as uncertain loop closures that its line process may "
+        "prune; chin → ear_back overlap by 9 %, so one certain edge is wrong, which that "
+        "scheme cannot recover from), and with the maximum-fitness spanning tree as the "
+        "certain edges and its chained poses as the start.",
         "",
-        "| strategy | mean pose error | max | edges kept | wrong kept | time |",
-        "|---|---:|---:|---:|---:|---:|",
+        "Residual: median over the pairs overlapping by ≥ 30 % of their median |point-to-plane| "
+        "distance (1.5 mm gate); Stanford's own poses: "
+        f"{median_pair_residual(moved, truth, 1.5):.4f} mm in this measure.",
+        "",
+        "| strategy | mean pose error | max | residual | edges kept | wrong kept | time |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
-    from slscan.registration.multiview import MultiviewOptions
+    from slscan.registration.multiview import STRATEGIES, MultiviewOptions
 
-    for strategy in ("pose-graph", "one-at-a-time", "spanning-tree", "simultaneous", "anchor"):
+    for strategy in STRATEGIES:
         t0 = time.perf_counter()
         try:
             res = register_all(moved, options=MultiviewOptions(strategy=strategy))
         except Exception as exc:
-            lines.append(f"| slscan {strategy} | failed: {exc} | | | | |")
+            lines.append(f"| slscan {strategy} | failed: {exc} | | | | | |")
             continue
         dt = time.perf_counter() - t0
         errs = [point_rmse(m.points, T, t) for m, T, t in zip(moved, res.poses, truth, strict=True)]
@@ -372,22 +392,23 @@ def multiview_table(clouds, poses) -> list[str]:
         )
         lines.append(
             f"| slscan {strategy} | {np.mean(errs[1:]):.3f} mm | {max(errs):.3f} mm | "
+            f"{median_pair_residual(moved, res.poses, 1.5):.4f} mm | "
             f"{len(kept)} of {len(res.edges)} | {wrong} | {dt:.1f} s |"
         )
-    row = _o3d_pose_graph(moved, truth)
-    if row:
-        lines.append(row)
+    lines += _o3d_pose_graph(moved, truth)
     return lines
 
 
-def _o3d_pose_graph(moved, truth) -> str | None:
-    """Open3D's multiway registration as its tutorial builds it: FPFH + RANSAC then GICP for
-    every pair, a pose graph with the odometry chain and the other pairs as uncertain loop
-    closures, global optimisation with its line process (it prunes edges itself)."""
+def _o3d_pose_graph(moved, truth) -> list[str]:
+    """Open3D's multiway registration: FPFH + RANSAC then GICP for every pair, then a pose
+    graph optimised with its line process (it prunes uncertain edges itself), built two ways
+    from the same pair results: as its tutorial does (the chain i → i+1 in bun.conf's order
+    as certain odometry, the other pairs as uncertain loop closures), and with the
+    maximum-fitness spanning tree as the certain edges and its chained poses as the start."""
     try:
         import open3d as o3d
     except Exception:
-        return None
+        return []
     reg = o3d.pipelines.registration
     t0 = time.perf_counter()
     fine, coarse = [], []
@@ -400,13 +421,9 @@ def _o3d_pose_graph(moved, truth) -> str | None:
         f = reg.compute_fpfh_feature(q, o3d.geometry.KDTreeSearchParamHybrid(radius=15, max_nn=100))
         coarse.append((q, f))
     n = len(moved)
-    graph = reg.PoseGraph()
-    odometry = np.eye(4)
-    graph.nodes.append(reg.PoseGraphNode(odometry))
+    pairs = []  # (i, j, transformation i → j, information, fitness)
     for i in range(n):
         for j in range(i + 1, n):
-            # As Open3D's multiway tutorial: scan i registered onto scan j, the chain i → i+1
-            # as odometry, the other pairs as uncertain loop closures.
             o3d.utility.random.seed(i * 100 + j)
             r = _o3d_ransac(reg, coarse[i][0], coarse[j][0], coarse[i][1], coarse[j][1])
             g = reg.registration_generalized_icp(
@@ -420,34 +437,65 @@ def _o3d_pose_graph(moved, truth) -> str | None:
             info = reg.get_information_matrix_from_point_clouds(
                 fine[i], fine[j], 5, g.transformation
             )
-            if j == i + 1:
-                odometry = g.transformation @ odometry
+            pairs.append((i, j, np.asarray(g.transformation), info, g.fitness))
+    shared = time.perf_counter() - t0
+    rows = []
+    # Prim's tree on Open3D's own fitness, recording which pairs it used.
+    tree_poses: list = [None] * n
+    tree_poses[0] = np.eye(4)
+    in_tree = set()
+    by_fitness = sorted(pairs, key=lambda p: -p[4])
+    while any(P is None for P in tree_poses):
+        for i, j, T, _, _ in by_fitness:
+            if (tree_poses[i] is None) != (tree_poses[j] is None):
+                if tree_poses[i] is None:
+                    tree_poses[i] = tree_poses[j] @ T
+                else:
+                    tree_poses[j] = tree_poses[i] @ invert(T)
+                in_tree.add((i, j))
+                break
+    for name, certain, start in (
+        ("tutorial graph", lambda i, j: j == i + 1, None),
+        ("spanning-tree graph", lambda i, j: (i, j) in in_tree, tree_poses),
+    ):
+        t1 = time.perf_counter()
+        graph = reg.PoseGraph()
+        odometry = np.eye(4)
+        graph.nodes.append(reg.PoseGraphNode(np.eye(4)))
+        for i, j, T, _, _ in pairs:
+            if start is None and j == i + 1:
+                odometry = T @ odometry
                 graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(odometry)))
-            graph.edges.append(
-                reg.PoseGraphEdge(i, j, g.transformation, info, uncertain=j != i + 1)
+        if start is not None:
+            graph.nodes = o3d.pipelines.registration.PoseGraphNodeVector(
+                [reg.PoseGraphNode(P) for P in start]
             )
-    option = reg.GlobalOptimizationOption(
-        max_correspondence_distance=5, edge_prune_threshold=0.25, reference_node=0
-    )
-    reg.global_optimization(
-        graph,
-        reg.GlobalOptimizationLevenbergMarquardt(),
-        reg.GlobalOptimizationConvergenceCriteria(),
-        option,
-    )
-    dt = time.perf_counter() - t0
-    poses = [np.asarray(node.pose) for node in graph.nodes]
-    errs = [point_rmse(m.points, T, t) for m, T, t in zip(moved, poses, truth, strict=True)]
-    wrong = 0
-    for e in graph.edges:
-        s, t = e.source_node_id, e.target_node_id  # transformation: s into t
-        rel = invert(truth[t]) @ truth[s]
-        if point_rmse(moved[s].points, np.asarray(e.transformation), rel) > 2:
-            wrong += 1
-    return (
-        f"| Open3D pose graph (GICP edges) | {np.mean(errs[1:]):.3f} mm | {max(errs):.3f} mm | "
-        f"{len(graph.edges)} of {n * (n - 1) // 2} | {wrong} | {dt:.1f} s |"
-    )
+        for i, j, T, info, _ in pairs:
+            graph.edges.append(reg.PoseGraphEdge(i, j, T, info, uncertain=not certain(i, j)))
+        option = reg.GlobalOptimizationOption(
+            max_correspondence_distance=5, edge_prune_threshold=0.25, reference_node=0
+        )
+        reg.global_optimization(
+            graph,
+            reg.GlobalOptimizationLevenbergMarquardt(),
+            reg.GlobalOptimizationConvergenceCriteria(),
+            option,
+        )
+        dt = shared + time.perf_counter() - t1
+        poses = [np.asarray(node.pose) for node in graph.nodes]
+        errs = [point_rmse(m.points, T, t) for m, T, t in zip(moved, poses, truth, strict=True)]
+        wrong = 0
+        for e in graph.edges:
+            s, t = e.source_node_id, e.target_node_id  # transformation: s into t
+            rel = invert(truth[t]) @ truth[s]
+            if point_rmse(moved[s].points, np.asarray(e.transformation), rel) > 2:
+                wrong += 1
+        rows.append(
+            f"| Open3D pose graph (GICP edges), {name} | {np.mean(errs[1:]):.3f} mm | "
+            f"{max(errs):.3f} mm | {median_pair_residual(moved, poses, 1.5):.4f} mm | "
+            f"{len(graph.edges)} of {n * (n - 1) // 2} | {wrong} | {dt:.1f} s |"
+        )
+    return rows
 
 
 def projective_table(quick: bool) -> list[str]:

@@ -849,6 +849,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="initial poses from picked point pairs (JSON, at least 3 pairs per scan pair)",
     )
     p.add_argument("--anchor", help="file name of the scan whose frame is the common frame")
+    from ..registration.global_alignment import COARSE_METHODS
     from ..registration.icp import METRICS
     from ..registration.matching import MATCHINGS
     from ..registration.multiview import STRATEGIES
@@ -865,10 +866,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--coarse",
-        choices=["ransac", "4pcs", "pca"],
+        choices=COARSE_METHODS,
         default="ransac",
-        help="coarse alignment of each pair without --init: FPFH + RANSAC (default), "
-        "4-points congruent sets, or principal axes (whole objects with distinct axes only)",
+        help="coarse alignment of each pair without --init: FPFH + RANSAC on three matches "
+        "(default), on two oriented matches (surfels) or on one match with local frames "
+        "(frames), 4-points congruent sets, Extended Gaussian Image rotation search (egi; "
+        "large overlaps), or principal axes (whole objects with distinct axes only)",
     )
     p.add_argument("--selection", choices=SELECTIONS, help="ICP point selection (default subset)")
     p.add_argument(

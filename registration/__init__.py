@@ -5,6 +5,9 @@ spacing.
 """
 
 from .coarse import CoarseResult, coarse_features, four_pcs, pca_align, ransac
+from .coarse_frames import ransac_frames, ransac_surfels
+from .egi import egi_align
+from .global_alignment import COARSE_METHODS, coarse_align
 from .icp import ICPOptions, evaluate, icp, prepare_target
 from .multiview import MultiviewOptions, MultiviewResult, register_all
 from .pairwise import register_pair
@@ -13,6 +16,7 @@ from .poses import load_poses, read_stanford_conf, save_meshlab_project, save_po
 from .result import RegistrationResult
 
 __all__ = [
+    "COARSE_METHODS",
     "CoarseResult",
     "ICPOptions",
     "MultiviewOptions",
@@ -20,7 +24,9 @@ __all__ = [
     "PointCloud",
     "RegistrationError",
     "RegistrationResult",
+    "coarse_align",
     "coarse_features",
+    "egi_align",
     "evaluate",
     "four_pcs",
     "icp",
@@ -28,6 +34,8 @@ __all__ = [
     "pca_align",
     "prepare_target",
     "ransac",
+    "ransac_frames",
+    "ransac_surfels",
     "read_stanford_conf",
     "register_all",
     "register_pair",

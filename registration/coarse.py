@@ -7,6 +7,7 @@ by the fraction of source points that land within a few spacings of the target.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,8 +16,6 @@ from scipy.spatial import cKDTree
 from .features import DESCRIPTORS, describe, match_features
 from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .transforms import apply, fit_rigid, fit_rigid_batch, make_transform
-
-COARSE_METHODS = ("ransac", "4pcs", "pca")
 
 
 @dataclass
@@ -81,25 +80,11 @@ def ransac(
     inlier ratio w so far. The best few hypotheses are refined on their inliers and judged
     by the fitness of the whole coarse source.
     """
-    rng = np.random.default_rng(seed)
-    si, ti = match_features(source.features, target.features)
-    if len(si) < 3:
-        si, ti = match_features(source.features, target.features, mutual=False)
-    P, Q = source.cloud.points[si], target.cloud.points[ti]
-    m = len(P)
+    P, Q, _ = descriptor_matches(source, target)
     eps = 2.0 * max(source.voxel, target.voxel)
-    if m < 3:
-        raise RegistrationError(
-            f"{source.cloud.name}: no descriptor matches with {target.cloud.name}"
-        )
-    best: list[tuple[int, np.ndarray]] = []
-    best_count = 0
-    trials = 0
-    batch = 2000
-    needed = max_trials
-    while trials < min(needed, max_trials):
-        pick = rng.integers(0, m, size=(batch, 3))
-        trials += batch
+
+    def draw(rng: np.random.Generator, batch: int) -> np.ndarray:
+        pick = rng.integers(0, len(P), size=(batch, 3))
         ps, qs = P[pick], Q[pick]
         ds = np.linalg.norm(ps - np.roll(ps, 1, axis=1), axis=-1)
         dq = np.linalg.norm(qs - np.roll(qs, 1, axis=1), axis=-1)
@@ -107,24 +92,76 @@ def ransac(
             (np.minimum(ds, dq) >= edge_ratio * np.maximum(ds, dq)) & (ds > 2 * eps), axis=1
         )
         if not ok.any():
-            continue
+            return np.zeros((0, 4, 4))
         Ts = fit_rigid_batch(ps[ok], qs[ok])
         moved = np.einsum("bij,bkj->bki", Ts[:, :3, :3], ps[ok]) + Ts[:, None, :3, 3]
-        ok_d = np.all(np.linalg.norm(moved - qs[ok], axis=-1) < eps, axis=1)
-        Ts = Ts[ok_d]
+        return Ts[np.all(np.linalg.norm(moved - qs[ok], axis=-1) < eps, axis=1)]
+
+    return consensus(source, target, P, Q, eps, draw, 3, max_trials, confidence, seed)
+
+
+def descriptor_matches(
+    source: CoarseFeatures, target: CoarseFeatures
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Matched source and target points (mutual nearest descriptors; one-way where fewer
+    than three are mutual) and the matched (source, target) coarse indices, M×2."""
+    si, ti = match_features(source.features, target.features)
+    if len(si) < 3:
+        si, ti = match_features(source.features, target.features, mutual=False)
+    if len(si) < 3:
+        raise RegistrationError(
+            f"{source.cloud.name}: no descriptor matches with {target.cloud.name}"
+        )
+    return source.cloud.points[si], target.cloud.points[ti], np.stack([si, ti], axis=1)
+
+
+Draw = Callable[[np.random.Generator, int], np.ndarray]
+
+
+def consensus(
+    source: CoarseFeatures,
+    target: CoarseFeatures,
+    P: np.ndarray,
+    Q: np.ndarray,
+    eps: float,
+    draw: Draw,
+    sample_size: int,
+    max_trials: int,
+    confidence: float,
+    seed: int,
+    batch: int = 2000,
+) -> CoarseResult:
+    """The hypothesise-and-verify loop shared by the RANSAC variants.
+
+    ``draw(rng, batch)`` turns ``batch`` random minimal samples (``sample_size`` matches
+    each) into the hypotheses that pass its checkers (K×4×4). Every hypothesis is scored by
+    the matches P → Q it explains within ``eps``; trials stop once
+    1 − (1 − wˢ)^N ≥ ``confidence`` (s = ``sample_size``, w the best inlier ratio so far).
+    The ten best are refined on their inliers and judged by the fitness of the whole coarse
+    source.
+    """
+    rng = np.random.default_rng(seed)
+    m = len(P)
+    best: list[tuple[int, np.ndarray]] = []
+    trials = 0
+    needed = max_trials
+    while trials < min(needed, max_trials):
+        Ts = draw(rng, batch)
+        trials += batch
         if not len(Ts):
             continue
-        # Score every surviving hypothesis on all matches at once.
-        moved = np.einsum("bij,kj->bki", Ts[:, :3, :3], P) + Ts[:, None, :3, 3]
-        counts = np.sum(np.sum((moved - Q) ** 2, axis=-1) < eps * eps, axis=1)
+        counts = np.zeros(len(Ts), np.int64)
+        for k in range(0, len(Ts), 256):  # bounded temporaries: 256 × M × 3
+            part = Ts[k : k + 256]
+            moved = np.einsum("bij,kj->bki", part[:, :3, :3], P) + part[:, None, :3, 3]
+            counts[k : k + 256] = np.sum(np.sum((moved - Q) ** 2, axis=-1) < eps * eps, axis=1)
         for b in np.argsort(-counts)[:5]:
             best.append((int(counts[b]), Ts[b]))
         best.sort(key=lambda x: -x[0])
         best = best[:10]
-        best_count = best[0][0]
-        w = best_count / m
+        w = best[0][0] / m
         if w > 0:
-            needed = int(np.ceil(np.log(1 - confidence) / np.log(max(1 - w**3, 1e-12))))
+            needed = int(np.ceil(np.log(1 - confidence) / np.log(max(1 - w**sample_size, 1e-12))))
     if not best:
         raise RegistrationError(
             f"{source.cloud.name}: no consistent set of descriptor matches with "

@@ -10,8 +10,11 @@
    (Benjemaa & Schmitt; Pulli's "align to all"), anchored to one scan.
 
 Strategies for the comparison table: ``pose-graph`` (steps 1–3, then least squares over the
-kept edges' relative poses weighted by their information matrices, which spreads the loop
-errors), ``one-at-a-time`` (steps 1–3, then each scan in turn re-registered to the union
+kept edges' relative poses weighted by their information matrices and by robust (Cauchy)
+edge weights, which spreads the loop errors and discounts an edge that disagrees with the
+rest), ``relaxation`` (steps 1–3, then Pulli's relaxation: each scan in turn fitted to the
+virtual point pairs that the pairwise alignments left in its overlaps, repeated until no
+scan moves), ``one-at-a-time`` (steps 1–3, then each scan in turn re-registered to the union
 of all the others at their current poses, repeated: Bergevin et al., Pulli's "align to
 all"), ``simultaneous`` (steps 1–4), ``spanning-tree`` (steps 1–3: chained pairwise
 results) and ``anchor`` (every scan registered to the anchor alone, the classic "all to
@@ -27,20 +30,21 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from .coarse import (
-    COARSE_METHODS,
-    CoarseFeatures,
-    coarse_features,
-    four_pcs,
-    pca_align,
-    ransac,
-)
+from .coarse import CoarseFeatures, coarse_features
+from .global_alignment import COARSE_METHODS, coarse_align
 from .icp import ICPOptions, PreparedTarget, icp, prepare_target
 from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .result import RegistrationResult
-from .transforms import apply, invert, point_rmse, twist_to_transform
+from .transforms import apply, fit_rigid, invert, point_rmse, twist_to_transform
 
-STRATEGIES = ("pose-graph", "one-at-a-time", "simultaneous", "spanning-tree", "anchor")
+STRATEGIES = (
+    "pose-graph",
+    "relaxation",
+    "one-at-a-time",
+    "simultaneous",
+    "spanning-tree",
+    "anchor",
+)
 Progress = Callable[[str, int, int], None]
 
 
@@ -81,9 +85,8 @@ class MultiviewOptions:
 
     Attributes:
         strategy: see :data:`STRATEGIES`.
-        coarse: the coarse alignment of each pair when no initial poses are given:
-            ``ransac`` (FPFH matches), ``4pcs`` (congruent 4-point sets) or ``pca``
-            (principal axes; whole, distinct shapes only).
+        coarse: the coarse alignment of each pair when no initial poses are given, one
+            of :data:`COARSE_METHODS` (default ``ransac``: three FPFH matches a sample).
         min_overlap: an edge whose ICP fitness is below this is not an overlap.
         rmse_factor: an edge whose inlier RMSE exceeds this many times the median of the
             edges with good overlap is wrong.
@@ -172,6 +175,8 @@ def register_all(
     iterations = 0
     if o.strategy == "pose-graph":
         poses, iterations = optimise_pose_graph(edges, poses, anchor)
+    if o.strategy == "relaxation":
+        poses, iterations = relax(clouds, edges, poses, anchor)
     if o.strategy == "simultaneous":
         poses, iterations = refine_jointly(clouds, prepared, edges, poses, anchor, o, progress)
     if o.strategy == "one-at-a-time":
@@ -198,12 +203,7 @@ def _register_edge(
             start = invert(init[j]) @ init[i]
         else:
             assert feats is not None
-            if o.coarse == "pca":
-                found = pca_align(feats[i], feats[j])
-            elif o.coarse == "4pcs":
-                found = four_pcs(feats[i], feats[j], seed=i * 1000 + j)
-            else:
-                found = ransac(feats[i], feats[j], seed=i * 1000 + j)
+            found = coarse_align(o.coarse, feats[i], feats[j], seed=i * 1000 + j)
             if found.fitness < o.min_overlap / 2:
                 return _failed(i, j, f"no overlap (coarse overlap {found.fitness:.2f})")
             start = found.transformation
@@ -305,11 +305,20 @@ def _edge_error(T_i: np.ndarray, T_j: np.ndarray, e: Edge) -> np.ndarray:
 
 
 def optimise_pose_graph(
-    edges: list[Edge], poses: list[np.ndarray], anchor: int, iterations: int = 10
+    edges: list[Edge],
+    poses: list[np.ndarray],
+    anchor: int,
+    iterations: int = 10,
+    robust: float | None = 3.0,
 ) -> tuple[list[np.ndarray], int]:
-    """Least squares over the kept edges: Σ eᵀ Λ e, with e the disagreement of each edge
+    """Least squares over the kept edges: Σ wₑ eᵀ Λ e, with e the disagreement of each edge
     (:func:`_edge_error`) and Λ its point-to-plane information over its residual variance;
-    Gauss–Newton on left perturbations of every pose but the anchor's."""
+    Gauss–Newton on left perturbations of every pose but the anchor's.
+
+    ``robust``: iteratively reweighted with Cauchy weights wₑ = 1 / (1 + (χₑ / c)²) on each
+    edge's whitened error χₑ = ‖Lᵀe‖, c = ``robust`` × the median χ (a scale the good edges
+    set, whatever the unit); ``None`` for plain least squares. An edge that survived the
+    judging but disagrees with the loop then pulls with a fraction of its weight."""
     n = len(poses)
     kept = [e for e in edges if e.kept]
     free = [i for i in range(n) if i != anchor]
@@ -323,9 +332,11 @@ def optimise_pose_graph(
     h = 1e-6
     done = 0
     for done in range(1, iterations + 1):  # noqa: B007 (the count is returned)
+        weights = edge_weights(kept, sqrt_info, poses, robust)
         A = np.zeros((6 * len(free), 6 * len(free)))
         b = np.zeros(6 * len(free))
-        for e, W in zip(kept, sqrt_info, strict=True):
+        for e, W0, we in zip(kept, sqrt_info, weights, strict=True):
+            W = np.sqrt(we) * W0
             r0 = W @ _edge_error(poses[e.source], poses[e.target], e)
             blocks = {}
             for node in (e.source, e.target):
@@ -354,6 +365,91 @@ def optimise_pose_graph(
         if np.abs(x).max() < 1e-10:
             break
     return poses, done
+
+
+def edge_weights(
+    kept: list[Edge],
+    sqrt_info: list[np.ndarray],
+    poses: list[np.ndarray],
+    robust: float | None,
+) -> np.ndarray:
+    """Cauchy weights of the edges from their whitened errors at ``poses`` (all 1 when
+    ``robust`` is None, or while every edge agrees exactly)."""
+    if robust is None or not kept:
+        return np.ones(len(kept))
+    chi = np.array(
+        [
+            np.linalg.norm(W @ _edge_error(poses[e.source], poses[e.target], e))
+            for e, W in zip(kept, sqrt_info, strict=True)
+        ]
+    )
+    scale = robust * float(np.median(chi))
+    if scale <= 0:
+        return np.ones(len(kept))
+    return 1.0 / (1.0 + (chi / scale) ** 2)
+
+
+def relax(
+    clouds: list[PointCloud],
+    edges: list[Edge],
+    poses: list[np.ndarray],
+    anchor: int,
+    pairs_per_edge: int = 300,
+    sweeps: int = 50,
+    tolerance: float = 1e-4,
+) -> tuple[list[np.ndarray], int]:
+    """Pulli's relaxation (Multiview registration for large data sets, 1999).
+
+    Each kept edge leaves ``pairs_per_edge`` virtual point pairs: source points spread over
+    its overlap and where the pairwise alignment put them in the target's frame. Then, sweep
+    after sweep, each scan but the anchor is fitted (closed-form SVD) to all its pairs with
+    its neighbours at their current poses, until no scan moves by more than ``tolerance``
+    point spacings (RMS over its pairs). No scan data is touched after the pairs are made,
+    so a sweep costs microseconds per scan; the pairs stand for the overlap's geometry.
+
+    Returns:
+        The poses, and the number of sweeps run.
+    """
+    rng = np.random.default_rng(0)
+    links = []  # (source, target, points in source frame, their places in target frame)
+    for e in edges:
+        if not e.kept:
+            continue
+        src, tgt = clouds[e.source], clouds[e.target]
+        pts = voxel_downsample(src, 3 * src.spacing).points
+        d, _ = cKDTree(tgt.points).query(
+            apply(e.transformation, pts), distance_upper_bound=3 * tgt.spacing
+        )
+        pts = pts[np.isfinite(d)]
+        if len(pts) < 3:
+            continue
+        pts = pts[rng.choice(len(pts), min(pairs_per_edge, len(pts)), replace=False)]
+        links.append((e.source, e.target, pts, apply(e.transformation, pts)))
+    spacing = float(np.median([c.spacing for c in clouds]))
+    poses = [T.copy() for T in poses]
+    sweep = 0
+    for sweep in range(1, sweeps + 1):  # noqa: B007 (the count is returned)
+        moved = 0.0
+        for i in range(len(poses)):
+            if i == anchor:
+                continue
+            local, world = [], []
+            for a, b, p, q in links:
+                if a == i:
+                    local.append(p)
+                    world.append(apply(poses[b], q))
+                elif b == i:
+                    local.append(q)
+                    world.append(apply(poses[a], p))
+            if not local:
+                continue
+            local_pts, world_pts = np.concatenate(local), np.concatenate(world)
+            T, _ = fit_rigid(local_pts, world_pts)
+            moved = max(moved, point_rmse(local_pts, T, poses[i]) / spacing)
+            poses[i] = T
+        if moved < tolerance:
+            break
+    return poses, sweep
 
 
 def one_at_a_time(
@@ -495,3 +591,33 @@ def _edge_residuals(
                 "ij,ij->i", apply(rel, src.points[ok]) - tgt.points[idx[ok]], tgt.normals[idx[ok]]
             )
             e.residual = float(np.median(np.abs(r)))
+
+
+def median_pair_residual(
+    clouds: list[PointCloud],
+    poses: list[np.ndarray],
+    gate: float | None = None,
+    min_overlap: float = 0.3,
+    stride: int = 4,
+) -> float:
+    """The quality of a set of poses without a reference: the median over every ordered pair
+    overlapping by ≥ ``min_overlap`` of the median |point-to-plane distance| of every
+    ``stride``-th source point to the target (full resolution, target normals) within
+    ``gate`` (default 3 point spacings). NaN when no pair overlaps."""
+    gate = gate or 3.0 * float(np.median([c.spacing for c in clouds]))
+    world = [apply(T, c.points) for T, c in zip(poses, clouds, strict=True)]
+    normals = [c.with_normals().normals @ T[:3, :3].T for c, T in zip(clouds, poses, strict=True)]
+    trees = [cKDTree(w) for w in world]
+    medians = []
+    for i in range(len(world)):
+        probe = world[i][::stride]
+        for j in range(len(world)):
+            if i == j:
+                continue
+            d, idx = trees[j].query(probe, distance_upper_bound=gate)
+            ok = np.isfinite(d)
+            if ok.mean() < min_overlap:
+                continue
+            r = np.einsum("ij,ij->i", probe[ok] - world[j][idx[ok]], normals[j][idx[ok]])
+            medians.append(np.median(np.abs(r)))
+    return float(np.median(medians)) if medians else float("nan")

@@ -4,14 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .coarse import (
-    COARSE_METHODS,
-    CoarseFeatures,
-    coarse_features,
-    four_pcs,
-    pca_align,
-    ransac,
-)
+from .coarse import CoarseFeatures, coarse_features
+from .global_alignment import COARSE_METHODS, coarse_align
 from .icp import ICPOptions, PreparedTarget, icp, prepare_target
 from .pointcloud import PointCloud
 from .result import RegistrationResult
@@ -34,9 +28,9 @@ def register_pair(
 
     Args:
         init: initial 4×4 guess; with ``coarse`` None it is where ICP starts.
-        coarse: ``ransac`` (FPFH matches; needs no guess), ``4pcs`` (congruent 4-point
-            sets, no descriptors) or ``pca``, run first and always followed by ICP; None to
-            start ICP from ``init`` (identity by default).
+        coarse: one of :data:`COARSE_METHODS` (``ransac``: FPFH matches, needs no guess),
+            run first and always followed by ICP; None to start ICP from ``init``
+            (identity by default).
         source_features, target_features: precomputed :func:`coarse_features` (multi-view
             registration computes them once per scan).
         prepared_target, prepared_source: clouds already prepared for ICP with the same
@@ -50,12 +44,6 @@ def register_pair(
             raise ValueError(f"unknown coarse method {coarse!r}; use one of {COARSE_METHODS}")
         fs = source_features or coarse_features(source, descriptor=descriptor)
         ft = target_features or coarse_features(target, descriptor=descriptor)
-        if coarse == "ransac":
-            found = ransac(fs, ft, seed=seed)
-        elif coarse == "4pcs":
-            found = four_pcs(fs, ft, seed=seed)
-        else:
-            found = pca_align(fs, ft)
-        start = found.transformation
+        start = coarse_align(coarse, fs, ft, seed).transformation
     tgt = prepared_target or prepare_target(target, options)
     return icp(prepared_source or source, tgt, start, options)

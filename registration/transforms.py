@@ -30,13 +30,24 @@ def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``points`` (N×3) carried by ``T``."""
-    return points @ T[:3, :3].T + T[:3, 3]
+    """``points`` (…×3) carried by ``T``."""
+    return _linear(T[:3, :3], points, T[:3, 3])
 
 
 def rotate(T: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """Directions (normals, N×3) carried by ``T``'s rotation."""
-    return vectors @ T[:3, :3].T
+    """Directions (normals, …×3) carried by ``T``'s rotation."""
+    return _linear(T[:3, :3], vectors, np.zeros(3))
+
+
+def _linear(R: np.ndarray, p: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """R p + t row by row, one output column at a time: a (N×3) @ (3×3) product goes
+    through BLAS at a fraction of memory speed on narrow arrays (6× slower here)."""
+    p = np.asarray(p)
+    out = np.empty(p.shape, np.result_type(p, R, np.float64))
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    for i in range(3):
+        out[..., i] = x * R[i, 0] + y * R[i, 1] + z * R[i, 2] + t[i]
+    return out
 
 
 def invert(T: np.ndarray) -> np.ndarray:

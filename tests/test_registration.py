@@ -7,10 +7,14 @@ import numpy as np
 import pytest
 from slscan.registration import ICPOptions, PointCloud, RegistrationError, icp
 from slscan.registration.coarse import coarse_features, pca_align, ransac
+from slscan.registration.coarse_frames import local_frames
+from slscan.registration.egi import egi_align
+from slscan.registration.global_alignment import coarse_align
 from slscan.registration.multiview import register_all
 from slscan.registration.pointcloud import estimate_normals
 from slscan.registration.result import point_to_plane_jacobian, unconstrained_directions
 from slscan.registration.transforms import (
+    apply,
     fit_rigid,
     fit_rigid_batch,
     fit_rigid_horn,
@@ -206,6 +210,69 @@ def test_coarse_alignment_from_any_pose(bunny_pair):
         assert point_rmse(moved.points, fine.transformation, truth) < 0.1
 
 
+@pytest.mark.parametrize("method", ["surfels", "frames", "4pcs"])
+def test_smaller_samples_and_congruent_sets_from_any_pose(bunny_pair, method):
+    """Two oriented matches, one match with local frames, and 4PCS: from two random
+    orientations of the 60 %-overlap pair, ICP then finishes within 0.1 mm. Normals face
+    outwards in both scans, as a scanner's do where two views see the same surface (the
+    pair's own normals face two far viewpoints, which flips some in the overlap)."""
+    source, target, motion = bunny_pair
+    source, target = _outward(source, motion), _outward(target, np.eye(4))
+    rng = np.random.default_rng(17)
+    ft = coarse_features(target)
+    for k in range(2):
+        P = make_transform(random_rotation(rng, rng.uniform(1, 3)), rng.normal(size=3) * 50)
+        moved = source.transformed(P)
+        found = coarse_align(method, coarse_features(moved), ft, seed=k)
+        assert found.fitness > 0.3, method
+        fine = icp(moved, target, found.transformation)
+        assert point_rmse(moved.points, fine.transformation, motion @ np.linalg.inv(P)) < 0.1
+
+
+def _outward(cloud: PointCloud, to_object: np.ndarray) -> PointCloud:
+    """``cloud`` with its normals flipped to point away from the object's centre (the origin
+    of the frame that ``to_object`` carries the cloud into)."""
+    outward = apply(to_object, cloud.points) @ to_object[:3, :3]
+    flip = np.where(np.einsum("ij,ij->i", cloud.normals, outward) < 0, -1.0, 1.0)
+    return PointCloud(cloud.points, cloud.normals * flip[:, None], name=cloud.name)
+
+
+def test_local_frames_turn_with_the_cloud(bunny_points):
+    """The local reference frames are covariant: frames of a rotated cloud are the rotated
+    frames; x is fixed only where the neighbourhood is anisotropic, about half the points of
+    a resampled coarse cloud."""
+    rng = np.random.default_rng(4)
+    whole = PointCloud(bunny_points, estimate_normals(bunny_points))
+    R = random_rotation(rng, 2.0)
+    a = coarse_features(whole)
+    b = coarse_features(whole.transformed(make_transform(R, [5, -3, 40])))
+    # The same coarse points (voxel grids differ after the turn): match by position.
+    _, near = b.tree.query(a.cloud.points @ R.T + [5, -3, 40])
+    close = np.linalg.norm(b.cloud.points[near] - (a.cloud.points @ R.T + [5, -3, 40]), axis=1)
+    pick = np.flatnonzero(close < 0.2 * a.voxel)[:300]
+    Fa = local_frames(a, pick)
+    Fb = local_frames(b, near[pick])
+    turned = np.einsum("kij,lj->kil", Fa, R)  # rows rotated
+    agree = np.einsum("kij,kij->ki", turned, Fb)  # cosines per axis
+    assert np.mean(agree[:, 2] > 0.95) > 0.9  # normals
+    assert np.mean(agree[:, 0] > 0.9) > 0.45  # x axes: arbitrary where nearly isotropic
+
+
+def test_gaussian_image_finds_the_rotation_of_a_whole_shape(bunny_points):
+    """EGI correlation on a whole shape: the rotation and the correlation translation
+    bring ICP within 0.05 mm; the EGI alone is within 10°."""
+    rng = np.random.default_rng(8)
+    whole = PointCloud(bunny_points, estimate_normals(bunny_points))
+    for _ in range(2):
+        P = make_transform(random_rotation(rng, rng.uniform(1, 3)), rng.normal(size=3) * 40)
+        moved = whole.transformed(P)
+        found = egi_align(coarse_features(moved), coarse_features(whole))
+        R_err = found.transformation[:3, :3] @ P[:3, :3]
+        assert np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1))) < 10
+        fine = icp(moved, whole, found.transformation)
+        assert point_rmse(moved.points, fine.transformation, np.linalg.inv(P)) < 0.05
+
+
 def test_pca_fails_on_partial_overlap_but_works_on_whole_shapes(bunny_points):
     rng = np.random.default_rng(3)
     whole = PointCloud(bunny_points, estimate_normals(bunny_points))
@@ -288,3 +355,70 @@ def test_probabilistic_alternatives_converge(bunny_points, method):
     print(f"{method}: {err:.3f} mm")
     assert err < 0.3 * target.spacing, f"{method}: {err:.3f} mm"
     assert result.metric == method and result.fitness > 0.9
+
+
+def _exact_edges(poses, clouds, corrupt=None):
+    """Edges carrying the exact relative poses (one corrupted by ``corrupt``)."""
+    from slscan.registration.multiview import Edge
+    from slscan.registration.result import RegistrationResult
+
+    edges = []
+    n = len(poses)
+    for i in range(n):
+        for j in range(i + 1, n):
+            T = np.linalg.inv(poses[j]) @ poses[i]
+            if corrupt is not None and (i, j) == corrupt[0]:
+                T = corrupt[1] @ T
+            info = np.diag([4e5, 4e5, 4e5, 1e3, 1e3, 1e3])
+            res = RegistrationResult(T, 0.8, 0.05, 1000, 10, "converged", info)
+            res.point_to_plane_rmse = 0.05
+            res.center = clouds[j].centroid
+            edges.append(Edge(i, j, res))
+    return edges
+
+
+def test_robust_pose_graph_discounts_a_wrong_edge(bunny_points):
+    """Five scans, every pair an edge, one edge 2° and 3 mm off: with Cauchy edge weights
+    the poses stay within 0.05 mm of the truth; plain least squares spreads the error."""
+    from slscan.registration.multiview import optimise_pose_graph
+
+    rng = np.random.default_rng(9)
+    cloud = PointCloud(bunny_points)
+    poses = [np.eye(4)] + [
+        make_transform(random_rotation(rng, 0.5), rng.normal(size=3) * 20) for _ in range(4)
+    ]
+    clouds = [cloud.transformed(np.linalg.inv(P)) for P in poses]
+    bad = make_transform(random_rotation(rng, np.radians(2)), [3.0, 0, 0])
+    edges = _exact_edges(poses, clouds, ((1, 3), bad))
+    start = [P @ make_transform(random_rotation(rng, 0.01), [0.2, 0, 0]) for P in poses]
+    start[0] = np.eye(4)
+
+    def worst(found):
+        return max(point_rmse(c.points, T, P) for c, T, P in zip(clouds, found, poses, strict=True))
+
+    robust, _ = optimise_pose_graph(edges, start, 0)
+    plain, _ = optimise_pose_graph(edges, start, 0, robust=None)
+    assert worst(robust) < 0.05
+    assert worst(plain) > 3 * worst(robust)
+
+
+def test_relaxation_recovers_poses_from_virtual_pairs(bunny_points):
+    """Pulli's relaxation over exact pair alignments, from a start 0.5° and 1 mm off every
+    pose: within 0.01 mm of the truth."""
+    from slscan.registration.multiview import relax
+
+    rng = np.random.default_rng(10)
+    parts = [bunny_points[bunny_points[:, 0] < 25], bunny_points[bunny_points[:, 0] > -25]]
+    parts.append(bunny_points[np.abs(bunny_points[:, 1]) < 40])
+    poses = [np.eye(4)] + [
+        make_transform(random_rotation(rng, 0.5), rng.normal(size=3) * 20) for _ in range(2)
+    ]
+    clouds = [PointCloud(apply(np.linalg.inv(P), p)) for P, p in zip(poses, parts, strict=True)]
+    edges = _exact_edges(poses, clouds)
+    start = [np.eye(4)] + [
+        P @ make_transform(random_rotation(rng, np.radians(0.5)), [1.0, 0, 0]) for P in poses[1:]
+    ]
+    found, sweeps = relax(clouds, edges, start, 0)
+    assert sweeps < 50
+    for c, T, P in zip(clouds, found, poses, strict=True):
+        assert point_rmse(c.points, T, P) < 0.01

@@ -13,7 +13,7 @@ from conftest import SHARED_DATA
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from slscan.registration import icp
-from slscan.registration.multiview import register_all
+from slscan.registration.multiview import median_pair_residual, register_all
 from slscan.registration.pairwise import register_pair
 from slscan.registration.poses import load_stanford_scans
 from slscan.registration.transforms import apply, invert, make_transform, point_rmse, random_pose
@@ -158,27 +158,7 @@ def test_all_ten_scans_from_random_poses(bunny):
             assert point_rmse(moved[e.source].points, e.transformation, rel) < 2.0, (
                 f"wrong edge kept: {names[e.source]} -> {names[e.target]}"
             )
-    ours = _median_pair_residual([m.points for m in moved], result.poses, moved)
-    stanford = _median_pair_residual([m.points for m in moved], truth, moved)
+    ours = median_pair_residual(moved, result.poses, gate=1.5)
+    stanford = median_pair_residual(moved, truth, gate=1.5)
     print(f"median point-to-plane residual: slscan {ours:.4f} mm, Stanford {stanford:.4f} mm")
     assert ours <= stanford
-
-
-def _median_pair_residual(points, poses, clouds, gate=1.5, min_overlap=0.3):
-    """Median |point-to-plane distance| over every pair overlapping by ≥ 30 % at these poses
-    (full-resolution points, target normals from the range grid, 1.5 mm gate)."""
-    world = [apply(T, p) for T, p in zip(poses, points, strict=True)]
-    normals = [c.normals @ T[:3, :3].T for c, T in zip(clouds, poses, strict=True)]
-    trees = [cKDTree(w) for w in world]
-    meds = []
-    for i in range(len(world)):
-        for j in range(len(world)):
-            if i == j:
-                continue
-            d, idx = trees[j].query(world[i][::4], distance_upper_bound=gate)
-            ok = np.isfinite(d)
-            if ok.mean() < min_overlap:
-                continue
-            r = np.einsum("ij,ij->i", world[i][::4][ok] - world[j][idx[ok]], normals[j][idx[ok]])
-            meds.append(np.median(np.abs(r)))
-    return float(np.median(meds))
