@@ -132,6 +132,17 @@ class CaptureWriter:
         self.manifest["rig"] = filename
         self._save_manifest()
 
+    def set_turntable(self, axis: list[float], center: list[float], angle_deg: float) -> None:
+        """Record the turntable position of this view: axis (unit, camera frame), a point on
+        it (mm) and the angle the object was turned by (degrees, right-handed about the
+        axis); scan-to-model starts registration from it."""
+        self.manifest["turntable"] = {
+            "axis": [float(x) for x in axis],
+            "center_mm": [float(x) for x in center],
+            "angle_deg": float(angle_deg),
+        }
+        self._save_manifest()
+
     def set_ground_truth(self, filename: str) -> None:
         self.manifest["ground_truth"] = filename
         self._save_manifest()
@@ -192,6 +203,13 @@ class Capture:
     def ground_truth_path(self) -> Path | None:
         gt = self.manifest.get("ground_truth")
         return self.folder / gt if gt else None
+
+    @property
+    def turntable(self) -> dict[str, Any] | None:
+        """``{"axis", "center_mm", "angle_deg"}`` where the capture recorded a turntable
+        position, else None."""
+        t = self.manifest.get("turntable")
+        return t if isinstance(t, dict) else None
 
     @property
     def size(self) -> tuple[int, int]:

@@ -19,6 +19,7 @@ sys.path.insert(0, str(HERE))
 import bench_accuracy  # noqa: E402
 import bench_calibration  # noqa: E402
 import bench_decode  # noqa: E402
+import bench_merge  # noqa: E402
 import bench_registration  # noqa: E402
 import bench_render  # noqa: E402
 import bench_triangulate  # noqa: E402
@@ -32,6 +33,7 @@ BENCHMARKS = {
     "accuracy": bench_accuracy,
     "calibration": bench_calibration,
     "registration": bench_registration,
+    "merge": bench_merge,
 }
 
 

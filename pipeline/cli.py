@@ -316,12 +316,20 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         return
     scene = Scene.load(args.scene)
     codec = _make_codec(args.codec, args, rig.projector.size)
-    motions = _view_motions(args, scene)
+    motions, turntable = _view_motions(args, scene)
     if motions is not None:
         from .jobs import simulate_views
 
         folders = simulate_views(
-            scene, rig, codec, args.out, motions, settings, show_progress=True, resume=args.resume
+            scene,
+            rig,
+            codec,
+            args.out,
+            motions,
+            settings,
+            show_progress=True,
+            resume=args.resume,
+            turntable=turntable,
         )
         print(
             f"wrote {len(folders)} views under {args.out} ({codec.frame_count} frames each, "
@@ -335,7 +343,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 
 
 def _view_motions(args: argparse.Namespace, scene: Scene):
-    """The object motions of a multi-view simulation, or None for one view."""
+    """The object motions of a multi-view simulation (None for one view), and the turntable
+    (axis, centre) they step around (None for --view-poses)."""
     import numpy as np
 
     from ..simulate.views import parse_axis, turntable_motions
@@ -348,11 +357,11 @@ def _view_motions(args: argparse.Namespace, scene: Scene):
             raise ValueError("give --turntable or --view-poses, not both")
         poses = load_poses(args.view_poses)
         # A pose carries the view into the common frame; its motion is the inverse.
-        return [view_pose(T) for T in poses.values()]
+        return [view_pose(T) for T in poses.values()], None
     if args.turntable is None:
         if args.views != 1:
             raise ValueError("--views N needs --turntable AXIS (or give --view-poses FILE)")
-        return None
+        return None, None
     if args.views < 2:
         raise ValueError(f"--views must be at least 2 for a turntable, got {args.views}")
     axis = parse_axis(args.turntable)
@@ -367,7 +376,7 @@ def _view_motions(args: argparse.Namespace, scene: Scene):
             )
     else:
         center = scene.center()
-    return turntable_motions(args.views, axis, center)
+    return turntable_motions(args.views, axis, center), (axis, center)
 
 
 def _read(args: argparse.Namespace):
@@ -510,7 +519,6 @@ def cmd_register(args: argparse.Namespace) -> None:
     from dataclasses import replace
 
     from ..registration.multiview import MultiviewOptions
-    from .progress import progress_bar
     from .register import register_scans
 
     chosen = {
@@ -523,13 +531,7 @@ def cmd_register(args: argparse.Namespace) -> None:
     icp_options = replace(
         MultiviewOptions().icp, **{k: v for k, v in chosen.items() if v is not None}
     )
-    bars: dict[str, object] = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        if stage not in bars:
-            bars[stage] = progress_bar(stage)
-        bars[stage](done, total)  # type: ignore[operator]
-
+    progress = _stage_progress()
     outcome = register_scans(
         args.scans,
         args.out,
@@ -579,13 +581,110 @@ def _print_overall(errors) -> None:
     )
 
 
-def cmd_demo(args: argparse.Namespace) -> None:
-    from .demo import format_summary, run_demo
+def _stage_progress():
+    """A progress callback drawing one bar per named stage."""
+    from .progress import progress_bar
 
-    summary = run_demo(
-        args.out, camera_scale=args.camera_scale, seed=args.seed, calibrate=args.calibrate
+    bars: dict[str, object] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        if stage not in bars:
+            bars[stage] = progress_bar(stage)
+        bars[stage](done, total)  # type: ignore[operator]
+
+    return progress
+
+
+def _merge_options(args: argparse.Namespace):
+    from ..registration.merge import MergeOptions
+
+    chosen = {
+        "method": args.method,
+        "voxel": args.voxel,
+        "min_views": args.min_views,
+        "depth": args.depth,
+        "trim": args.trim,
+        "target_faces": args.target_faces,
+        "max_bytes": None if args.max_memory is None else int(args.max_memory * 2**30),
+    }
+    return MergeOptions(**{k: v for k, v in chosen.items() if v is not None})
+
+
+def cmd_merge(args: argparse.Namespace) -> None:
+    from .merge import describe, merge_files
+
+    outcome = merge_files(
+        args.scans, args.poses, args.out, _merge_options(args), progress=_stage_progress()
     )
-    print(format_summary(summary, Path(args.out)))
+    print("\n".join(describe(outcome, args.method)))
+
+
+def cmd_scan_to_model(args: argparse.Namespace) -> None:
+    from .merge import MergeOutcome, describe
+    from .scan_to_model import scan_to_model
+
+    outcome = scan_to_model(
+        args.captures,
+        args.out,
+        rig=args.rig,
+        merge=_merge_options(args),
+        work=args.work,
+        use_turntable=not args.no_turntable,
+        progress=_stage_progress(),
+    )
+    reg = outcome.registration
+    kept = sum(e.kept for e in reg.edges)
+    print(
+        f"registered {len(outcome.names)} views ({kept} of {len(reg.edges)} pairs kept as edges; "
+        + ("started from the turntable angles" if outcome.started_from_turntable else "no guess")
+        + f"); scans, poses.json and scans.mlp in {outcome.work}"
+    )
+    total = sum(outcome.seconds.values())
+    summary = MergeOutcome(outcome.merge, outcome.out, outcome.names, total)
+    print("\n".join(describe(summary, args.method)))
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    if args.single or args.calibrate:
+        from .demo import format_summary, run_demo
+
+        summary = run_demo(
+            args.out, camera_scale=args.camera_scale, seed=args.seed, calibrate=args.calibrate
+        )
+        print(format_summary(summary, Path(args.out)))
+        return
+    from .demo_model import format_model_summary, run_model_demo
+
+    summary = run_model_demo(
+        args.out,
+        camera_scale=args.camera_scale,
+        views=args.views,
+        seed=args.seed,
+        method=args.method,
+        log=lambda m: print(m, file=sys.stderr),
+    )
+    print(format_model_summary(summary, Path(args.out)))
+
+
+def _merge_arguments(p: argparse.ArgumentParser) -> None:
+    from ..registration.merge import MERGE_METHODS
+
+    p.add_argument(
+        "--method",
+        choices=MERGE_METHODS,
+        default="tsdf",
+        help="tsdf: truncated signed distance volume + marching cubes (default; range maps); "
+        "fusion: fused points; poisson: screened Poisson, closed and watertight; vcg: "
+        "MeshLab's volumetric merge (range maps)",
+    )
+    p.add_argument("--voxel", type=float, help="TSDF/VCG voxel in point spacings (default 1)")
+    p.add_argument("--min-views", type=int, help="fusion: drop points fewer views saw (default 2)")
+    p.add_argument("--depth", type=int, help="Poisson octree depth (default from the spacing)")
+    p.add_argument(
+        "--trim", type=float, help="Poisson: drop the least dense fraction (default 0: closed)"
+    )
+    p.add_argument("--target-faces", type=int, help="decimate the mesh to about this many faces")
+    p.add_argument("--max-memory", type=float, help="GiB allowed for the TSDF volume (default 2)")
 
 
 # ---------------------------------------------------------------------- parser
@@ -889,8 +988,48 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_register)
 
-    p = sub.add_parser("demo", help="synthetic scan of the built-in bunny scene, end to end")
+    p = sub.add_parser(
+        "merge", help="merge aligned scans (range-map .npz or PLY) into one model (PLY)"
+    )
+    p.add_argument("scans", nargs="+", help="the scans (.npz range maps or .ply)")
+    p.add_argument("--poses", required=True, help="poses.json from slscan register")
+    p.add_argument("--out", required=True, help="the model (.ply)")
+    _merge_arguments(p)
+    p.set_defaults(func=cmd_merge)
+
+    p = sub.add_parser(
+        "scan-to-model",
+        help="capture folders of one object -> decode, triangulate, register, merge -> model",
+    )
+    p.add_argument("captures", nargs="+", help="one capture folder per view")
+    p.add_argument("--rig", help="rig file (default: each capture's own rig.yml)")
+    p.add_argument("--out", required=True, help="the model (.ply), in the first view's frame")
+    p.add_argument(
+        "--work", help="folder for the range maps, poses.json, scans.mlp (default OUT_scans)"
+    )
+    p.add_argument(
+        "--no-turntable",
+        action="store_true",
+        help="ignore turntable angles in the manifests (start registration from no guess)",
+    )
+    _merge_arguments(p)
+    p.set_defaults(func=cmd_scan_to_model)
+
+    p = sub.add_parser(
+        "demo",
+        help="scan the built-in bunny on a virtual turntable and build its model, end to end",
+    )
     p.add_argument("--out", default="demo-out", help="output folder (default demo-out)")
+    p.add_argument(
+        "--single", action="store_true", help="one Gray-code view only (the scanner core demo)"
+    )
+    p.add_argument("--views", type=int, default=8, help="turntable views (default 8)")
+    p.add_argument(
+        "--method",
+        choices=("tsdf", "poisson", "vcg"),
+        default="tsdf",
+        help="how the views are merged (default tsdf)",
+    )
     p.add_argument(
         "--camera-scale",
         type=float,
@@ -901,8 +1040,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--calibrate",
         action="store_true",
-        help="first calibrate the rig from 8 rendered chessboard views (about a minute) and "
-        "scan through the calibrated rig",
+        help="single view: first calibrate the rig from 8 rendered chessboard views (about a "
+        "minute) and scan through the calibrated rig",
     )
     p.set_defaults(func=cmd_demo)
     return parser

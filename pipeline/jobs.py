@@ -30,12 +30,15 @@ def simulate_capture(
     show_progress: bool = False,
     resume: bool = False,
     pose: np.ndarray | None = None,
+    turntable: tuple[np.ndarray, np.ndarray, float] | None = None,
 ) -> Path:
     """Render ``codec``'s patterns through the virtual rig into a capture folder (frames, rig
     file, ground truth). With ``resume``, frames already in the folder are kept.
 
     ``show_progress`` draws progress bars on stderr. ``pose`` is the view's pose stored in
-    the ground truth (4×4 camera → common frame; identity for a single view).
+    the ground truth (4×4 camera → common frame; identity for a single view);
+    ``turntable`` (axis, centre in mm, angle in degrees) is recorded in the manifest, as a
+    rig with a turntable records it.
     """
     if codec.width != rig.projector.width or codec.height != rig.projector.height:
         raise CodecError(
@@ -66,6 +69,9 @@ def simulate_capture(
     )
     rig.save(out / RIG_FILE)
     writer.set_rig(RIG_FILE)
+    if turntable is not None:
+        axis, center, angle = turntable
+        writer.set_turntable(list(axis), list(center), angle)
     gt = vr.ground_truth()
     if pose is not None:
         gt.pose = np.asarray(pose, float)
@@ -91,10 +97,14 @@ def simulate_views(
     settings: RenderSettings | None = None,
     show_progress: bool = False,
     resume: bool = False,
+    turntable: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> list[Path]:
     """One capture folder per view, ``out/view_00`` …: the scene's objects carried by each
     motion (see :mod:`slscan.simulate.views`), each view's pose in its ground truth, and
-    ``out/true_poses.json`` (view name → pose, the answer registration should give)."""
+    ``out/true_poses.json`` (view name → pose, the answer registration should give).
+
+    ``turntable`` (axis, centre) says the motions are turntable steps of 360°/N: each
+    manifest then records its angle."""
     from ..registration.poses import save_poses
     from ..simulate.views import view_pose
 
@@ -107,9 +117,20 @@ def simulate_views(
         if show_progress:
             print(f"view {k + 1}/{len(motions)}", file=sys.stderr)
         pose = view_pose(motion)
+        table = None
+        if turntable is not None:
+            table = (turntable[0], turntable[1], 360.0 * k / len(motions))
         folders.append(
             simulate_capture(
-                scene.moved(motion), rig, codec, out / name, settings, show_progress, resume, pose
+                scene.moved(motion),
+                rig,
+                codec,
+                out / name,
+                settings,
+                show_progress,
+                resume,
+                pose,
+                table,
             )
         )
         poses[name] = pose

@@ -30,22 +30,24 @@ def parse_axis(text: str) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def turntable_motion(axis: np.ndarray, center: np.ndarray, angle: float) -> np.ndarray:
+    """The motion of a turntable turned by ``angle`` (radians, right-handed) about ``axis``
+    through ``center`` (camera frame, mm)."""
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+    M = np.eye(4)
+    M[:3, :3] = R
+    M[:3, 3] = np.asarray(center, float) - R @ np.asarray(center, float)
+    return M
+
+
 def turntable_motions(views: int, axis: np.ndarray, center: np.ndarray) -> list[np.ndarray]:
     """Motions of ``views`` turntable steps: view k turned by k·360°/views about ``axis``
     through ``center`` (right-handed)."""
     if views < 1:
         raise ValueError(f"the number of views must be at least 1, got {views}")
-    out = []
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    for k in range(views):
-        th = 2 * np.pi * k / views
-        R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
-        M = np.eye(4)
-        M[:3, :3] = R
-        M[:3, 3] = center - R @ center
-        out.append(M)
-    return out
+    return [turntable_motion(axis, center, 2 * np.pi * k / views) for k in range(views)]
 
 
 def view_pose(motion: np.ndarray) -> np.ndarray:

@@ -61,3 +61,49 @@ def gray_plane() -> SimulatedGray:
 def gray_sphere() -> SimulatedGray:
     """Gray code on a 25 mm sphere at 500 mm, default noise, 300×300 window around it."""
     return _simulate(sphere_scene(), roi_rig(300, 300))
+
+
+BUNNY_SCENE = {
+    "ambient": 0.02,
+    "objects": [
+        {
+            "shape": "bunny",
+            "height": 150,
+            "albedo": [0.8, 0.78, 0.72],
+            "pose": [[1, 0, 0, 10], [0, 1, 0, 75], [0, 0, 1, 500], [0, 0, 0, 1]],
+        }
+    ],
+}
+
+
+@pytest.fixture(scope="session")
+def turntable(tmp_path_factory):
+    """8 turntable views of the bunny (about −y through its base), phase shift N = 8,
+    through the default rig with the camera at half resolution, each manifest recording its
+    turntable angle; range maps as .npz. Returns (folder, [npz paths])."""
+    from slscan.decode import make_codec
+    from slscan.pipeline.jobs import reconstruct, simulate_views
+    from slscan.simulate.renderer import RenderSettings
+    from slscan.simulate.scene import Scene
+    from slscan.simulate.views import turntable_motions
+
+    out = tmp_path_factory.mktemp("turntable")
+    rig = small_rig(0.5)
+    scene = Scene.from_dict(BUNNY_SCENE)
+    codec = make_codec("phase", width=rig.projector.width, height=rig.projector.height, steps=8)
+    axis, center = np.array([0.0, 1.0, 0.0]), scene.center()
+    folders = simulate_views(
+        scene,
+        rig,
+        codec,
+        out / "views",
+        turntable_motions(8, axis, center),
+        RenderSettings(projector_filter="bilinear"),
+        turntable=(axis, center),
+    )
+    scans = []
+    for f in folders:
+        rangemap, _, _ = reconstruct(f)
+        rangemap.save_npz(out / f"{f.name}.npz")
+        scans.append(out / f"{f.name}.npz")
+    return out, scans

@@ -8,9 +8,9 @@ import pymeshlab
 from slscan.pipeline.cli import main
 
 
-def test_demo_writes_scan_pictures_and_summary(tmp_path, capsys):
+def test_single_view_demo_writes_scan_pictures_and_summary(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--camera-scale", "0.25"]) == 0
+    assert main(["demo", "--single", "--out", str(out), "--camera-scale", "0.25"]) == 0
     text = capsys.readouterr().out
     assert "decoded" in text and "depth error" in text
     for name in (
@@ -46,3 +46,26 @@ def test_demo_with_calibration(tmp_path, capsys):
     assert (out / "calibration" / "rig.yml").is_file()
     assert (out / "calibration" / "pictures" / "coverage_projector.png").is_file()
     assert summary["depth_mm"]["median_abs"] < 0.5
+
+
+def test_demo_scans_a_turntable_into_one_model(tmp_path, capsys):
+    """`slscan demo` (8 turntable views, camera at a quarter resolution): a model that meets
+    the accuracy targets against the true mesh, the aligned scans as a MeshLab project, the
+    pictures, and a report that states its own numbers."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--camera-scale", "0.25"]) == 0
+    text = capsys.readouterr().out
+    assert "meets the targets" in text
+    summary = json.loads((out / "summary.json").read_text())
+    a = summary["accuracy_mm"]
+    assert a["mean"] <= 0.05 and a["p95"] <= 0.15 and a["coverage"] >= 0.95
+    assert summary["registration"]["started_from"] == "turntable angles in the manifests"
+    assert summary["registration"]["max_rotation_error_deg"] < 0.05
+    for rel in summary["pictures"].values():
+        assert (out / rel).is_file(), rel
+    assert (out / "scans" / "scans.mlp").is_file() and (out / "model.ply").is_file()
+    report = (out / "report.html").read_text()
+    assert f"{a['mean']:.4f} mm" in report and "pictures/model_error.png" in report
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(str(out / "model.ply"))
+    assert ms.current_mesh().face_number() > 10000

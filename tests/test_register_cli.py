@@ -10,29 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA, small_rig
-from slscan.decode import make_codec
-from slscan.pipeline.jobs import reconstruct, simulate_views
+from conftest import BUNNY_SCENE, SHARED_DATA
 from slscan.registration import ICPOptions, PointCloud, icp
 from slscan.registration.multiview import register_all
 from slscan.registration.poses import load_poses, relative_pose_error, save_poses
-from slscan.simulate.renderer import RenderSettings
-from slscan.simulate.scene import Scene
-from slscan.simulate.views import turntable_motions
 from slscan.triangulate.rangemap import RangeMap
 
 BUNNY = SHARED_DATA / "stanford-bunny-scans"
-BUNNY_SCENE = {
-    "ambient": 0.02,
-    "objects": [
-        {
-            "shape": "bunny",
-            "height": 150,
-            "albedo": [0.8, 0.78, 0.72],
-            "pose": [[1, 0, 0, 10], [0, 1, 0, 75], [0, 0, 1, 500], [0, 0, 0, 1]],
-        }
-    ],
-}
 
 
 def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
@@ -42,26 +26,6 @@ def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
         text=True,
         cwd=cwd,
     )
-
-
-@pytest.fixture(scope="module")
-def turntable(tmp_path_factory):
-    """8 turntable views of the bunny (about −y through its base), phase shift N = 8,
-    through the default rig with the camera at half resolution; range maps as .npz."""
-    out = tmp_path_factory.mktemp("turntable")
-    rig = small_rig(0.5)
-    scene = Scene.from_dict(BUNNY_SCENE)
-    codec = make_codec("phase", width=rig.projector.width, height=rig.projector.height, steps=8)
-    motions = turntable_motions(8, np.array([0.0, 1.0, 0.0]), scene.center())
-    folders = simulate_views(
-        scene, rig, codec, out / "views", motions, RenderSettings(projector_filter="bilinear")
-    )
-    scans = []
-    for f in folders:
-        rangemap, _, _ = reconstruct(f)
-        rangemap.save_npz(out / f"{f.name}.npz")
-        scans.append(out / f"{f.name}.npz")
-    return out, scans
 
 
 def test_turntable_poses_are_recovered(turntable):

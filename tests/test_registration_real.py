@@ -162,3 +162,24 @@ def test_all_ten_scans_from_random_poses(bunny):
     stanford = median_pair_residual(moved, truth, gate=1.5)
     print(f"median point-to-plane residual: slscan {ours:.4f} mm, Stanford {stanford:.4f} mm")
     assert ours <= stanford
+
+
+def test_merged_real_scans_make_one_watertight_model(bunny):
+    """The ten scans registered by slscan (no reference), merged by screened Poisson from
+    their fused points: one closed, watertight piece; the input points to it median
+    ≤ 0.05 mm, 90th percentile ≤ 0.15 mm (Open3D's Poisson depth 8 on the same aligned
+    scans, measured in the issue: 0.059 and 0.21 mm)."""
+    from slscan.registration.merge import MergeOptions, merge_scans
+    from slscan.registration.mesh import topology
+    from slscan.registration.meshing import distances_to_mesh
+
+    clouds, _ = bunny
+    scans = list(clouds.values())
+    result = register_all(scans)
+    merged = merge_scans(scans, result.poses, MergeOptions(method="poisson"))
+    topo = topology(merged.mesh)
+    assert merged.report.watertight and topo.components == 1
+    points = np.concatenate([apply(T, c.points) for T, c in zip(result.poses, scans, strict=True)])
+    d = distances_to_mesh(points, merged.mesh)
+    print(f"points to model: median {np.median(d):.4f}, p90 {np.percentile(d, 90):.4f} mm")
+    assert np.median(d) <= 0.05 and np.percentile(d, 90) <= 0.15
