@@ -44,6 +44,11 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp.replace(path)
 
 
+def is_capture_folder(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a capture manifest."""
+    return (Path(folder) / MANIFEST).is_file()
+
+
 def frame_filename(index: int) -> str:
     return f"frame_{index:03d}.png"
 

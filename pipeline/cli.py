@@ -349,6 +349,15 @@ def _view_motions(args: argparse.Namespace, scene: Scene):
 
     from ..simulate.views import parse_axis, turntable_motions
 
+    if args.orbit is not None:
+        from ..simulate.views import orbit_motions
+
+        if args.view_poses is not None:
+            raise ValueError("give --orbit or --trajectory, not both")
+        if args.orbit < 2:
+            raise ValueError(f"--orbit needs at least 2 frames, got {args.orbit}")
+        axis = parse_axis(args.turntable or "y")
+        return orbit_motions(args.orbit, axis, scene.center(), args.orbit_degrees), None
     if args.view_poses is not None:
         from ..registration.poses import load_poses
         from ..simulate.views import view_pose
@@ -644,6 +653,30 @@ def cmd_scan_to_model(args: argparse.Namespace) -> None:
     print("\n".join(describe(summary, args.method)))
 
 
+def cmd_track(args: argparse.Namespace) -> None:
+    from ..registration.tracking import TrackingOptions
+    from .track import track_files
+
+    outcome = track_files(
+        args.frames,
+        args.out,
+        args.trajectory_out,
+        rig=args.rig,
+        options=TrackingOptions(mode=args.mode),
+        progress=_stage_progress(),
+    )
+    r = outcome.result
+    worst = min(range(len(r.fitness)), key=lambda k: r.fitness[k])
+    print(
+        f"tracked {len(outcome.names)} frames ({r.mode}); lowest overlap "
+        f"{r.fitness[worst]:.2f} at {outcome.names[worst]}; {len(r.model.points)} fused points"
+    )
+    written = f"wrote {outcome.out}"
+    if outcome.trajectory:
+        written += f" and {outcome.trajectory} (each frame into the frame of {outcome.names[0]})"
+    print(f"{written} in {outcome.seconds:.1f} s")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     if args.single or args.calibrate:
         from .demo import format_summary, run_demo
@@ -761,9 +794,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--view-poses",
+        "--trajectory",
+        dest="view_poses",
         metavar="POSES",
         help="render one view per pose of this poses.json (each the view's pose into the "
-        "scene's frame, as slscan register writes them)",
+        "scene's frame, as slscan register and slscan track write them): a moving scanner's "
+        "trajectory",
+    )
+    p.add_argument(
+        "--orbit",
+        type=int,
+        metavar="N",
+        help="a scanner moving around the scene's objects: N frames over --orbit-degrees "
+        "about --turntable's axis (default y) through the scene's centre, rising and falling "
+        "by 8 degrees (folders view_00 ...)",
+    )
+    p.add_argument(
+        "--orbit-degrees", type=float, default=360.0, help="the orbit's sweep (default 360)"
     )
     p.add_argument(
         "--codec",
@@ -1014,6 +1061,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _merge_arguments(p)
     p.set_defaults(func=cmd_scan_to_model)
+
+    p = sub.add_parser(
+        "track", help="a moving scanner: track a sequence of one-shot scans and fuse them"
+    )
+    p.add_argument("frames", nargs="+", help="capture folders or range-map .npz, in order")
+    p.add_argument("--rig", help="rig file (default: each capture's own rig.yml)")
+    p.add_argument("--out", required=True, help="the fused model (.ply)")
+    p.add_argument("--trajectory-out", help="write each frame's pose (poses.json)")
+    p.add_argument(
+        "--mode",
+        choices=("frame-to-model", "frame-to-frame"),
+        default="frame-to-model",
+        help="align each frame to the model fused so far (default) or to the previous frame",
+    )
+    p.set_defaults(func=cmd_track)
 
     p = sub.add_parser(
         "demo",

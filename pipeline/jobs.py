@@ -113,7 +113,7 @@ def simulate_views(
     folders = []
     poses = {}
     for k, motion in enumerate(motions):
-        name = f"view_{k:02d}"
+        name = f"view_{k:0{max(2, len(str(len(motions) - 1)))}d}"
         if show_progress:
             print(f"view {k + 1}/{len(motions)}", file=sys.stderr)
         pose = view_pose(motion)

@@ -65,6 +65,88 @@ class FusionOptions:
     min_views: int = 2
 
 
+class PointFusion:
+    """The fusion model, grown one view at a time (:meth:`add`); :meth:`model` gives the
+    confirmed points. Lengths follow ``spacing`` (the scans' point spacing)."""
+
+    def __init__(
+        self, spacing: float, options: FusionOptions | None = None, colors: bool = True
+    ) -> None:
+        if not spacing > 0:
+            raise RegistrationError("nothing to fuse: every scan is empty")
+        self.spacing = spacing
+        self.options = options or FusionOptions()
+        self.colors = colors
+        self._cos_gate = np.cos(np.radians(self.options.normal_angle))
+        self.X = np.zeros((0, 3))
+        self.N = np.zeros((0, 3))
+        self.C = np.zeros((0, 3))
+        self.W = np.zeros(0)
+        self.V = np.zeros(0, np.int32)
+        self.offered = 0
+
+    def add(self, cloud: PointCloud, pose: np.ndarray) -> None:
+        """Fuse one scan (its own frame) carried into the model's frame by ``pose``."""
+        cloud = cloud.with_normals() if len(cloud) >= 12 else cloud
+        if not len(cloud) or cloud.normals is None:
+            return
+        self.offered += len(cloud)
+        X, N, C, W = self.X, self.N, self.C, self.W
+        p = apply(pose, cloud.points)
+        n = cloud.normals @ pose[:3, :3].T
+        w = _view_weights(cloud)
+        use_colors = self.colors and cloud.colors is not None
+        col = cloud.colors.astype(float) if use_colors else np.zeros((len(p), 3))
+        model_idx, view_idx = _associate(
+            X, N, cloud, pose, p, n, self.spacing, self.options, self._cos_gate
+        )
+        if len(model_idx):
+            # Several view points may update one model point (and vice versa): sums by index.
+            wv = w[view_idx]
+            m = len(X)
+
+            def summed(values: np.ndarray) -> np.ndarray:
+                out = np.empty((m, 3))
+                for j in range(3):
+                    out[:, j] = np.bincount(model_idx, wv * values[:, j], minlength=m)
+                return out
+
+            num_x, num_n = summed(p[view_idx]), summed(n[view_idx])
+            num_c = summed(col[view_idx]) if use_colors else np.zeros((m, 3))
+            den = np.bincount(model_idx, wv, minlength=m)
+            hit = den > 0
+            total = W[hit] + den[hit]
+            X[hit] = (W[hit, None] * X[hit] + num_x[hit]) / total[:, None]
+            N[hit] = W[hit, None] * N[hit] + num_n[hit]
+            N[hit] /= np.maximum(row_norms(N[hit]), 1e-12)[:, None]
+            C[hit] = (W[hit, None] * C[hit] + num_c[hit]) / total[:, None]
+            W[hit] = total
+            self.V[hit] += 1
+        fresh = np.ones(len(p), bool)
+        fresh[view_idx] = False
+        self.X = np.concatenate([X, p[fresh]])
+        self.N = np.concatenate([N, n[fresh]])
+        self.C = np.concatenate([C, col[fresh]])
+        self.W = np.concatenate([W, w[fresh]])
+        self.V = np.concatenate([self.V, np.ones(int(fresh.sum()), np.int32)])
+
+    def model(self, min_views: int | None = None) -> FusedModel:
+        """The points confirmed by at least ``min_views`` views (default the options')."""
+        keep = self.V >= (self.options.min_views if min_views is None else min_views)
+        colors = None
+        if self.colors:
+            colors = np.clip(np.round(self.C[keep]), 0, 255).astype(np.uint8)
+        return FusedModel(
+            self.X[keep],
+            self.N[keep],
+            colors,
+            self.W[keep],
+            self.V[keep],
+            self.offered,
+            int((~keep).sum()),
+        )
+
+
 def fuse_points(
     clouds: list[PointCloud],
     poses: list[np.ndarray],
@@ -82,63 +164,17 @@ def fuse_points(
         RegistrationError: no scans, a pose count that differs from the scans', or scans
             with no points.
     """
-    o = options or FusionOptions()
     if not clouds:
         raise RegistrationError("nothing to fuse: no scans given")
     if len(poses) != len(clouds):
         raise RegistrationError(f"{len(clouds)} scans but {len(poses)} poses")
     spacing = float(np.median([c.spacing for c in clouds if len(c)] or [0.0]))
-    if spacing <= 0:
-        raise RegistrationError("nothing to fuse: every scan is empty")
-    cos_gate = np.cos(np.radians(o.normal_angle))
-    with_colors = all(c.colors is not None for c in clouds)
-    X = np.zeros((0, 3))
-    N = np.zeros((0, 3))
-    C = np.zeros((0, 3))
-    W = np.zeros(0)
-    V = np.zeros(0, np.int32)
-    offered = 0
+    fusion = PointFusion(spacing, options, all(c.colors is not None for c in clouds))
     for k, (cloud, pose) in enumerate(zip(clouds, poses, strict=True)):
-        cloud = cloud.with_normals()
-        if not len(cloud):
-            continue
-        offered += len(cloud)
-        p = apply(pose, cloud.points)
-        n = cloud.normals @ pose[:3, :3].T
-        w = _view_weights(cloud)
-        col = cloud.colors.astype(float) if with_colors else np.zeros((len(p), 3))
-        model_idx, view_idx = _associate(X, N, cloud, pose, p, n, spacing, o, cos_gate)
-        if len(model_idx):
-            # Several view points may update one model point (and vice versa): sums by index.
-            wv = w[view_idx]
-            num_x = np.zeros_like(X)
-            num_n = np.zeros_like(N)
-            num_c = np.zeros_like(C)
-            den = np.zeros(len(X))
-            np.add.at(num_x, model_idx, wv[:, None] * p[view_idx])
-            np.add.at(num_n, model_idx, wv[:, None] * n[view_idx])
-            np.add.at(num_c, model_idx, wv[:, None] * col[view_idx])
-            np.add.at(den, model_idx, wv)
-            hit = den > 0
-            total = W[hit] + den[hit]
-            X[hit] = (W[hit, None] * X[hit] + num_x[hit]) / total[:, None]
-            N[hit] = W[hit, None] * N[hit] + num_n[hit]
-            N[hit] /= np.maximum(row_norms(N[hit]), 1e-12)[:, None]
-            C[hit] = (W[hit, None] * C[hit] + num_c[hit]) / total[:, None]
-            W[hit] = total
-            V[hit] += 1
-        fresh = np.ones(len(p), bool)
-        fresh[view_idx] = False
-        X = np.concatenate([X, p[fresh]])
-        N = np.concatenate([N, n[fresh]])
-        C = np.concatenate([C, col[fresh]])
-        W = np.concatenate([W, w[fresh]])
-        V = np.concatenate([V, np.ones(int(fresh.sum()), np.int32)])
+        fusion.add(cloud, pose)
         if progress:
             progress("fuse points", k + 1, len(clouds))
-    keep = V >= o.min_views
-    colors = np.clip(np.round(C[keep]), 0, 255).astype(np.uint8) if with_colors else None
-    return FusedModel(X[keep], N[keep], colors, W[keep], V[keep], offered, int((~keep).sum()))
+    return fusion.model()
 
 
 def _view_weights(cloud: PointCloud) -> np.ndarray:

@@ -81,6 +81,7 @@ def screened_poisson(
     trim: float = 0.0,
     threads: int = 0,
     project_onto: np.ndarray | None = None,
+    max_faces: int = 2_000_000,
 ) -> Mesh:
     """Screened Poisson reconstruction (Kazhdan & Hoppe 2013, MeshLab's filter) of oriented
     points, then refined to the data: the mesh is subdivided ``refine`` times (midpoints) and
@@ -100,7 +101,8 @@ def screened_poisson(
             fraction — surface invented far from any sample to close the model — with their
             faces; 0 keeps the closed, watertight surface (holes where the surface met
             Poisson's box are closed).
-        refine: subdivisions before the projection (None: until edges are ~0.7 spacings).
+        refine: subdivisions before the projection (None: until edges are ~0.7 spacings,
+            or the next would pass ``max_faces``).
         project_onto: the points the refined mesh is projected onto (default ``points``;
             merging passes every input point, while Poisson solves on the fused ones).
     """
@@ -133,6 +135,9 @@ def screened_poisson(
         extent = POISSON_SCALE * float(np.max(points.max(axis=0) - points.min(axis=0)))
         cell = extent / 2**depth
         refine = int(np.clip(np.round(np.log2(cell / (0.7 * spacing))), 0, 3))
+        # Each subdivision quadruples the faces: stop near max_faces.
+        room = max(max_faces / max(len(mesh.faces), 1), 1.0)
+        refine = min(refine, int(np.floor(np.log(room) / np.log(4))))
     for _ in range(refine):
         mesh = subdivide(mesh)
     if refine:

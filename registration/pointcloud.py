@@ -142,7 +142,7 @@ class PointCloud:
             rangemap.normals[mask],
             rangemap.colors[mask],
             np.clip(rangemap.confidence[mask], 0, 1).astype(np.float64),
-            spacing=_grid_spacing(grid.points, mask),
+            spacing=grid_spacing(grid.points, mask),
             grid=grid,
             boundary=_grid_boundary(mask)[mask],
             pixels=np.argwhere(mask),
@@ -271,7 +271,7 @@ def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
     )
 
 
-def _grid_spacing(grid_points: np.ndarray, mask: np.ndarray) -> float:
+def grid_spacing(grid_points: np.ndarray, mask: np.ndarray) -> float:
     """Median distance between horizontally adjacent valid grid points."""
     both = mask[:, 1:] & mask[:, :-1]
     if not both.any():
@@ -292,7 +292,7 @@ def _attach_range_grid(cloud: PointCloud, grid_index: np.ndarray) -> None:
     mask = grid_index >= 0
     P = np.full((*grid_index.shape, 3), np.nan)
     P[mask] = cloud.points[grid_index[mask]]
-    spacing = min(_grid_spacing(P, mask), _grid_spacing(P.transpose(1, 0, 2), mask.T))
+    spacing = min(grid_spacing(P, mask), grid_spacing(P.transpose(1, 0, 2), mask.T))
     normals = _grid_normals(P, mask, 4 * spacing)
     ok = np.all(np.isfinite(normals), axis=-1) & mask
     n = np.full((len(cloud), 3), np.nan)

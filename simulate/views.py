@@ -50,6 +50,31 @@ def turntable_motions(views: int, axis: np.ndarray, center: np.ndarray) -> list[
     return [turntable_motion(axis, center, 2 * np.pi * k / views) for k in range(views)]
 
 
+def orbit_motions(
+    frames: int,
+    axis: np.ndarray,
+    center: np.ndarray,
+    degrees: float = 360.0,
+    wobble: float = 8.0,
+) -> list[np.ndarray]:
+    """A rig moving around the object, as object motions: ``frames`` steps over ``degrees``
+    about ``axis`` through ``center``, with the view rising and falling by ±``wobble``
+    degrees (two periods over the sweep, about an axis across the first view), so the path
+    is not a turntable's. Frame 0 shows the scene as given."""
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    side = np.cross(a, [0.0, 0.0, 1.0])
+    if np.linalg.norm(side) < 1e-9:
+        side = np.cross(a, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    out = []
+    for k in range(frames):
+        frac = k / max(frames - 1, 1)
+        turn = turntable_motion(a, center, np.radians(degrees) * k / frames)
+        tilt = turntable_motion(side, center, np.radians(wobble) * np.sin(4 * np.pi * frac))
+        out.append(tilt @ turn)
+    return out
+
+
 def view_pose(motion: np.ndarray) -> np.ndarray:
     """The pose of a view (its points into the common frame) from its motion."""
     R, t = motion[:3, :3], motion[:3, 3]
