@@ -1,6 +1,6 @@
 """Merging: fusion, TSDF, VCG and Poisson on a simulated turntable (8 views of the bunny,
-phase shift, the default rig) against the exact mesh; and Poisson on the ten aligned real
-Stanford scans against Open3D's screened Poisson.
+phase shift, the default rig) against the exact mesh; Poisson on the ten aligned real
+Stanford scans against Open3D's screened Poisson; tracking a moving one-shot scanner.
 
 Accuracy: both-way distance between the model and the true mesh (200 000 samples each way:
 area-uniform samples of the model; the true surface that the views saw and lit), and the
@@ -172,9 +172,76 @@ def real_table() -> list[str]:
     return lines
 
 
+def tracking_table(quick: bool) -> list[str]:
+    """60 one-shot De Bruijn frames from a scanner orbiting the bunny (camera at half
+    resolution), tracked both ways; drift at the last frame and the fused model's error."""
+    from slscan.decode import make_codec
+    from slscan.pipeline.demo_model import BUNNY_ON_TURNTABLE
+    from slscan.pipeline.jobs import reconstruct, simulate_views
+    from slscan.registration.mesh import Mesh
+    from slscan.registration.meshing import distances_to_mesh
+    from slscan.registration.pointcloud import PointCloud
+    from slscan.registration.poses import load_poses
+    from slscan.registration.tracking import TrackingOptions, drift, track
+    from slscan.registration.transforms import point_rmse
+    from slscan.simulate.radiometry import SensorModel
+    from slscan.simulate.renderer import RenderSettings
+    from slscan.simulate.scene import Scene
+    from slscan.simulate.truth_mesh import scene_mesh
+    from slscan.simulate.views import orbit_motions
+    from slscan.triangulate.rig import default_rig
+
+    frames = 30 if quick else 60
+    rig = default_rig()
+    rig = rig.with_camera(rig.camera.scaled(0.5))
+    scene = Scene.from_dict(BUNNY_ON_TURNTABLE)
+    codec = make_codec("debruijn", width=rig.projector.width, height=rig.projector.height)
+    settings = RenderSettings(
+        projector_filter="bilinear", samples_per_axis=1, sensor=SensorModel(color=True)
+    )
+    motions = orbit_motions(frames, np.array([0.0, 1.0, 0.0]), scene.center())
+    out = HERE / "out" / f"orbit-{frames}"
+    folders = simulate_views(scene, rig, codec, out, motions, settings, resume=True)
+    clouds = [PointCloud.from_rangemap(reconstruct(f)[0], name=f.name) for f in folders]
+    true = load_poses(out / "true_poses.json")
+    truth = [true[f.name] for f in folders]
+    V, F = scene_mesh(scene)
+    gt = Mesh(V, F)
+    lines = [
+        "",
+        f"## Tracking a moving scanner: {frames} one-shot De Bruijn frames orbiting the bunny",
+        "",
+        f"Camera {rig.camera.width}×{rig.camera.height}, 6° a frame with an 8° rise and fall; "
+        "drift of the last frame (RMS of its points, and rotation / translation at the "
+        "object's centre) against the simulator's trajectory; the fused model's mean distance "
+        "to the true mesh. Targets: frame-to-model drift ≤ 1/5 of frame-to-frame's and ≤ "
+        "0.5 mm / 0.2°; model ≤ 0.1 mm.",
+        "",
+        "| tracking | last-frame drift (RMS) | rotation | translation | model to truth | time |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, options, which in (
+        ("frame to frame", TrackingOptions(mode="frame-to-frame", refine=False), "tracked"),
+        ("frame to model", TrackingOptions(mode="frame-to-model", refine=False), "tracked"),
+        ("frame to model + loop-closure pose graph", TrackingOptions(), "poses"),
+    ):
+        t0 = time.perf_counter()
+        result = track(clouds, options)
+        dt = time.perf_counter() - t0
+        last = getattr(result, which)[-1]
+        rms = point_rmse(clouds[-1].points, last, truth[-1])
+        angle, shift = drift(last, truth[-1], scene.center())
+        err = distances_to_mesh(result.model.points, gt).mean()
+        lines.append(
+            f"| {name} | {rms:.3f} mm | {angle:.3f}° | {shift:.3f} mm | {err:.4f} mm | {dt:.1f} s |"
+        )
+        print(lines[-1], file=sys.stderr, flush=True)
+    return lines
+
+
 def run(quick: bool = False) -> list[str]:
     lines: list[str] = []
-    for section in (lambda: simulated_table(quick), real_table):
+    for section in (lambda: simulated_table(quick), real_table, lambda: tracking_table(quick)):
         try:
             part = section()
         except Exception as exc:

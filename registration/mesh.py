@@ -75,12 +75,16 @@ class Mesh:
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (V×3) of a counter-clockwise mesh."""
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    fn = np.cross(b - a, c - a)
+    # Column by column: np.cross and (N×3) temporaries are slow on narrow arrays.
+    cols = [np.ascontiguousarray(vertices[:, j]) for j in range(3)]
+    i0, i1, i2 = (np.ascontiguousarray(faces[:, k]) for k in range(3))
+    u = [x[i1] - x[i0] for x in cols]
+    v = [x[i2] - x[i0] for x in cols]
+    fn = (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
     vn = np.zeros((len(vertices), 3))
     flat = faces.ravel()
     for j in range(3):
-        vn[:, j] = np.bincount(flat, np.repeat(fn[:, j], 3), minlength=len(vertices))
+        vn[:, j] = np.bincount(flat, np.repeat(fn[j], 3), minlength=len(vertices))
     norm = np.sqrt(np.einsum("ij,ij->i", vn, vn))
     return vn / np.maximum(norm, 1e-12)[:, None]
 

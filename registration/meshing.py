@@ -89,10 +89,11 @@ def screened_poisson(
 
     A coarse octree is what makes Poisson fast (its time grows with the number of cells on
     the surface), and the screening term (``point_weight``) keeps it near the points; the
-    projection then restores the detail that coarse cells smooth away. On the ten aligned
-    Stanford bunny scans (362 k points, 2 cores): depth 7 + 2 refinements, 2.7 s, input
-    points to the mesh median 0.045 mm, 90th pct 0.145 mm; depth 9 alone, 19 s, 0.049 and
-    0.148 mm; depth 8 alone, 4.6 s, 0.060 and 0.179 mm.
+    projection then restores the detail that coarse cells smooth away. On the ten Stanford
+    bunny scans registered by slscan (362 k points, 2 cores), through :func:`merge_scans`:
+    depth 7 + 2 refinements, 4.1 s with the fusion, input points to the mesh median 0.042 mm,
+    90th pct 0.137 mm; Poisson alone at depth 9, 19 s, 0.049 and 0.148 mm; at depth 8,
+    4.6 s, 0.060 and 0.179 mm.
 
     Args:
         spacing: the points' spacing (measured if None): sets the default ``depth`` (cells of
@@ -185,7 +186,7 @@ def subdivide(mesh: Mesh) -> Mesh:
 
 
 def project_to_points(
-    mesh: Mesh, points: np.ndarray, sigma: float, k: int = 6, iterations: int = 2
+    mesh: Mesh, points: np.ndarray, sigma: float, k: int = 4, iterations: int = 2
 ) -> Mesh:
     """Each vertex moved along its normal by the Gaussian-weighted (scale ``sigma``) mean
     signed distance of its ``k`` nearest points to its tangent plane — one step of
