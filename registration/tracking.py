@@ -183,9 +183,7 @@ def track(
     fusion = PointFusion(spacing, o.fusion, fusion.colors)
     for frame, pose in zip(clouds, refined, strict=True):
         fusion.add(frame, pose)
-    return TrackingResult(
-        refined, fusion.model(), fitness, rmse, o.mode, poses, edges, closures
-    )
+    return TrackingResult(refined, fusion.model(), fitness, rmse, o.mode, poses, edges, closures)
 
 
 def refine_trajectory(

@@ -14,7 +14,7 @@ from conftest import BUNNY_SCENE
 from slscan.pipeline.model_evaluation import score_model, seen_truth
 from slscan.registration.merge import MergeOptions, merge_scans
 from slscan.registration.mesh import Mesh, topology
-from slscan.registration.meshing import distances_to_mesh, subdivide
+from slscan.registration.meshing import clean_mesh, distances_to_mesh, subdivide
 from slscan.registration.pointcloud import PointCloud, RegistrationError
 from slscan.registration.poses import load_poses
 from slscan.simulate.ground_truth import GroundTruth
@@ -69,6 +69,7 @@ def test_poisson_is_watertight_and_follows_the_scans(aligned):
     maps, poses, truth, seen, names = aligned
     result = merge_scans(maps, poses, MergeOptions(method="poisson"), names)
     assert result.report.watertight and topology(result.mesh).components == 1
+    assert result.mesh.colors is not None  # the scans' texture carried through
     score = score_model(result.mesh, truth, seen)
     assert score.from_truth_mean <= 0.05 and score.coverage >= 0.99
 
@@ -185,6 +186,9 @@ def test_topology_counts_pieces_holes_and_watertightness():
     assert topology(two).components == 2
     fine = subdivide(subdivide(cube))
     assert len(fine.faces) == 16 * 12 and topology(fine).watertight
+    small, report = clean_mesh(subdivide(fine), target_faces=100)
+    assert topology(small).watertight
+    assert report.faces <= 110 and report.watertight
 
 
 def test_point_to_mesh_distances_are_exact():
