@@ -25,10 +25,9 @@ DATA = HERE.parents[1] / "shared" / "data" / "stanford-bunny-scans"
 def _turntable(out: Path, scale: float):
     from slscan.decode import make_codec
     from slscan.pipeline.demo_model import BUNNY_ON_TURNTABLE
-    from slscan.pipeline.jobs import reconstruct, simulate_views
+    from slscan.pipeline.jobs import reconstruct, simulate_turntable
     from slscan.simulate.renderer import RenderSettings
     from slscan.simulate.scene import Scene
-    from slscan.simulate.views import turntable_motions
     from slscan.triangulate.rig import default_rig
 
     rig = default_rig()
@@ -36,17 +35,8 @@ def _turntable(out: Path, scale: float):
         rig = rig.with_camera(rig.camera.scaled(scale))
     scene = Scene.from_dict(BUNNY_ON_TURNTABLE)
     codec = make_codec("phase", width=rig.projector.width, height=rig.projector.height, steps=8)
-    axis, center = np.array([0.0, 1.0, 0.0]), scene.center()
-    folders = simulate_views(
-        scene,
-        rig,
-        codec,
-        out,
-        turntable_motions(8, axis, center),
-        RenderSettings(projector_filter="bilinear"),
-        resume=True,
-        turntable=(axis, center),
-    )
+    settings = RenderSettings(projector_filter="bilinear")
+    folders = simulate_turntable(scene, rig, codec, out, settings=settings, resume=True)
     maps = [reconstruct(f)[0] for f in folders]
     return scene, folders, maps, rig
 

@@ -59,7 +59,8 @@ def main() -> int:
         f"run.py{' --quick' if args.quick else ''}`. Ratios divide a row's time by the named "
         "row's time (above 1: slower)."
     )
-    text = markdown(rows, header) + "".join("\n" + sec for sec in sections)
+    table = markdown(rows, header) if rows else header + "\n"
+    text = table + "".join("\n" + sec for sec in sections)
     # A partial run (--only) writes its own file and leaves the full table as it is.
     name = "RESULTS.md" if not args.only else f"RESULTS-{'-'.join(args.only)}.md"
     (HERE / name).write_text(text)

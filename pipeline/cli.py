@@ -22,6 +22,7 @@ from ..triangulate.ply import PlyError
 from ..triangulate.rangemap import RangeMapError
 from ..triangulate.rig import Rig, RigFileError, default_rig
 from ..triangulate.triangulation import TriangulationError
+from .progress import stage_progress
 
 # Bad input raises one of these (all ValueErrors) with a message that names the problem; the
 # command prints it on one line instead of a traceback.
@@ -540,7 +541,7 @@ def cmd_register(args: argparse.Namespace) -> None:
     icp_options = replace(
         MultiviewOptions().icp, **{k: v for k, v in chosen.items() if v is not None}
     )
-    progress = _stage_progress()
+    progress = stage_progress()
     outcome = register_scans(
         args.scans,
         args.out,
@@ -590,20 +591,6 @@ def _print_overall(errors) -> None:
     )
 
 
-def _stage_progress():
-    """A progress callback drawing one bar per named stage."""
-    from .progress import progress_bar
-
-    bars: dict[str, object] = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        if stage not in bars:
-            bars[stage] = progress_bar(stage)
-        bars[stage](done, total)  # type: ignore[operator]
-
-    return progress
-
-
 def _merge_options(args: argparse.Namespace):
     from ..registration.merge import MergeOptions
 
@@ -623,7 +610,7 @@ def cmd_merge(args: argparse.Namespace) -> None:
     from .merge import describe, merge_files
 
     outcome = merge_files(
-        args.scans, args.poses, args.out, _merge_options(args), progress=_stage_progress()
+        args.scans, args.poses, args.out, _merge_options(args), progress=stage_progress()
     )
     print("\n".join(describe(outcome, args.method)))
 
@@ -639,7 +626,7 @@ def cmd_scan_to_model(args: argparse.Namespace) -> None:
         merge=_merge_options(args),
         work=args.work,
         use_turntable=not args.no_turntable,
-        progress=_stage_progress(),
+        progress=stage_progress(),
     )
     reg = outcome.registration
     kept = sum(e.kept for e in reg.edges)
@@ -663,7 +650,7 @@ def cmd_track(args: argparse.Namespace) -> None:
         args.trajectory_out,
         rig=args.rig,
         options=TrackingOptions(mode=args.mode),
-        progress=_stage_progress(),
+        progress=stage_progress(),
     )
     r = outcome.result
     worst = min(range(len(r.fitness)), key=lambda k: r.fitness[k])

@@ -23,11 +23,11 @@ from ..simulate.renderer import RenderSettings
 from ..simulate.scene import Scene
 from ..simulate.truth_mesh import scene_mesh
 from ..simulate.variant import mitsuba
-from ..simulate.views import turntable_motions
 from ..triangulate.rig import default_rig
-from .jobs import simulate_views
+from .jobs import simulate_turntable
 from .model_evaluation import score_model, seen_truth
 from .pictures import _colorbar, save_map, save_montage
+from .progress import stage_progress
 from .report import write_report
 from .scan_to_model import scan_to_model
 
@@ -67,19 +67,18 @@ def run_model_demo(
         rig = rig.with_camera(rig.camera.scaled(camera_scale))
     scene = Scene.from_dict(BUNNY_ON_TURNTABLE)
     codec = make_codec("phase", width=rig.projector.width, height=rig.projector.height, steps=8)
-    axis, center = np.array([0.0, 1.0, 0.0]), scene.center()
+    center = scene.center()
     t0 = time.perf_counter()
     log(f"render {views} turntable views ({codec.frame_count} phase-shift frames each)")
-    folders = simulate_views(
+    folders = simulate_turntable(
         scene,
         rig,
         codec,
         out / "views",
-        turntable_motions(views, axis, center),
-        RenderSettings(seed=seed, projector_filter="bilinear"),
+        views,
+        settings=RenderSettings(seed=seed, projector_filter="bilinear"),
         show_progress=True,
         resume=True,
-        turntable=(axis, center),
     )
     timings["render_s"] = time.perf_counter() - t0
 
@@ -93,7 +92,7 @@ def run_model_demo(
         out / "model.ply",
         merge=MergeOptions(method=method, voxel=voxel),
         work=out / "scans",
-        progress=_progress(),
+        progress=stage_progress(),
     )
     timings["scan_to_model_s"] = time.perf_counter() - t0
     timings.update({f"{k}_s": v for k, v in outcome.seconds.items()})
@@ -160,19 +159,6 @@ def run_model_demo(
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_report(out / "report.html", summary)
     return summary
-
-
-def _progress():
-    from .progress import progress_bar
-
-    bars: dict = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        if stage not in bars:
-            bars[stage] = progress_bar(stage)
-        bars[stage](done, total)
-
-    return progress
 
 
 def _pictures(out: Path, outcome, model: Mesh, truth: Mesh, rig) -> dict[str, str]:

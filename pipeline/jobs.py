@@ -138,6 +138,28 @@ def simulate_views(
     return folders
 
 
+def simulate_turntable(
+    scene: Scene,
+    rig: Rig,
+    codec: Codec,
+    out: str | Path,
+    views: int = 8,
+    axis: tuple[float, float, float] = (0.0, 1.0, 0.0),
+    settings: RenderSettings | None = None,
+    show_progress: bool = False,
+    resume: bool = False,
+) -> list[Path]:
+    """``views`` turntable views of ``scene`` (about ``axis`` through the scene's centre,
+    each manifest recording its angle): :func:`simulate_views` of turntable steps."""
+    from ..simulate.views import turntable_motions
+
+    a, center = np.asarray(axis, float), scene.center()
+    motions = turntable_motions(views, a, center)
+    return simulate_views(
+        scene, rig, codec, out, motions, settings, show_progress, resume, (a, center)
+    )
+
+
 def codec_for(capture: Capture) -> Codec:
     if capture.codec_name == "ramp":
         raise CodecError(

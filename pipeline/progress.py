@@ -32,3 +32,15 @@ def progress_bar(label: str, width: int = 30) -> Callable[[int, int], None]:
                 print(line, file=sys.stderr, flush=True)
 
     return update
+
+
+def stage_progress() -> Callable[[str, int, int], None]:
+    """A callback ``(stage, done, total)`` drawing one :func:`progress_bar` per named stage."""
+    bars: dict[str, Callable[[int, int], None]] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        if stage not in bars:
+            bars[stage] = progress_bar(stage)
+        bars[stage](done, total)
+
+    return progress

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from slscan.decode import Correspondence, GrayCode
+from slscan.pipeline.demo_model import BUNNY_ON_TURNTABLE
 from slscan.simulate import GroundTruth, VirtualRig, plane_scene, sphere_scene
 from slscan.triangulate import Rig, default_rig
 
@@ -63,17 +64,7 @@ def gray_sphere() -> SimulatedGray:
     return _simulate(sphere_scene(), roi_rig(300, 300))
 
 
-BUNNY_SCENE = {
-    "ambient": 0.02,
-    "objects": [
-        {
-            "shape": "bunny",
-            "height": 150,
-            "albedo": [0.8, 0.78, 0.72],
-            "pose": [[1, 0, 0, 10], [0, 1, 0, 75], [0, 0, 1, 500], [0, 0, 0, 1]],
-        }
-    ],
-}
+BUNNY_SCENE = BUNNY_ON_TURNTABLE  # the demo's scene: the bunny alone, on a turntable
 
 
 @pytest.fixture(scope="session")
@@ -82,24 +73,16 @@ def turntable(tmp_path_factory):
     through the default rig with the camera at half resolution, each manifest recording its
     turntable angle; range maps as .npz. Returns (folder, [npz paths])."""
     from slscan.decode import make_codec
-    from slscan.pipeline.jobs import reconstruct, simulate_views
+    from slscan.pipeline.jobs import reconstruct, simulate_turntable
     from slscan.simulate.renderer import RenderSettings
     from slscan.simulate.scene import Scene
-    from slscan.simulate.views import turntable_motions
 
     out = tmp_path_factory.mktemp("turntable")
     rig = small_rig(0.5)
-    scene = Scene.from_dict(BUNNY_SCENE)
     codec = make_codec("phase", width=rig.projector.width, height=rig.projector.height, steps=8)
-    axis, center = np.array([0.0, 1.0, 0.0]), scene.center()
-    folders = simulate_views(
-        scene,
-        rig,
-        codec,
-        out / "views",
-        turntable_motions(8, axis, center),
-        RenderSettings(projector_filter="bilinear"),
-        turntable=(axis, center),
+    settings = RenderSettings(projector_filter="bilinear")
+    folders = simulate_turntable(
+        Scene.from_dict(BUNNY_SCENE), rig, codec, out / "views", settings=settings
     )
     scans = []
     for f in folders:
