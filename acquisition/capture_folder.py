@@ -253,7 +253,35 @@ def read_capture(folder: str | Path) -> Capture:
                 f"frame 0 is {w0}x{h0}; all frames must have the same size"
             )
         frames.append(img)
-    return Capture(folder, manifest, frames)
+    bits = (
+        manifest.get("camera", {}).get("bit_depth")
+        if isinstance(manifest.get("camera"), dict)
+        else None
+    )
+    return Capture(folder, manifest, expand_bit_depth(frames, bits))
+
+
+def expand_bit_depth(frames: list[np.ndarray], bits: object = None) -> list[np.ndarray]:
+    """16-bit frames of a camera with fewer bits, scaled up to the full 16-bit range.
+
+    A 10-, 12- or 14-bit camera's frames are stored in 16-bit PNGs with their values in the
+    low bits (0…1023, 4095, 16383): decoded as they are they look 64, 16 or 4 times too dark
+    (nearly black to the decoders' contrast and saturation tests). ``bits`` is the manifest's
+    ``bit_depth``; where it is absent (a plain folder of frames), the depth is the smallest of
+    10, 12, 14, 16 whose range holds every value. Shifting left is exact: the saturated level
+    of the camera becomes (nearly) full scale, as the decoders expect.
+    """
+    if not frames or frames[0].dtype != np.uint16:
+        return frames
+    top = max(int(f.max()) for f in frames)
+    if isinstance(bits, int) and not isinstance(bits, bool) and 8 < bits < 16 and top < 2**bits:
+        depth = bits
+    else:  # no depth recorded, or values beyond it (then the record is wrong: infer)
+        depth = next(b for b in (10, 12, 14, 16) if top < 2**b)
+    if depth >= 16:
+        return frames
+    shift = 16 - depth
+    return [np.left_shift(f, shift) for f in frames]
 
 
 LAYOUTS = ("slscan", "opencv-graycode")
@@ -318,7 +346,7 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
         "ground_truth": None,
         "complete": True,
     }
-    return Capture(folder, manifest, frames)
+    return Capture(folder, manifest, expand_bit_depth(frames))
 
 
 def open_capture(

@@ -252,3 +252,41 @@ def test_interrupted_capture_keeps_frames_and_resumes(tmp_path):
     a, b = read_capture(reference), read_capture(out)
     assert all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames, strict=True))
     assert Rig.load(out / "rig.yml").camera.size == (160, 128)
+
+
+@pytest.mark.parametrize("layout", ["manifest", "plain folder"])
+def test_every_camera_bit_depth_decodes_alike(tmp_path, layout):
+    """Frames of a 10-, 12- or 14-bit camera stored in 16-bit PNGs decode like 8- and 16-bit
+    ones: coverage within 1 % and column error RMS within 10 % of the 16-bit capture's. The
+    depth comes from the manifest, or from the values for a plain folder of frames."""
+    from slscan.acquisition.capture_folder import expand_bit_depth
+    from slscan.pipeline.jobs import decode_capture, simulate_capture
+    from slscan.simulate import plane_scene
+    from slscan.simulate.ground_truth import GroundTruth
+    from slscan.simulate.radiometry import SensorModel
+    from slscan.simulate.renderer import RenderSettings
+
+    rig = small_rig(0.25)
+    codec = GrayCode(*rig.projector.size)
+    scores = {}
+    for bits in (8, 10, 12, 14, 16):
+        out = tmp_path / f"bits{bits}"
+        settings = RenderSettings(sensor=SensorModel(bits=bits), seed=1)
+        simulate_capture(plane_scene(), rig, codec, out, settings)
+        capture = read_capture(out)
+        if layout == "plain folder":  # no recorded depth: inferred from the values
+            files = [out / f["file"] for f in capture.manifest["frames"]]
+            capture.frames = expand_bit_depth([cv2.imread(str(f), -1) for f in files])
+        corr = decode_capture(capture)
+        gt = GroundTruth.load(out / "ground_truth.npz")
+        lit = gt.lit_mask
+        ok = corr.mask & lit
+        rms = float(np.sqrt(np.mean((corr.u[ok] - gt.u[ok]) ** 2)))
+        scores[bits] = (ok.sum() / lit.sum(), rms)
+    print(scores)
+    coverage16, rms16 = scores[16]
+    assert coverage16 > 0.9
+    for bits, (coverage, rms) in scores.items():
+        assert abs(coverage - coverage16) < 0.01, bits
+        if bits > 8:  # 8 bits quantise more coarsely
+            assert rms < 1.1 * rms16, bits

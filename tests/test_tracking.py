@@ -26,7 +26,9 @@ from slscan.triangulate.rangemap import RangeMap
 @pytest.fixture(scope="module")
 def orbit(tmp_path_factory):
     """60 De Bruijn frames (one colour frame each) from a scanner orbiting the bunny once,
-    rising and falling by 8°; camera at half resolution, one sample per pixel. Returns the
+    rising and falling by 8°; camera at half resolution, one sample per pixel (the
+    benchmark's configuration: frame-to-frame drift is a random walk, so the test reproduces
+    the measured run rather than a cheaper one). Returns the
     range maps as clouds, their .npz paths, the true poses and the scene."""
     from slscan.decode import make_codec
     from slscan.pipeline.jobs import reconstruct, simulate_views
