@@ -59,6 +59,12 @@ def run_model_demo(
     """Scan the bunny on a virtual turntable and build its model; returns the summary (also
     ``out/summary.json``) after writing the model, the aligned scans, pictures and
     ``out/report.html``."""
+    if views < 2:
+        raise ValueError(
+            f"--views must be at least 2 (a model needs overlapping views), got {views}"
+        )
+    if not camera_scale > 0:
+        raise ValueError(f"--camera-scale must be positive, got {camera_scale}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}

@@ -69,3 +69,10 @@ def test_demo_scans_a_turntable_into_one_model(tmp_path, capsys):
     ms = pymeshlab.MeshSet()
     ms.load_new_mesh(str(out / "model.ply"))
     assert ms.current_mesh().face_number() > 10000
+
+
+def test_demo_checks_its_options_before_rendering(tmp_path, capsys):
+    for args in (["--views", "1"], ["--camera-scale", "0"]):
+        assert main(["demo", "--out", str(tmp_path / "d"), *args]) == 2
+        assert "slscan: error: --" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
