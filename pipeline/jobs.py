@@ -173,13 +173,41 @@ def decode_capture(capture: Capture) -> Correspondence:
     """Decode a capture with the codec and parameters its manifest names.
 
     Raises:
-        CaptureError: with the folder named, when the frames do not fit the codec.
+        CaptureError: with the folder named, when the frames do not fit the codec, or when
+            not one pixel decodes (with the likely cause: dark, saturated or flat frames).
     """
     codec = codec_for(capture)
     try:
-        return codec.decode(capture.frames)
+        corr = codec.decode(capture.frames)
     except FrameError as exc:
         raise CaptureError(f"capture {capture.folder}: {exc}") from None
+    if not corr.mask.any():
+        raise CaptureError(
+            f"capture {capture.folder}: not one pixel decoded ({capture.codec_name}): "
+            f"{_likely_cause(capture.frames)}"
+        )
+    return corr
+
+
+def _likely_cause(frames: list[np.ndarray]) -> str:
+    """One line on why nothing decoded, from the frames' levels."""
+    from ..decode.frames import full_scale
+
+    scale = full_scale(frames[0].dtype)
+    brightest = max(float(np.percentile(f, 99)) for f in frames) / scale
+    saturated = max(float(np.mean(f >= 0.98 * scale)) for f in frames)
+    stack = np.stack([np.asarray(f, np.float32).reshape(-1)[::97] for f in frames]) / scale
+    contrast = float(np.percentile(stack.max(axis=0) - stack.min(axis=0), 99))
+    if brightest < 0.05:
+        return f"the frames are nearly black (99th percentile {brightest:.1%} of full scale)"
+    if saturated > 0.5:
+        return f"{saturated:.0%} of the pixels are saturated: lower the exposure"
+    if contrast < 0.05:
+        return (
+            f"the patterns barely change the image (contrast {contrast:.1%} of full scale): "
+            "is the projector on, in focus and aimed at the scene?"
+        )
+    return "check the frame order, the codec parameters and the projector size"
 
 
 def load_rig(capture: Capture, rig_path: str | Path | None = None) -> Rig:
@@ -216,7 +244,13 @@ def reconstruct(
             f"rig's projector is {rig.projector.width}x{rig.projector.height}"
         )
     corr = decode_capture(capture)
-    return RangeMap.from_correspondence(rig, corr, method, reject=reject), corr, capture
+    rangemap = RangeMap.from_correspondence(rig, corr, method, reject=reject)
+    if rangemap.count == 0:
+        raise CaptureError(
+            f"capture {capture.folder}: {int(corr.mask.sum())} pixels decoded but not one point "
+            "triangulated: the rig does not fit this capture (check the rig file)"
+        )
+    return rangemap, corr, capture
 
 
 def load_ground_truth(capture: Capture) -> GroundTruth | None:

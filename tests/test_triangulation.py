@@ -262,6 +262,15 @@ def test_range_map_rejection_and_sigma_in_ply(tmp_path):
     ply = read_ply(tmp_path / "s.ply")
     assert set(ply.scalars) >= {"confidence", "sigma"}
     np.testing.assert_allclose(ply.scalars["sigma"], rm.sigma[rm.mask], rtol=1e-6)
+    # An independent reader: pymeshlab (MeshLab's loader) gets the confidence as the vertex
+    # quality, value for value, in slscan's vertex order.
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(str(tmp_path / "s.ply"))
+    m = ms.current_mesh()
+    np.testing.assert_allclose(m.vertex_matrix(), rm.points[rm.mask], atol=1e-4)
+    np.testing.assert_allclose(m.vertex_scalar_array(), rm.confidence[rm.mask], rtol=1e-6)
     plane = RangeMap.from_correspondence(rig, corr, method="ray-plane")
     assert 0.5 < np.nanmedian(plane.sigma) / np.nanmedian(rm.sigma) < 3
     with pytest.raises(ValueError, match="unknown triangulation method"):

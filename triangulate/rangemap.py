@@ -214,7 +214,8 @@ class RangeMap:
 
     def save_ply(self, path: str | Path, mesh: bool = False, max_edge_ratio: float = 8.0) -> None:
         """Binary PLY: vertices with normals, colours, ``confidence`` and ``sigma`` (mm,
-        NaN where unknown) scalar properties; ``mesh`` adds faces."""
+        NaN where unknown) scalar properties, and ``quality`` (the confidence again, which
+        MeshLab and pymeshlab read as the vertex quality); ``mesh`` adds faces."""
         index = np.full(self.mask.shape, -1, dtype=np.int64)
         index[self.mask] = np.arange(self.count)
         faces = None
@@ -226,7 +227,13 @@ class RangeMap:
             self.points[self.mask],
             normals=self.normals[self.mask],
             colors=self.colors[self.mask],
-            scalars={"confidence": self.confidence[self.mask], **self._sigma_scalar()},
+            # ``quality`` repeats the confidence: it is the one vertex scalar MeshLab and
+            # pymeshlab read (they skip other float properties, such as ``sigma``).
+            scalars={
+                "confidence": self.confidence[self.mask],
+                **self._sigma_scalar(),
+                "quality": self.confidence[self.mask],
+            },
             faces=faces,
         )
 
