@@ -10,7 +10,7 @@ import numpy as np
 
 from ..triangulate.calibration import ViewError, ViewObservation
 from ..triangulate.rig import Rig
-from .pictures import _label
+from .pictures import _label, write_png
 
 GREEN, RED, BLUE, YELLOW = (60, 200, 60), (40, 40, 230), (230, 120, 30), (0, 220, 240)
 COVERAGE_CELLS = 8
@@ -115,16 +115,16 @@ def save_calibration_pictures(
     paths = []
     for obs, err in zip(observations, errors, strict=True):
         path = folder / f"corners_{obs.name}.png"
-        cv2.imwrite(str(path), _view_picture(obs, err, scale))
+        write_png(path, _view_picture(obs, err, scale))
         paths.append(path)
     for name, size, sets in (
         ("camera", rig.camera.size, [o.camera_points for o in observations]),
         ("projector", rig.projector.size, [o.projector_points for o in observations]),
     ):
         path = folder / f"coverage_{name}.png"
-        cv2.imwrite(str(path), _coverage(size, sets, name))
+        write_png(path, _coverage(size, sets, name))
         paths.append(path)
     path = folder / "residuals.png"
-    cv2.imwrite(str(path), _residual_scatter(errors))
+    write_png(path, _residual_scatter(errors))
     paths.append(path)
     return paths

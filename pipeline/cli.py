@@ -256,12 +256,14 @@ def cmd_rig_default(args: argparse.Namespace) -> None:
 
 
 def cmd_patterns(args: argparse.Namespace) -> None:
+    from .pictures import write_png
+
     codec = _make_codec(args.family, args, args.projector)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for i, (name, img) in enumerate(zip(codec.pattern_names(), codec.patterns(), strict=True)):
         bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
-        cv2.imwrite(str(out / f"pattern_{i:03d}_{name}.png"), bgr)
+        write_png(out / f"pattern_{i:03d}_{name}.png", bgr)
     print(
         f"wrote {codec.frame_count} {args.family} patterns for {codec.width}x{codec.height} "
         f"to {out}"

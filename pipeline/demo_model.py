@@ -26,7 +26,7 @@ from ..simulate.variant import mitsuba
 from ..triangulate.rig import default_rig
 from .jobs import simulate_turntable
 from .model_evaluation import score_model, seen_truth
-from .pictures import _colorbar, save_map, save_montage
+from .pictures import _colorbar, save_map, save_montage, write_png
 from .progress import stage_progress
 from .report import write_report
 from .scan_to_model import scan_to_model
@@ -204,7 +204,7 @@ def _pictures(out: Path, outcome, model: Mesh, truth: Mesh, rig) -> dict[str, st
     shaded = [
         render_mesh(model.vertices, model.faces, model.colors, camera, v, spp=16) for v in views
     ]
-    cv2.imwrite(str(pics / "model.png"), cv2.cvtColor(np.hstack(shaded), cv2.COLOR_RGB2BGR))
+    write_png(pics / "model.png", cv2.cvtColor(np.hstack(shaded), cv2.COLOR_RGB2BGR))
     written["model"] = "pictures/model.png"
 
     error = distances_to_mesh(model.vertices, truth)
@@ -215,7 +215,7 @@ def _pictures(out: Path, outcome, model: Mesh, truth: Mesh, rig) -> dict[str, st
     errs = [render_mesh(model.vertices, model.faces, colors, camera, v, spp=16) for v in views]
     strip = cv2.cvtColor(np.hstack(errs), cv2.COLOR_RGB2BGR)
     bar = _colorbar(strip.shape[0], 0.0, hi, "mm", cv2.COLORMAP_TURBO)
-    cv2.imwrite(str(pics / "model_error.png"), np.hstack([strip, bar]))
+    write_png(pics / "model_error.png", np.hstack([strip, bar]))
     written["model_error"] = "pictures/model_error.png"
     return written
 

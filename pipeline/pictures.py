@@ -11,6 +11,18 @@ import numpy as np
 _INVALID = (40, 40, 40)  # BGR grey for invalid pixels
 
 
+def write_png(path: str | Path, image: np.ndarray) -> None:
+    """Write a BGR (or grey) image as PNG to a temporary file, then rename: an interrupted
+    run leaves the previous picture, never half of one."""
+    path = Path(path)
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"{path}: the picture could not be encoded as PNG")
+    tmp = path.with_name(f".{path.name}.part")
+    tmp.write_bytes(buf.tobytes())
+    tmp.replace(path)
+
+
 def _label(img: np.ndarray, text: str) -> np.ndarray:
     out = img.copy()
     scale = max(0.4, img.shape[1] / 1600)
@@ -98,7 +110,7 @@ def save_map(
         hi = hi_ if hi is None else hi
     img = _label(colorize(values, valid, lo, hi, cmap), title)
     bar = _colorbar(img.shape[0], lo, hi, unit, cmap)
-    cv2.imwrite(str(path), np.hstack([img, bar]))
+    write_png(path, np.hstack([img, bar]))
 
 
 def save_montage(
@@ -123,7 +135,7 @@ def save_montage(
     while len(tiles) % columns:
         tiles.append(np.zeros_like(tiles[0]))
     rows = [np.hstack(tiles[i : i + columns]) for i in range(0, len(tiles), columns)]
-    cv2.imwrite(str(path), np.vstack(rows))
+    write_png(path, np.vstack(rows))
 
 
 def save_row(path: str | Path, images: Sequence[str | Path], width: int = 420) -> None:
@@ -140,4 +152,4 @@ def save_row(path: str | Path, images: Sequence[str | Path], width: int = 420) -
         )
         for t in tiles
     ]
-    cv2.imwrite(str(path), np.hstack(tiles))
+    write_png(path, np.hstack(tiles))

@@ -308,3 +308,17 @@ def test_every_camera_bit_depth_decodes_alike(tmp_path, layout):
         assert abs(coverage - coverage16) < 0.01, bits
         if bits > 8:  # 8 bits quantise more coarsely
             assert rms < 1.1 * rms16, bits
+
+
+def test_pictures_are_written_whole_or_not_at_all(tmp_path):
+    """A picture that cannot be encoded leaves the previous one as it was, and no stub."""
+    from slscan.pipeline.pictures import write_png
+
+    path = tmp_path / "map.png"
+    write_png(path, np.full((4, 5, 3), 7, np.uint8))
+    before = path.read_bytes()
+    with pytest.raises((ValueError, cv2.error)):
+        write_png(path, np.zeros((0, 0, 3), np.uint8))
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["map.png"]
+    assert cv2.imread(str(path)).shape == (4, 5, 3)
