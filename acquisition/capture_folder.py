@@ -60,8 +60,11 @@ class CaptureWriter:
         folder: the capture folder (created if absent).
         codec: codec name; params: its parameters; pattern_names: one name per frame.
         camera: camera settings to record (e.g. source, exposure, bit depth).
-        resume: continue an existing capture of the same codec and parameters, keeping its
-            frames; without it an existing manifest is an error (nothing is overwritten).
+        resume: continue an existing capture of the same codec, parameters and camera
+            settings (``camera`` must match what was recorded: the simulator records its scene,
+            rig and seed there), keeping its frames; without it an existing manifest is an
+            error (nothing is overwritten) — unless no frame was ever written, a stub that a
+            failed run left, which is started afresh.
     """
 
     def __init__(
@@ -90,16 +93,30 @@ class CaptureWriter:
             "complete": False,
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
-        if manifest_path.exists():
+        old = _read_manifest(self.folder) if manifest_path.exists() else None
+        if old is not None and not any(f.get("timestamp") for f in old["frames"]):
+            old = None  # a stub that a failed run left before its first frame: start afresh
+        if old is not None:
             if not resume:
                 raise CaptureError(
                     f"{self.folder} already holds a capture; choose another folder or resume it"
                 )
-            old = _read_manifest(self.folder)
             if old["codec"] != fresh["codec"] or len(old["frames"]) != len(pattern_names):
                 raise CaptureError(
                     f"cannot resume {self.folder}: it was captured with codec "
                     f"{old['codec']['name']} {old['codec']['params']}, not {codec} {params}"
+                )
+            before, now = old.get("camera", {}), fresh["camera"]
+            changed = [
+                f"{k} {before.get(k)!r}, now {now.get(k)!r}"
+                for k in sorted(set(before) | set(now))
+                if before.get(k) != now.get(k)
+            ]
+            if changed:
+                raise CaptureError(
+                    f"cannot resume {self.folder}: it was started with other settings "
+                    f"({'; '.join(changed)}): resume with the same ones, or capture into "
+                    "another folder"
                 )
             self.manifest = old
         else:

@@ -50,6 +50,12 @@ def simulate_capture(
     names = codec.pattern_names()
     camera_info = {
         "source": "slscan.simulate",
+        # What a resumed capture must match (CaptureWriter compares these).
+        "scene_sha256": _digest(repr(scene)),
+        "rig_sha256": _digest(
+            b"".join(np.ascontiguousarray(a, float).tobytes() for a in _rig_arrays(rig))
+        ),
+        "pose": None if pose is None else np.asarray(pose, float).round(9).tolist(),
         "width": rig.camera.width,
         "height": rig.camera.height,
         "bit_depth": settings.sensor.bits,
@@ -59,6 +65,8 @@ def simulate_capture(
         "seed": settings.seed,
     }
     writer = CaptureWriter(out, codec.name, codec.params(), names, camera_info, resume=resume)
+    if resume and writer.manifest.get("complete") and not writer.missing_frames():
+        return out  # resuming a complete capture does nothing
     vr = VirtualRig(scene, rig, settings)
     vr.precompute(
         progress=progress_bar(
@@ -86,6 +94,17 @@ def simulate_capture(
             progress(n + 1, len(todo))
     writer.finish()
     return out
+
+
+def _digest(data: str | bytes) -> str:
+    import hashlib
+
+    return hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()
+
+
+def _rig_arrays(rig: Rig) -> list[np.ndarray]:
+    c, p = rig.camera, rig.projector
+    return [c.K, c.dist, np.asarray(c.size), p.K, p.dist, np.asarray(p.size), rig.R, rig.t]
 
 
 def simulate_views(

@@ -272,6 +272,49 @@ def test_interrupted_capture_keeps_frames_and_resumes(tmp_path):
     assert Rig.load(out / "rig.yml").camera.size == (160, 128)
 
 
+def test_resume_must_continue_the_same_capture(tmp_path):
+    """A half-done capture resumed with another seed, scene or rig is refused, naming what
+    differs, and its files stay as they were; resuming a complete capture renders nothing;
+    a stub that a run left before its first frame does not block the next run."""
+    rig = small_rig(0.125)
+    codec = GrayCode(*rig.projector.size)
+    out = tmp_path / "cap"
+    original = CaptureWriter.write_frame
+
+    def stop_after_five(self, index, image, timestamp=None):
+        if index == 5:
+            raise KeyboardInterrupt
+        original(self, index, image, timestamp)
+
+    CaptureWriter.write_frame = stop_after_five
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            jobs.simulate_capture(plane_scene(), rig, codec, out, RenderSettings(seed=3))
+    finally:
+        CaptureWriter.write_frame = original
+    manifest = (out / "capture.json").read_text()
+    for kwargs, what in (
+        ({"settings": RenderSettings(seed=4)}, "seed 3, now 4"),
+        ({"scene": plane_scene(distance=450)}, "scene_sha256"),
+        ({"rig": small_rig(0.125).with_camera(small_rig(0.25).camera)}, "rig_sha256"),
+    ):
+        args = {"scene": plane_scene(), "rig": rig, "settings": RenderSettings(seed=3)}
+        args.update(kwargs)
+        with pytest.raises(CaptureError, match=f"cannot resume .*{what}"):
+            jobs.simulate_capture(
+                args["scene"], args["rig"], codec, out, args["settings"], resume=True
+            )
+        assert (out / "capture.json").read_text() == manifest
+    jobs.simulate_capture(plane_scene(), rig, codec, out, RenderSettings(seed=3), resume=True)
+    stamp = (out / "ground_truth.npz").stat().st_mtime_ns
+    jobs.simulate_capture(plane_scene(), rig, codec, out, RenderSettings(seed=3), resume=True)
+    assert (out / "ground_truth.npz").stat().st_mtime_ns == stamp  # nothing re-rendered
+    stub = tmp_path / "stub"
+    CaptureWriter(stub, "gray", codec.params(), codec.pattern_names())  # a run that died here
+    jobs.simulate_capture(plane_scene(), rig, codec, stub, RenderSettings(seed=3))
+    assert read_capture(stub).manifest["complete"]
+
+
 @pytest.mark.parametrize("layout", ["manifest", "plain folder"])
 def test_every_camera_bit_depth_decodes_alike(tmp_path, layout):
     """Frames of a 10-, 12- or 14-bit camera stored in 16-bit PNGs decode like 8- and 16-bit
