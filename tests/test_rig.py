@@ -125,3 +125,24 @@ def test_cli_rig_default(tmp_path, capsys):
     out = tmp_path / "rig.yml"
     assert main(["rig", "default", "--out", str(out)]) == 0
     assert Rig.load(out).projector.size == (1280, 800)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda r: r.camera.K.__setitem__((0, 0), 0.0), "camera's focal length must be positive"),
+        (lambda r: r.projector.K.__setitem__((1, 1), -900.0), "projector's focal length"),
+        (lambda r: r.t.__imul__(1e-3), "must be in millimetres"),
+        (lambda r: r.R.__setitem__(slice(None), np.diag([1.0, -1.0, -1.0]) @ r.R), "looks away"),
+    ],
+)
+def test_implausible_rig_files_are_refused(tmp_path, change, message):
+    """A zero or negative focal length, T in metres, a projector facing away: the file is
+    refused when loaded, naming it and the fault."""
+    rig = default_rig()
+    change(rig)
+    path = tmp_path / "rig.yml"
+    rig.save(path)
+    with pytest.raises(RigFileError, match=message) as err:
+        Rig.load(path)
+    assert str(path) in str(err.value)

@@ -171,6 +171,37 @@ class Rig:
             fs.write("projector_response", self.projector_response.reshape(1, 256))
         fs.release()
 
+    def check_plausible(self, source: str = "the rig") -> None:
+        """Refuse a rig no real projector-camera pair could have: a non-positive or
+        non-finite focal length, a baseline under 1 mm (T given in metres rather than
+        millimetres?) or over 20 m, or a projector that faces away from the camera's view.
+
+        Raises:
+            RigFileError: naming ``source`` and what is wrong.
+        """
+        for name, dev in (("camera", self.camera), ("projector", self.projector)):
+            fx, fy = float(dev.K[0, 0]), float(dev.K[1, 1])
+            if not (np.isfinite(fx) and np.isfinite(fy) and fx > 0 and fy > 0):
+                raise RigFileError(
+                    f"{source}: the {name}'s focal length must be positive, got fx {fx:g}, "
+                    f"fy {fy:g} px"
+                )
+        baseline = float(np.linalg.norm(self.t))
+        if baseline < 1.0:
+            raise RigFileError(
+                f"{source}: the camera–projector baseline is {baseline:g} mm: T must be in "
+                "millimetres (a rig in metres? multiply T by 1000)"
+            )
+        if baseline > 20000.0:
+            raise RigFileError(f"{source}: a baseline of {baseline / 1000:g} m is not a rig")
+        axis = np.asarray(self.R, float).T @ np.array([0.0, 0.0, 1.0])  # projector z, camera frame
+        if axis[2] <= 0:
+            raise RigFileError(
+                f"{source}: the projector looks away from the camera's view (its optical axis "
+                f"is {np.degrees(np.arccos(np.clip(axis[2], -1, 1))):.0f}° from the camera's): "
+                "check R (it maps camera coordinates to projector coordinates)"
+            )
+
     @classmethod
     def load(cls, path: str | Path, projector_size: tuple[int, int] | None = None) -> Rig:
         """Read a rig written by :meth:`save`, by ``cv2.FileStorage`` with the same keys, or the
@@ -193,7 +224,9 @@ class Rig:
             raise RigFileError(f"rig file {path} could not be opened as OpenCV FileStorage")
         try:
             if not fs.getNode("cam_int").empty():
-                return _load_kamino410(fs, path, projector_size)
+                rig = _load_kamino410(fs, path, projector_size)
+                rig.check_plausible(f"rig file {path}")
+                return rig
             cam = Device(
                 _matrix(fs, path, "camera_matrix", (3, 3)),
                 _matrix(fs, path, "camera_distortion", None, optional=True),
@@ -210,10 +243,12 @@ class Rig:
             t = _matrix(fs, path, "T", (3, 1))
             gamma, response = _response(fs, path)
             try:
-                return cls(cam, proj, R, t, gamma, response)
+                rig = cls(cam, proj, R, t, gamma, response)
             except ValueError as exc:
                 field_name = "projector_response" if "response" in str(exc) else "R"
                 raise RigFileError(f"rig file {path}: field '{field_name}': {exc}") from exc
+            rig.check_plausible(f"rig file {path}")
+            return rig
         finally:
             fs.release()
 
