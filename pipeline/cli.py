@@ -56,6 +56,10 @@ def _size(text: str) -> tuple[int, int]:
         ) from None
     if w < 2 or h < 2:
         raise argparse.ArgumentTypeError(f"size must be at least 2x2, got {text!r}")
+    if w > 16384 or h > 16384:  # a pattern sequence that large does not fit in memory
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is larger than any projector or camera (at most 16384 a side)"
+        )
     return w, h
 
 
@@ -259,6 +263,13 @@ def cmd_patterns(args: argparse.Namespace) -> None:
     from .pictures import write_png
 
     codec = _make_codec(args.family, args, args.projector)
+    w, h = args.projector
+    need = codec.frame_count * w * h * 3  # the patterns are generated at once, RGB at most
+    if need > 4 * 2**30:
+        raise ValueError(
+            f"--projector {w}x{h}: {codec.frame_count} patterns would need {need / 2**30:.0f} "
+            "GiB of memory (at most 4): is the size right?"
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for i, (name, img) in enumerate(zip(codec.pattern_names(), codec.patterns(), strict=True)):
@@ -281,8 +292,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     from .jobs import simulate_capture
 
     rig = Rig.load(args.rig) if args.rig else default_rig()
-    if (args.scene is None) == (args.board is None):
-        raise ValueError("give either --scene FILE or --board SPEC (with --poses N)")
+    if args.scene is not None and args.board is not None:
+        raise ValueError("give --scene FILE or --board SPEC (with --poses N), not both")
     settings = RenderSettings(
         light=args.light,
         method=args.method,
@@ -302,6 +313,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.board is not None:
         from .calibrate import simulate_board_views
 
+        if args.poses < 1:
+            raise ValueError(f"--poses must be at least 1, got {args.poses}")
         if args.codec != "gray":
             raise ValueError("board views are captured under Gray code (--codec gray)")
         folders = simulate_board_views(
@@ -317,7 +330,13 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         )
         print(f"wrote {len(folders)} board views under {args.out} (Gray code, ground truth)")
         return
-    scene = Scene.load(args.scene)
+    if args.scene is None:
+        from ..simulate.scene import default_scene
+
+        scene = default_scene()
+        print("no --scene given: the built-in demo scene (the bunny before a board)")
+    else:
+        scene = Scene.load(args.scene)
     codec = _make_codec(args.codec, args, rig.projector.size)
     motions, turntable = _view_motions(args, scene)
     if motions is not None:
@@ -751,7 +770,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=cmd_patterns)
 
     p = sub.add_parser("simulate", help="render a capture folder through the virtual rig")
-    p.add_argument("--scene", help="scene description (JSON, see README)")
+    p.add_argument(
+        "--scene", help="scene description (JSON, see README; default: the demo's bunny scene)"
+    )
     p.add_argument(
         "--board",
         type=_board,

@@ -365,3 +365,21 @@ def test_pictures_are_written_whole_or_not_at_all(tmp_path):
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["map.png"]
     assert cv2.imread(str(path)).shape == (4, 5, 3)
+
+
+def test_simulate_without_a_scene_and_absurd_sizes(tmp_path, capsys):
+    """No --scene: the demo's scene, said so. Sizes and counts that cannot work are refused
+    before any work, naming the option."""
+    rig = tmp_path / "rig.yml"
+    small_rig(0.125).save(rig)
+    out = tmp_path / "cap"
+    assert main(["simulate", "--rig", str(rig), "--out", str(out)]) == 0
+    assert "built-in demo scene" in capsys.readouterr().out
+    assert read_capture(out).manifest["complete"]
+    err = _error(capsys, ["patterns", "gray", "--projector", "16000x16000", "--out", str(out)])
+    assert "--projector 16000x16000" in err and "GiB" in err
+    err = _error(capsys, ["simulate", "--board", "chess:9x7:12", "--poses", "0", "--out", str(out)])
+    assert "--poses must be at least 1" in err
+    with pytest.raises(SystemExit):
+        main(["patterns", "gray", "--projector", "100000x100000", "--out", str(out)])
+    assert "larger than any projector" in capsys.readouterr().err
