@@ -16,7 +16,7 @@ from ..registration.merge import MergeOptions
 from ..registration.mesh import Mesh
 from ..registration.meshing import distances_to_mesh
 from ..registration.poses import load_poses
-from ..registration.transforms import invert
+from ..registration.tracking import drift
 from ..simulate.ground_truth import GroundTruth
 from ..simulate.preview import orbit_views, render_mesh
 from ..simulate.renderer import RenderSettings
@@ -111,13 +111,11 @@ def run_model_demo(
     assert model is not None
     score = score_model(model, truth, seen_truth(truths))
     true_poses = load_poses(out / "views" / "true_poses.json")
-    pose_errors = []
-    for name, T in zip(outcome.names, outcome.registration.poses, strict=True):
-        E = invert(true_poses[name]) @ T
-        angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
-        # The translation error where it matters: at the object, 500 mm from the camera.
-        at_object = np.linalg.norm(E[:3, :3] @ center + E[:3, 3] - center)
-        pose_errors.append((float(angle), float(at_object)))
+    # The translation error where it matters: at the object, 500 mm from the camera.
+    pose_errors = [
+        drift(T, true_poses[name], center)
+        for name, T in zip(outcome.names, outcome.registration.poses, strict=True)
+    ]
     timings["evaluate_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .pointcloud import PointCloud, RegistrationError
+from .transforms import rotation_angle
 
 POSES_FORMAT = "slscan-poses-1"
 
@@ -148,5 +149,5 @@ def save_meshlab_project(path: str | Path, poses: dict[str, np.ndarray]) -> None
 def relative_pose_error(T_est: np.ndarray, T_ref: np.ndarray) -> tuple[float, float]:
     """Rotation (degrees) and translation (length unit) of ``T_est⁻¹ T_ref``."""
     D = np.linalg.inv(T_est) @ T_ref
-    angle = math.degrees(float(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))))
+    angle = math.degrees(rotation_angle(D[:3, :3]))
     return angle, float(np.linalg.norm(D[:3, 3]))

@@ -22,7 +22,7 @@ from ..triangulate.rig import Device
 from .fusion import FusedModel, FusionOptions, PointFusion
 from .icp import ICPOptions, icp, prepare_target
 from .pointcloud import OrganisedGrid, PointCloud, RegistrationError, grid_spacing
-from .transforms import apply, invert, rotate
+from .transforms import apply, invert, rotate, rotation_angle
 
 TRACKING_MODES = ("frame-to-model", "frame-to-frame")
 Progress = Callable[[str, int, int], None]
@@ -235,5 +235,5 @@ def drift(estimated: np.ndarray, truth: np.ndarray, at: np.ndarray) -> tuple[flo
     """Rotation (degrees) and translation at the point ``at`` (the object's centre, mm)
     between an estimated and a true pose."""
     E = invert(truth) @ estimated
-    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+    angle = np.degrees(rotation_angle(E[:3, :3]))
     return float(angle), float(np.linalg.norm(E[:3, :3] @ at + E[:3, 3] - at))
