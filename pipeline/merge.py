@@ -16,6 +16,7 @@ from ..registration.pointcloud import PointCloud, RegistrationError
 from ..registration.poses import load_poses
 from ..triangulate.ply import write_ply
 from ..triangulate.rangemap import RangeMap
+from .register import require_unique
 
 Progress = Callable[[str, int, int], None]
 
@@ -34,9 +35,7 @@ def load_merge_inputs(paths: list[str | Path]) -> tuple[list[Scan], list[str]]:
     if not paths:
         raise RegistrationError("give the scans to merge")
     names = [Path(p).name for p in paths]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise RegistrationError(f"scan file names must be unique: {', '.join(dup)}")
+    require_unique(names, "scan file")
     scans: list[Scan] = []
     for p in map(Path, paths):
         if p.is_dir():

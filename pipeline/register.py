@@ -14,7 +14,7 @@ import numpy as np
 
 from ..registration.icp import ICPOptions
 from ..registration.multiview import MultiviewOptions, MultiviewResult, chain_poses, register_all
-from ..registration.pointcloud import PointCloud, RegistrationError
+from ..registration.pointcloud import PointCloud, RegistrationError, spacing_outliers
 from ..registration.poses import load_poses, save_meshlab_project, save_poses
 from ..registration.transforms import fit_rigid
 from ..triangulate.ply import write_ply
@@ -30,16 +30,18 @@ class RegisterOutcome:
     warnings: list[str]
 
 
+def require_unique(names: list[str], what: str) -> None:
+    """Poses, scans and frames are keyed by name: refuse duplicates, naming them."""
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise RegistrationError(f"{what} names must be unique: {', '.join(dup)}")
+
+
 def load_scans(paths: list[str | Path]) -> list[PointCloud]:
     """Read every scan; names must be unique (poses are keyed by file name)."""
     if len(paths) < 2:
         raise RegistrationError("give at least two scans to register")
-    names = [Path(p).name for p in paths]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise RegistrationError(
-            f"scan file names must be unique (poses are keyed by them): {', '.join(dup)}"
-        )
+    require_unique([Path(p).name for p in paths], "scan file (poses are keyed by them)")
     clouds = [PointCloud.load(p) for p in paths]
     for c in clouds:
         c.require(100, "registration")
@@ -47,16 +49,8 @@ def load_scans(paths: list[str | Path]) -> list[PointCloud]:
 
 
 def unit_warnings(clouds: list[PointCloud]) -> list[str]:
-    """Scans whose point spacing differs from the median by more than 20×: likely another
-    length unit (metres against millimetres)."""
-    spacing = np.array([c.spacing for c in clouds])
-    med = float(np.median(spacing))
-    return [
-        f"{c.name}: point spacing {c.spacing:.3g} against the scans' median {med:.3g}: is it "
-        "in another length unit? (registration is rigid: it cannot fix a scale)"
-        for c in clouds
-        if c.spacing > 20 * med or c.spacing < med / 20
-    ]
+    """Scans whose point spacing is 20× off the median, with what that means here."""
+    return [f"{w} (registration is rigid: it cannot fix a scale)" for w in spacing_outliers(clouds)]
 
 
 def initial_poses_from_file(path: str | Path, names: list[str]) -> list[np.ndarray]:

@@ -23,6 +23,7 @@ from ..triangulate.ply import write_ply
 from ..triangulate.rangemap import RangeMap
 from .jobs import reconstruct
 from .merge import check_output, save_model
+from .register import require_unique
 
 Progress = Callable[[str, int, int], None]
 
@@ -83,9 +84,7 @@ def scan_to_model(
     if len(folders) < 2:
         raise RegistrationError("scan-to-model needs at least two capture folders (views)")
     names = [Path(f).name for f in folders]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise RegistrationError(f"capture folder names must be unique: {', '.join(dup)}")
+    require_unique(names, "capture folder")
     work = Path(work) if work is not None else out.parent / f"{out.stem}_scans"
     work.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}

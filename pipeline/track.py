@@ -17,6 +17,7 @@ from ..triangulate.ply import write_ply
 from ..triangulate.rangemap import RangeMap
 from .jobs import reconstruct
 from .merge import check_output
+from .register import require_unique
 
 Progress = Callable[[str, int, int], None]
 
@@ -52,9 +53,7 @@ def load_frames(
         names.append(name)
         if progress:
             progress("decode + triangulate", k + 1, len(inputs))
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise RegistrationError(f"frame names must be unique: {', '.join(dup)}")
+    require_unique(names, "frame")
     return clouds, names
 
 

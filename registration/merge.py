@@ -27,7 +27,7 @@ from ..triangulate.rangemap import RangeMap
 from .fusion import FusedModel, FusionOptions, fuse_points
 from .mesh import Mesh
 from .meshing import MeshReport, clean_mesh, screened_poisson, vcg_merge
-from .pointcloud import PointCloud, RegistrationError, voxel_downsample
+from .pointcloud import PointCloud, RegistrationError, spacing_outliers, voxel_downsample
 from .transforms import apply
 from .tsdf import integrate_all
 
@@ -173,12 +173,9 @@ def _require_rangemaps(scans: list[Scan], names: list[str], method: str) -> list
 
 def _grid_mesh(rangemap: RangeMap) -> Mesh:
     """A range map's pixel-grid mesh (camera frame)."""
-    index = np.full(rangemap.mask.shape, -1, np.int64)
-    index[rangemap.mask] = np.arange(rangemap.count)
-    faces = index.ravel()[rangemap.faces()]
     return Mesh(
         rangemap.points[rangemap.mask],
-        faces,
+        rangemap.mesh_faces(),
         rangemap.normals[rangemap.mask],
         rangemap.colors[rangemap.mask],
     )
@@ -190,15 +187,8 @@ def _check_units_and_overlap(
     """Warnings for scans whose point spacing differs from the others' by orders of
     magnitude (different length units?) and for scans that overlap no other at their poses
     (a wrong pose, or a view of something else)."""
-    notes = []
-    spacing = np.array([c.spacing for c in clouds])
-    median = float(np.median(spacing))
-    for s, n in zip(spacing, names, strict=True):
-        if s > 20 * median or s < median / 20:
-            notes.append(
-                f"{n}: point spacing {s:.3g} against {median:.3g} for the others — are the "
-                "scans in different length units (mm and m)?"
-            )
+    notes = spacing_outliers(clouds, names)
+    median = float(np.median([c.spacing for c in clouds]))
     if len(clouds) < 2:
         return notes
     world = [

@@ -195,6 +195,19 @@ class PointCloud:
         raise RegistrationError(f"{path}: scans are .ply files or range-map .npz files")
 
 
+def spacing_outliers(clouds: list[PointCloud], names: list[str] | None = None) -> list[str]:
+    """A warning for each scan whose point spacing differs from the scans' median by more
+    than 20×: likely another length unit (metres against millimetres)."""
+    names = names or [c.name for c in clouds]
+    median = float(np.median([c.spacing for c in clouds]))
+    return [
+        f"{n}: point spacing {c.spacing:.3g} against the scans' median {median:.3g} — are the "
+        "scans in different length units (mm and m)?"
+        for c, n in zip(clouds, names, strict=True)
+        if c.spacing > 20 * median or c.spacing < median / 20
+    ]
+
+
 # ---------------------------------------------------------------------- geometry helpers
 def measure_spacing(points: np.ndarray, samples: int = 2000, seed: int = 0) -> float:
     """Median nearest-neighbour distance, from a random subset of the points."""

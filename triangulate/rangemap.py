@@ -209,19 +209,20 @@ class RangeMap:
 
     def faces(self, max_edge_ratio: float = 8.0) -> np.ndarray:
         """Triangles of the pixel grid that do not bridge depth discontinuities, ``F×3``
-        indices into :meth:`vertex_index` order."""
+        flat pixel indices (row-major)."""
         return grid_faces(self.points, self.mask, self.fx, max_edge_ratio)
+
+    def mesh_faces(self, max_edge_ratio: float = 8.0) -> np.ndarray:
+        """:meth:`faces` as indices into the valid points, ``points[mask]`` (row-major)."""
+        index = np.full(self.mask.shape, -1, dtype=np.int64)
+        index[self.mask] = np.arange(self.count)
+        return index.ravel()[self.faces(max_edge_ratio)]
 
     def save_ply(self, path: str | Path, mesh: bool = False, max_edge_ratio: float = 8.0) -> None:
         """Binary PLY: vertices with normals, colours, ``confidence`` and ``sigma`` (mm,
         NaN where unknown) scalar properties, and ``quality`` (the confidence again, which
         MeshLab and pymeshlab read as the vertex quality); ``mesh`` adds faces."""
-        index = np.full(self.mask.shape, -1, dtype=np.int64)
-        index[self.mask] = np.arange(self.count)
-        faces = None
-        if mesh:
-            f = self.faces(max_edge_ratio)
-            faces = index.ravel()[f]
+        faces = self.mesh_faces(max_edge_ratio) if mesh else None
         write_ply(
             path,
             self.points[self.mask],
