@@ -18,6 +18,7 @@ sys.path.insert(0, str(HERE))
 
 import bench_accuracy  # noqa: E402
 import bench_calibration  # noqa: E402
+import bench_dataset  # noqa: E402
 import bench_decode  # noqa: E402
 import bench_merge  # noqa: E402
 import bench_registration  # noqa: E402
@@ -34,6 +35,7 @@ BENCHMARKS = {
     "calibration": bench_calibration,
     "registration": bench_registration,
     "merge": bench_merge,
+    "dataset": bench_dataset,
 }
 
 

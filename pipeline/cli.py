@@ -22,6 +22,8 @@ from ..triangulate.ply import PlyError
 from ..triangulate.rangemap import RangeMapError
 from ..triangulate.rig import Rig, RigFileError, default_rig
 from ..triangulate.triangulation import TriangulationError
+from .dataset import DatasetError
+from .dataset_spec import DatasetSpecError
 from .progress import stage_progress
 
 # Bad input raises one of these (all ValueErrors) with a message that names the problem; the
@@ -38,6 +40,8 @@ USER_ERRORS = (
     RangeMapError,
     RegistrationError,
     TriangulationError,
+    DatasetError,
+    DatasetSpecError,
     ValueError,
     FileNotFoundError,
 )
@@ -707,6 +711,48 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print(format_model_summary(summary, Path(args.out)))
 
 
+def cmd_dataset(args: argparse.Namespace) -> None:
+    from .dataset import generate_dataset
+    from .dataset_spec import DatasetSpec
+    from .progress import progress_bar
+
+    spec = DatasetSpec.load(args.spec)
+    print(f"dataset: {spec.scans} scans from {args.spec} into {args.out}", file=sys.stderr)
+    try:
+        summary = generate_dataset(
+            spec,
+            args.out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            serial=args.serial,
+            resume=args.resume,
+            retries=args.retries,
+            memory_limit=args.memory_limit,
+            progress=progress_bar("scans"),
+            log=lambda message: print(message, file=sys.stderr),
+        )
+    except KeyboardInterrupt:
+        print(
+            "\nslscan: error: interrupted; every finished scan is kept: run again with "
+            "--resume to make the rest",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
+    rate = summary["scans_per_hour"]
+    print(
+        f"{summary['ok']} of {summary['scans']} scans ok, {summary['failed']} failed "
+        f"({summary['made_now']} made now in {summary['wall_seconds']:.1f} s"
+        + (f", {rate:.0f} scans/hour" if rate else "")
+        + f"); median point error {summary['median_point_error_mm']} mm; "
+        f"index {Path(args.out) / 'index.jsonl'}"
+    )
+    if summary["failed"]:
+        raise DatasetError(
+            f"{summary['failed']} scans failed (ids {summary['failed_ids'][:10]}): their "
+            "errors are in index.jsonl"
+        )
+
+
 def _merge_arguments(p: argparse.ArgumentParser) -> None:
     from ..registration.merge import MERGE_METHODS
 
@@ -1116,6 +1162,42 @@ def build_parser() -> argparse.ArgumentParser:
         "minute) and scan through the calibrated rig",
     )
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser(
+        "dataset",
+        help="render a synthetic scan dataset from a spec (JSON) on a Dask cluster",
+        description="Render every scan of a dataset spec (see the README and "
+        "examples/dataset-small.json), each into its own capture folder under --out, with "
+        "index.jsonl and summary.json. Scan i depends only on the spec's seed and i: the same "
+        "spec gives the same files on any number of workers.",
+    )
+    p.add_argument("spec", help="the dataset spec (.json)")
+    p.add_argument("--out", required=True, help="the dataset folder (new or empty)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers", type=int, help="local Dask workers (default: one per two cores)"
+    )
+    where.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="a running Dask scheduler (tcp://host:8786, or its --scheduler-file)",
+    )
+    where.add_argument("--serial", action="store_true", help="in this process, without Dask")
+    p.add_argument(
+        "--resume", action="store_true", help="finish a dataset begun in --out (same spec)"
+    )
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=2,
+        help="tries again for a scan lost to a worker crash or similar (default 2)",
+    )
+    p.add_argument(
+        "--memory-limit",
+        default="4GiB",
+        help="per local worker; Dask restarts a worker above it (default 4GiB)",
+    )
+    p.set_defaults(func=cmd_dataset)
     return parser
 
 

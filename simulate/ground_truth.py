@@ -71,10 +71,18 @@ class GroundTruth:
             "mixed_mask": self.mixed_mask,
             "pose": self.pose,
         }
-        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.part")
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
             for name, arr in arrays.items():
-                with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
+                # A fixed date in the zip entries: the same truth gives the same bytes.
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                level = "compress_level" if hasattr(info, "compress_level") else "_compresslevel"
+                setattr(info, level, 1)  # public from Python 3.13
+                with zf.open(info, "w", force_zip64=True) as fh:
                     np.lib.format.write_array(fh, np.asarray(arr), allow_pickle=False)
+        tmp.replace(path)
 
     @classmethod
     def load(cls, path: str | Path) -> GroundTruth:
