@@ -26,12 +26,14 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..errors import SlscanError
+
 MANIFEST = "capture.json"
 FORMAT = "slscan-capture"
 FORMAT_VERSION = 1
 
 
-class CaptureError(ValueError):
+class CaptureError(SlscanError):
     """A capture folder that is missing, incomplete or inconsistent."""
 
 

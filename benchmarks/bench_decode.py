@@ -220,4 +220,59 @@ def run(quick: bool = False) -> list[Row]:
     ).capture(three.patterns())
     t3 = median_time(lambda: three.decode(three_frames), reps)
     rows.append(Row(group, "slscan phase N=3 + Gray, columns only", t3, reps, baseline=base))
+    rows += _debruijn_rows(rig, reps)
+    rows += _command_rows(reps)
     return rows
+
+
+def _debruijn_rows(rig, reps: int) -> list[Row]:
+    """One-shot De Bruijn decode of one colour frame: the compiled DP alignment against the
+    NumPy recurrences it replaced (the same matches, tests/test_debruijn.py)."""
+    from slscan.decode import DeBruijn
+    from slscan.simulate import SensorModel
+
+    group = "De Bruijn decode 1280×1024"
+    codec = DeBruijn(*rig.projector.size)
+    settings = RenderSettings(projector_filter="bilinear", sensor=SensorModel(color=True))
+    frames = VirtualRig(default_scene(), rig, settings).capture(codec.patterns())
+    codec.decode(frames)  # compile (or load the cached kernel)
+    t_kernel = median_time(lambda: codec.decode(frames), reps)
+    reference = DeBruijn._align
+    DeBruijn._align = lambda self, *a: reference(self, *a, numpy=True)
+    try:
+        t_numpy = median_time(lambda: codec.decode(frames), reps)
+    finally:
+        DeBruijn._align = reference
+    base = "slscan debruijn, one shot (compiled alignment)"
+    return [
+        Row(group, base, t_kernel, reps, note="1 frame, simulated bunny; target ≤ 100 ms"),
+        Row(group, "slscan debruijn, NumPy alignment (before)", t_numpy, reps, baseline=base),
+    ]
+
+
+def _command_rows(reps: int) -> list[Row]:
+    """Start-up of the command line as a fresh process (what a user waits for first)."""
+    import subprocess
+    import sys
+    import time
+
+    def process(*args: str) -> float:
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, *args], check=True, capture_output=True)
+            times.append(time.perf_counter() - t0)
+        return sorted(times)[len(times) // 2]
+
+    group = "command start-up"
+    t_python = process("-c", "pass")
+    t_import = process("-c", "import slscan")
+    t_help = process("-m", "slscan.pipeline.cli", "--help")
+    t_scipy = process("-c", "import scipy.stats")
+    base = "python -c pass"
+    return [
+        Row(group, base, t_python, reps, note="the interpreter alone"),
+        Row(group, "import slscan", t_import, reps, baseline=base, note="target ≤ 0.3 s"),
+        Row(group, "slscan --help", t_help, reps, baseline=base, note="target ≤ 0.3 s"),
+        Row(group, "import scipy.stats (once imported by slscan.decode)", t_scipy, reps),
+    ]

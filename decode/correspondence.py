@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import SlscanError
+
 
 @dataclass
 class Correspondence:
@@ -66,7 +68,7 @@ class Correspondence:
         with np.load(path) as z:
             missing = [k for k in ("u", "v", "mask", "confidence") if k not in z]
             if missing:
-                raise ValueError(f"{path} is not a correspondence file: no {', '.join(missing)}")
+                raise SlscanError(f"{path} is not a correspondence file: no {', '.join(missing)}")
             return cls(
                 u=z["u"],
                 v=z["v"],

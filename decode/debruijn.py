@@ -25,8 +25,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
+from ..errors import SlscanError
 from .correspondence import Correspondence, confidence_from_sigma
 from .frames import FrameError, full_scale
+
+try:
+    from .debruijn_kernel import align_rows as _align_rows
+except ImportError:  # pragma: no cover - Numba is a dependency; the NumPy path is the fallback
+    _align_rows = None
 
 
 def de_bruijn(k: int, n: int) -> list[int]:
@@ -94,16 +100,16 @@ class DeBruijn:
 
     def __post_init__(self) -> None:
         if self.channels not in TRANSITIONS:
-            raise ValueError(f"channels must be 2 or 3, got {self.channels}")
+            raise SlscanError(f"channels must be 2 or 3, got {self.channels}")
         top = len(TRANSITIONS[self.channels])
         if not 2 <= self.k <= top:
-            raise ValueError(f"k must lie in [2, {top}] with {self.channels} channels")
+            raise SlscanError(f"k must lie in [2, {top}] with {self.channels} channels")
         if self.n < 2:
-            raise ValueError(f"the window n must be at least 2, got {self.n}")
+            raise SlscanError(f"the window n must be at least 2, got {self.n}")
         if not 0 <= self.symbols <= self.k**self.n:
-            raise ValueError(f"symbols must lie in [0, {self.k}^{self.n}]")
+            raise SlscanError(f"symbols must lie in [0, {self.k}^{self.n}]")
         if self.stripe_width * (self.sequence_length + 1) < self.width:
-            raise ValueError(
+            raise SlscanError(
                 f"{self.sequence_length + 1} stripes of {self.stripe_width} px "
                 f"cannot cover {self.width} px: raise k, n or the stripe width"
             )
@@ -259,31 +265,51 @@ class DeBruijn:
         return xs, vecs, strength, counts
 
     def _align(
-        self, vecs: np.ndarray, counts: np.ndarray, expected: np.ndarray, taken: np.ndarray
+        self,
+        vecs: np.ndarray,
+        counts: np.ndarray,
+        expected: np.ndarray,
+        taken: np.ndarray,
+        numpy: bool = False,
     ) -> np.ndarray:
         """Monotone DP alignment of each row's observed edges to projected edges, for the edges
         not ``taken`` yet (``taken[r, i] >= 0``: already matched; kept). Returns updated
-        matches (projected index per observed edge, −1 unmatched)."""
+        matches (projected index per observed edge, −1 unmatched). The compiled kernel
+        runs it unless ``numpy`` (the NumPy version, kept as the kernel's reference)."""
+        # Cosine threshold halfway between a perfect match and the closest other symbol.
+        distinct = np.unique(np.round(expected, 6), axis=0)
+        cos = distinct @ distinct.T
+        np.fill_diagonal(cos, -1.0)
+        threshold = np.float32(0.5 * (1.0 + cos.max()))
+        # A match that continues the previous one (i−1 ↔ j−1) earns a bonus, so contiguous
+        # runs win over fragmented alignments with as many matches (small alphabets have many).
+        bonus = np.float32(0.5)
+        if _align_rows is not None and not numpy:
+            return _align_rows(
+                np.ascontiguousarray(vecs, np.float32),
+                np.ascontiguousarray(counts, np.int64),
+                np.ascontiguousarray(expected, np.float32),
+                np.ascontiguousarray(taken, np.int64),
+                threshold,
+                bonus,
+            )
         R, m = vecs.shape[:2]
         N = expected.shape[0]
         free = taken < 0
         used = np.zeros((R, N), bool)
         rr, ii = np.nonzero(~free)
         used[rr, taken[rr, ii]] = True
-        # Cosine threshold halfway between a perfect match and the closest other symbol.
-        distinct = np.unique(np.round(expected, 6), axis=0)
-        cos = distinct @ distinct.T
-        np.fill_diagonal(cos, -1.0)
-        threshold = 0.5 * (1.0 + cos.max())
-        # S: best score over edges ≤ i and ≤ j; M: best score with i matched to j. A match
-        # that continues the previous one (i−1 ↔ j−1) earns a bonus, so contiguous runs win
-        # over fragmented alignments with as many matches (small alphabets have many).
-        bonus = np.float32(0.5)
+        # S: best score over edges ≤ i and ≤ j; M: best score with i matched to j.
         S = np.zeros((m + 1, R, N + 1), np.float32)
         M = np.full((R, N + 1), -np.inf, np.float32)
         chained = np.zeros((m + 1, R, N + 1), bool)
         for i in range(m):
-            sim = vecs[:, i, :] @ expected.T - threshold  # > 0: this symbol, no other
+            # > 0: this symbol, no other. The dot product summed in a fixed order (not BLAS),
+            # as the compiled kernel sums it, so that both give the same ties.
+            v = vecs[:, i, :]
+            sim = (
+                v[:, 0:1] * expected[:, 0] + v[:, 1:2] * expected[:, 1] + v[:, 2:3] * expected[:, 2]
+            ) - threshold
             ok = free[:, i] & (i < counts)
             sim = np.where(ok[:, None] & ~used & (sim > 0), sim, -np.inf)
             prev = S[i]

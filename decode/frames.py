@@ -6,8 +6,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..errors import SlscanError
 
-class FrameError(ValueError):
+
+class FrameError(SlscanError):
     """The frames of a capture cannot be decoded (wrong count, sizes, type, no signal)."""
 
 

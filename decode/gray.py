@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import SlscanError
 from .correspondence import Correspondence, confidence_from_sigma
 from .frames import to_float_stack
 from .layout import lit_pixels
@@ -86,13 +87,15 @@ class GrayCode:
 
     def __post_init__(self) -> None:
         if self.width < 2 or self.height < 2:
-            raise ValueError(f"projector size must be at least 2x2, got {self.width}x{self.height}")
+            raise SlscanError(
+                f"projector size must be at least 2x2, got {self.width}x{self.height}"
+            )
         if self.axes not in AXES:
-            raise ValueError(f"axes must be one of {AXES}, got {self.axes!r}")
+            raise SlscanError(f"axes must be one of {AXES}, got {self.axes!r}")
         if self.code not in CODES:
-            raise ValueError(f"code must be one of {CODES}, got {self.code!r}")
+            raise SlscanError(f"code must be one of {CODES}, got {self.code!r}")
         if not 0 < self.min_contrast < 1 or not 0 <= self.edge_margin < 1:
-            raise ValueError("min_contrast must lie in (0, 1) and edge_margin in [0, 1)")
+            raise SlscanError("min_contrast must lie in (0, 1) and edge_margin in [0, 1)")
 
     # ------------------------------------------------------------------ parameters
     @property

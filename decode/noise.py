@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 
 @dataclass(frozen=True)
@@ -58,7 +57,11 @@ def fit_noise_model(
     x, y = x[ok], y[ok]
     # Mean of the lowest 99 % of a χ²(dof) sample, relative to σ²: x·f_k(x) = k·f_{k+2}(x).
     keep = 0.99
-    trim_factor = scale * dof * float(chi2.cdf(chi2.ppf(keep, dof), dof + 2)) / keep
+    # (chdtr / chdtri are what scipy.stats.chi2's cdf / ppf call; scipy.stats itself takes
+    # 0.6 s to import.)
+    from scipy.special import chdtr, chdtri
+
+    trim_factor = scale * dof * float(chdtr(dof + 2, chdtri(dof, 1 - keep))) / keep
 
     def level(values: np.ndarray) -> float:
         cut = np.quantile(values, keep)

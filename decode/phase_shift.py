@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import SlscanError
 from .correspondence import Correspondence, confidence_from_sigma
 from .frames import FrameError, to_float_stack
 from .layout import AxisPatterns
@@ -126,17 +127,19 @@ class PhaseShift(AxisPatterns):
 
     def __post_init__(self) -> None:
         if self.width < 2 or self.height < 2:
-            raise ValueError(f"projector size must be at least 2x2, got {self.width}x{self.height}")
+            raise SlscanError(
+                f"projector size must be at least 2x2, got {self.width}x{self.height}"
+            )
         if self.steps < 3:
-            raise ValueError(f"phase shifting needs at least 3 steps, got {self.steps}")
+            raise SlscanError(f"phase shifting needs at least 3 steps, got {self.steps}")
         if self.unwrapping not in UNWRAPPINGS:
-            raise ValueError(f"unwrapping must be one of {UNWRAPPINGS}, got {self.unwrapping!r}")
+            raise SlscanError(f"unwrapping must be one of {UNWRAPPINGS}, got {self.unwrapping!r}")
         if self.axes not in AXES:
-            raise ValueError(f"axes must be one of {AXES}, got {self.axes!r}")
+            raise SlscanError(f"axes must be one of {AXES}, got {self.axes!r}")
         if not 2 <= self.period <= min(self.width, self.height) / 2:
-            raise ValueError(f"period must lie in [2, {min(self.width, self.height) / 2}] px")
+            raise SlscanError(f"period must lie in [2, {min(self.width, self.height) / 2}] px")
         if self.gamma <= 0 or not 0 < self.min_modulation < 0.5:
-            raise ValueError("gamma must be > 0 and min_modulation in (0, 0.5)")
+            raise SlscanError("gamma must be > 0 and min_modulation in (0, 0.5)")
         object.__setattr__(self, "response", response_lut(self.response))
 
     def params(self) -> dict:

@@ -19,10 +19,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
-from scipy.optimize import minimize_scalar
-from scipy.stats import trim_mean
 
+from ..errors import SlscanError
 from .frames import FrameError, to_float_stack
 
 LEVELS = 256
@@ -41,7 +39,7 @@ class ResponseRamp:
 
     def __post_init__(self) -> None:
         if not 5 <= self.levels <= 256:
-            raise ValueError(f"a response ramp needs 5 to 256 levels, got {self.levels}")
+            raise SlscanError(f"a response ramp needs 5 to 256 levels, got {self.levels}")
 
     @property
     def frame_count(self) -> int:
@@ -105,7 +103,7 @@ def response_lut(response: Sequence[float] | None) -> tuple[float, ...] | None:
         return None
     lut = np.asarray(response, dtype=np.float64).ravel()
     if lut.shape != (LEVELS,) or not np.all(np.isfinite(lut)) or np.any(np.diff(lut) < 0):
-        raise ValueError("a response LUT must be 256 finite, non-decreasing values")
+        raise SlscanError("a response LUT must be 256 finite, non-decreasing values")
     return tuple(float(x) for x in lut)
 
 
@@ -155,6 +153,10 @@ def fit_response(
     normalised = (sel - sel[0]) / (sel[-1] - sel[0])
     # A trimmed mean, not the median: noise dithers the 8-bit steps, and a mean of dithered
     # values is unbiased where a median snaps to a quantisation level.
+    from scipy.interpolate import PchipInterpolator
+    from scipy.optimize import minimize_scalar
+    from scipy.stats import trim_mean
+
     measured = trim_mean(normalised, 0.1, axis=1)
     measured[0], measured[-1] = 0.0, 1.0
     measured = np.maximum.accumulate(np.clip(measured, 0.0, 1.0))

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import SlscanError
 from .correspondence import Correspondence, confidence_from_sigma
 from .frames import to_float_stack
 from .layout import AxisPatterns, lit_pixels
@@ -99,15 +100,17 @@ class Triangular(AxisPatterns):
 
     def __post_init__(self) -> None:
         if self.width < 2 or self.height < 2:
-            raise ValueError(f"projector size must be at least 2x2, got {self.width}x{self.height}")
+            raise SlscanError(
+                f"projector size must be at least 2x2, got {self.width}x{self.height}"
+            )
         if self.steps not in STEPS:
-            raise ValueError(f"steps must be one of {STEPS}, got {self.steps}")
+            raise SlscanError(f"steps must be one of {STEPS}, got {self.steps}")
         if not 4 <= self.pitch <= min(self.width, self.height) / 2:
-            raise ValueError(f"pitch must lie in [4, {min(self.width, self.height) / 2}] px")
+            raise SlscanError(f"pitch must lie in [4, {min(self.width, self.height) / 2}] px")
         if self.axes not in AXES:
-            raise ValueError(f"axes must be one of {AXES}, got {self.axes!r}")
+            raise SlscanError(f"axes must be one of {AXES}, got {self.axes!r}")
         if self.gamma <= 0 or not 0 < self.min_contrast < 1:
-            raise ValueError("gamma must be > 0 and min_contrast in (0, 1)")
+            raise SlscanError("gamma must be > 0 and min_contrast in (0, 1)")
         object.__setattr__(self, "response", response_lut(self.response))
 
     def params(self) -> dict:

@@ -6,49 +6,25 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
+from ..errors import SlscanError
 
-from ..acquisition.capture_folder import LAYOUTS, CaptureError, open_capture
-from ..decode import CODECS, Codec, CodecError, make_codec
-from ..decode.frames import FrameError
-from ..registration.pointcloud import RegistrationError
-from ..simulate.radiometry import ProjectorResponse, SensorModel
-from ..simulate.renderer import RenderSettings
-from ..simulate.scene import Scene, SceneError
-from ..triangulate.board import Board, BoardError
-from ..triangulate.calibration import CalibrationError
-from ..triangulate.ply import PlyError
-from ..triangulate.rangemap import RangeMapError
-from ..triangulate.rig import Rig, RigFileError, default_rig
-from ..triangulate.triangulation import TriangulationError
-from .dataset import DatasetError
-from .dataset_spec import DatasetSpecError
-from .progress import stage_progress
+if TYPE_CHECKING:
+    from ..decode import Codec
+    from ..triangulate.board import Board
 
-# Bad input raises one of these (all ValueErrors) with a message that names the problem; the
-# command prints it on one line instead of a traceback.
-USER_ERRORS = (
-    CaptureError,
-    CalibrationError,
-    BoardError,
-    CodecError,
-    FrameError,
-    RigFileError,
-    SceneError,
-    PlyError,
-    RangeMapError,
-    RegistrationError,
-    TriangulationError,
-    DatasetError,
-    DatasetSpecError,
-    ValueError,
-    FileNotFoundError,
-)
+# Heavy modules (OpenCV, SciPy, Mitsuba, Numba kernels) are imported by the commands that use
+# them, so that `slscan --help` and a bad option answer at once.
+
+# The codec families and capture layouts, named here for the parser without importing them
+# (tests check that they match decode.CODECS and capture_folder.LAYOUTS).
+CODEC_NAMES = ("gray", "xor02", "xor04", "phase", "triangular", "debruijn")
+LAYOUT_NAMES = ("slscan", "opencv-graycode")
 
 
 # Everything the projector can show: the codecs, and the response ramp.
-PATTERN_FAMILIES = [*CODECS, "ramp"]
+PATTERN_FAMILIES = [*CODEC_NAMES, "ramp"]
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -203,6 +179,8 @@ def _measured_response(args: argparse.Namespace) -> list[float] | None:
     path = getattr(args, "response_from", None)
     if path is None:
         return None
+    from ..triangulate.rig import Rig, RigFileError
+
     rig = Rig.load(path)
     if rig.projector_response is None:
         raise RigFileError(
@@ -212,6 +190,8 @@ def _measured_response(args: argparse.Namespace) -> list[float] | None:
 
 
 def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) -> Codec:
+    from ..decode import make_codec
+
     if family == "ramp":
         from ..decode.response import ResponseRamp
 
@@ -257,20 +237,30 @@ def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) ->
     return make_codec(family, width=size[0], height=size[1], **params)
 
 
+def _stage_progress():
+    from .progress import stage_progress
+
+    return stage_progress()
+
+
 # ---------------------------------------------------------------------- subcommands
 def cmd_rig_default(args: argparse.Namespace) -> None:
+    from ..triangulate.rig import default_rig
+
     default_rig().save(args.out)
     print(f"wrote {args.out}")
 
 
 def cmd_patterns(args: argparse.Namespace) -> None:
+    import cv2
+
     from .pictures import write_png
 
     codec = _make_codec(args.family, args, args.projector)
     w, h = args.projector
     need = codec.frame_count * w * h * 3  # the patterns are generated at once, RGB at most
     if need > 4 * 2**30:
-        raise ValueError(
+        raise SlscanError(
             f"--projector {w}x{h}: {codec.frame_count} patterns would need {need / 2**30:.0f} "
             "GiB of memory (at most 4): is the size right?"
         )
@@ -286,6 +276,8 @@ def cmd_patterns(args: argparse.Namespace) -> None:
 
 
 def _board(text: str) -> Board:
+    from ..triangulate.board import Board, BoardError
+
     try:
         return Board.parse(text)
     except BoardError as exc:
@@ -293,11 +285,15 @@ def _board(text: str) -> Board:
 
 
 def cmd_simulate(args: argparse.Namespace) -> None:
+    from ..simulate.radiometry import ProjectorResponse, SensorModel
+    from ..simulate.renderer import RenderSettings
+    from ..simulate.scene import Scene
+    from ..triangulate.rig import Rig, default_rig
     from .jobs import simulate_capture
 
     rig = Rig.load(args.rig) if args.rig else default_rig()
     if args.scene is not None and args.board is not None:
-        raise ValueError("give --scene FILE or --board SPEC (with --poses N), not both")
+        raise SlscanError("give --scene FILE or --board SPEC (with --poses N), not both")
     settings = RenderSettings(
         light=args.light,
         method=args.method,
@@ -318,9 +314,9 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         from .calibrate import simulate_board_views
 
         if args.poses < 1:
-            raise ValueError(f"--poses must be at least 1, got {args.poses}")
+            raise SlscanError(f"--poses must be at least 1, got {args.poses}")
         if args.codec != "gray":
-            raise ValueError("board views are captured under Gray code (--codec gray)")
+            raise SlscanError("board views are captured under Gray code (--codec gray)")
         folders = simulate_board_views(
             args.board,
             rig,
@@ -368,7 +364,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     print(f"wrote capture {out} ({codec.frame_count} frames, ground truth, rig)")
 
 
-def _view_motions(args: argparse.Namespace, scene: Scene):
+def _view_motions(args: argparse.Namespace, scene):
     """The object motions of a multi-view simulation (None for one view), and the turntable
     (axis, centre) they step around (None for --view-poses)."""
     import numpy as np
@@ -379,9 +375,9 @@ def _view_motions(args: argparse.Namespace, scene: Scene):
         from ..simulate.views import orbit_motions
 
         if args.view_poses is not None:
-            raise ValueError("give --orbit or --trajectory, not both")
+            raise SlscanError("give --orbit or --trajectory, not both")
         if args.orbit < 2:
-            raise ValueError(f"--orbit needs at least 2 frames, got {args.orbit}")
+            raise SlscanError(f"--orbit needs at least 2 frames, got {args.orbit}")
         axis = parse_axis(args.turntable or "y")
         return orbit_motions(args.orbit, axis, scene.center(), args.orbit_degrees), None
     if args.view_poses is not None:
@@ -389,16 +385,16 @@ def _view_motions(args: argparse.Namespace, scene: Scene):
         from ..simulate.views import view_pose
 
         if args.turntable is not None:
-            raise ValueError("give --turntable or --view-poses, not both")
+            raise SlscanError("give --turntable or --view-poses, not both")
         poses = load_poses(args.view_poses)
         # A pose carries the view into the common frame; its motion is the inverse.
         return [view_pose(T) for T in poses.values()], None
     if args.turntable is None:
         if args.views != 1:
-            raise ValueError("--views N needs --turntable AXIS (or give --view-poses FILE)")
+            raise SlscanError("--views N needs --turntable AXIS (or give --view-poses FILE)")
         return None, None
     if args.views < 2:
-        raise ValueError(f"--views must be at least 2 for a turntable, got {args.views}")
+        raise SlscanError(f"--views must be at least 2 for a turntable, got {args.views}")
     axis = parse_axis(args.turntable)
     if args.turntable_center is not None:
         try:
@@ -406,7 +402,7 @@ def _view_motions(args: argparse.Namespace, scene: Scene):
         except ValueError:
             center = np.zeros(0)
         if center.shape != (3,):
-            raise ValueError(
+            raise SlscanError(
                 f"--turntable-center must be X,Y,Z in mm, got {args.turntable_center!r}"
             )
     else:
@@ -415,13 +411,15 @@ def _view_motions(args: argparse.Namespace, scene: Scene):
 
 
 def _read(args: argparse.Namespace):
+    from ..acquisition.capture_folder import open_capture
+
     return open_capture(args.capture, args.layout, args.projector)
 
 
 def _layout_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--layout",
-        choices=list(LAYOUTS),
+        choices=list(LAYOUT_NAMES),
         default="slscan",
         help="capture folder layout: slscan (capture.json) or a plain folder of "
         "frames in OpenCV GrayCodePattern order then white and black",
@@ -454,9 +452,9 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
 
     out = Path(args.out)
     if out.suffix.lower() not in (".ply", ".npz"):
-        raise ValueError(f"--out {out}: write a .ply (point cloud or mesh) or an .npz (range map)")
+        raise SlscanError(f"--out {out}: write a .ply (point cloud or mesh) or an .npz (range map)")
     if out.suffix.lower() == ".npz" and args.mesh:
-        raise ValueError("--mesh writes a PLY mesh: give --out SCAN.ply")
+        raise SlscanError("--mesh writes a PLY mesh: give --out SCAN.ply")
     rangemap, _, _ = reconstruct(_read(args), args.rig, args.method, not args.keep_outliers)
     if out.suffix.lower() == ".npz":
         rangemap.save_npz(out)
@@ -498,7 +496,7 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
         _print_overall(errors)
         return
     if args.out is None:
-        raise ValueError("pass --out RIG.yml for the calibrated rig (or --evaluate RIG.yml)")
+        raise SlscanError("pass --out RIG.yml for the calibrated rig (or --evaluate RIG.yml)")
     result = calibrate_folders(
         args.views,
         args.board,
@@ -566,7 +564,7 @@ def cmd_register(args: argparse.Namespace) -> None:
     icp_options = replace(
         MultiviewOptions().icp, **{k: v for k, v in chosen.items() if v is not None}
     )
-    progress = stage_progress()
+    progress = _stage_progress()
     outcome = register_scans(
         args.scans,
         args.out,
@@ -635,7 +633,7 @@ def cmd_merge(args: argparse.Namespace) -> None:
     from .merge import describe, merge_files
 
     outcome = merge_files(
-        args.scans, args.poses, args.out, _merge_options(args), progress=stage_progress()
+        args.scans, args.poses, args.out, _merge_options(args), progress=_stage_progress()
     )
     print("\n".join(describe(outcome, args.method)))
 
@@ -651,7 +649,7 @@ def cmd_scan_to_model(args: argparse.Namespace) -> None:
         merge=_merge_options(args),
         work=args.work,
         use_turntable=not args.no_turntable,
-        progress=stage_progress(),
+        progress=_stage_progress(),
     )
     reg = outcome.registration
     kept = sum(e.kept for e in reg.edges)
@@ -675,7 +673,7 @@ def cmd_track(args: argparse.Namespace) -> None:
         args.trajectory_out,
         rig=args.rig,
         options=TrackingOptions(mode=args.mode),
-        progress=stage_progress(),
+        progress=_stage_progress(),
     )
     r = outcome.result
     worst = min(range(len(r.fitness)), key=lambda k: r.fitness[k])
@@ -747,6 +745,8 @@ def cmd_dataset(args: argparse.Namespace) -> None:
         f"index {Path(args.out) / 'index.jsonl'}"
     )
     if summary["failed"]:
+        from .dataset import DatasetError
+
         raise DatasetError(
             f"{summary['failed']} scans failed (ids {summary['failed_ids'][:10]}): their "
             "errors are in index.jsonl"
@@ -775,7 +775,14 @@ def _merge_arguments(p: argparse.ArgumentParser) -> None:
 
 
 # ---------------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``slscan`` parser. With ``command``, the options of other commands whose choices
+    come from heavy modules (registration's methods) are left out, so that a command (or
+    ``--help``) does not import what it does not use."""
+
+    def wants(*names: str) -> bool:
+        return command is None or command in names
+
     parser = argparse.ArgumentParser(
         prog="slscan",
         description="Structured-light 3D scanning with a projector and a camera "
@@ -1051,44 +1058,49 @@ def build_parser() -> argparse.ArgumentParser:
         help="initial poses from picked point pairs (JSON, at least 3 pairs per scan pair)",
     )
     p.add_argument("--anchor", help="file name of the scan whose frame is the common frame")
-    from ..registration.global_alignment import COARSE_METHODS
-    from ..registration.icp import METRICS
-    from ..registration.matching import MATCHINGS
-    from ..registration.multiview import STRATEGIES
-    from ..registration.sampling import SELECTIONS
+    if wants("register"):
+        from ..registration.global_alignment import COARSE_METHODS
+        from ..registration.icp import METRICS
+        from ..registration.matching import MATCHINGS
+        from ..registration.multiview import STRATEGIES
+        from ..registration.sampling import SELECTIONS
 
-    p.add_argument(
-        "--method", choices=METRICS, help="ICP metric (default plane-to-plane: generalised ICP)"
-    )
-    p.add_argument(
-        "--strategy",
-        choices=STRATEGIES,
-        default="pose-graph",
-        help="multi-view strategy (default pose-graph)",
-    )
-    p.add_argument(
-        "--coarse",
-        choices=COARSE_METHODS,
-        default="ransac",
-        help="coarse alignment of each pair without --init: FPFH + RANSAC on three matches "
-        "(default), on two oriented matches (surfels) or on one match with local frames "
-        "(frames), 4-points congruent sets, Extended Gaussian Image rotation search (egi; "
-        "large overlaps), or principal axes (whole objects with distinct axes only)",
-    )
-    p.add_argument("--selection", choices=SELECTIONS, help="ICP point selection (default subset)")
-    p.add_argument(
-        "--matching",
-        choices=MATCHINGS,
-        help="ICP matching (default kdtree; projective needs range-map .npz scans)",
-    )
-    p.add_argument("--samples", type=int, help="ICP points per pair (default 5000)")
-    p.add_argument("--voxel", type=float, help="downsampling voxel in point spacings (default 1.5)")
-    p.add_argument("--no-meshlab", action="store_true", help="do not write the .mlp project")
-    p.add_argument(
-        "--pictures",
-        metavar="DIR",
-        help="write a PNG per scan of its distance to the other scans (registration residuals)",
-    )
+        p.add_argument(
+            "--method", choices=METRICS, help="ICP metric (default plane-to-plane: generalised ICP)"
+        )
+        p.add_argument(
+            "--strategy",
+            choices=STRATEGIES,
+            default="pose-graph",
+            help="multi-view strategy (default pose-graph)",
+        )
+        p.add_argument(
+            "--coarse",
+            choices=COARSE_METHODS,
+            default="ransac",
+            help="coarse alignment of each pair without --init: FPFH + RANSAC on three matches "
+            "(default), on two oriented matches (surfels) or on one match with local frames "
+            "(frames), 4-points congruent sets, Extended Gaussian Image rotation search (egi; "
+            "large overlaps), or principal axes (whole objects with distinct axes only)",
+        )
+        p.add_argument(
+            "--selection", choices=SELECTIONS, help="ICP point selection (default subset)"
+        )
+        p.add_argument(
+            "--matching",
+            choices=MATCHINGS,
+            help="ICP matching (default kdtree; projective needs range-map .npz scans)",
+        )
+        p.add_argument("--samples", type=int, help="ICP points per pair (default 5000)")
+        p.add_argument(
+            "--voxel", type=float, help="downsampling voxel in point spacings (default 1.5)"
+        )
+        p.add_argument("--no-meshlab", action="store_true", help="do not write the .mlp project")
+        p.add_argument(
+            "--pictures",
+            metavar="DIR",
+            help="write a PNG per scan of its distance to the other scans (registration residuals)",
+        )
     p.set_defaults(func=cmd_register)
 
     p = sub.add_parser(
@@ -1097,7 +1109,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scans", nargs="+", help="the scans (.npz range maps or .ply)")
     p.add_argument("--poses", required=True, help="poses.json from slscan register")
     p.add_argument("--out", required=True, help="the model (.ply)")
-    _merge_arguments(p)
+    if wants("merge"):
+        _merge_arguments(p)
     p.set_defaults(func=cmd_merge)
 
     p = sub.add_parser(
@@ -1115,7 +1128,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="ignore turntable angles in the manifests (start registration from no guess)",
     )
-    _merge_arguments(p)
+    if wants("scan-to-model"):
+        _merge_arguments(p)
     p.set_defaults(func=cmd_scan_to_model)
 
     p = sub.add_parser(
@@ -1203,11 +1217,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status (2 for bad input, with a one-line message)."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), "")
+    args = build_parser(command).parse_args(argv)
     try:
         args.func(args)
-    except USER_ERRORS as exc:
+    except SlscanError as exc:
         print(f"slscan: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file or folder that cannot be read or written
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"slscan: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("\nslscan: error: interrupted", file=sys.stderr)

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import SlscanError
 from .dataset_scan import (
     ScanFailed,
     plan_scan,
@@ -62,7 +63,7 @@ Log = Callable[[str], None]
 Progress = Callable[[int, int], None]
 
 
-class DatasetError(ValueError):
+class DatasetError(SlscanError):
     """A dataset folder or cluster that cannot be used; the message says what to do."""
 
 

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..decode import CODECS, CodecError, make_codec
+from ..errors import SlscanError
 
 PRODUCTS = ("frames", "ground_truth", "correspondence", "rangemap", "ply")
 PRIMITIVES = ("bunny", "sphere", "box")
@@ -38,7 +39,7 @@ TEXTURE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _CODEC_FIXED = ("width", "height")
 
 
-class DatasetSpecError(ValueError):
+class DatasetSpecError(SlscanError):
     """A dataset spec that is malformed; the message names the field."""
 
 

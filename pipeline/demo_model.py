@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from ..decode import make_codec
+from ..errors import SlscanError
 from ..registration.merge import MergeOptions
 from ..registration.mesh import Mesh
 from ..registration.meshing import distances_to_mesh
@@ -60,11 +61,11 @@ def run_model_demo(
     ``out/summary.json``) after writing the model, the aligned scans, pictures and
     ``out/report.html``."""
     if views < 2:
-        raise ValueError(
+        raise SlscanError(
             f"--views must be at least 2 (a model needs overlapping views), got {views}"
         )
     if not camera_scale > 0:
-        raise ValueError(f"--camera-scale must be positive, got {camera_scale}")
+        raise SlscanError(f"--camera-scale must be positive, got {camera_scale}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}

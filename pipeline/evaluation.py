@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..decode.correspondence import Correspondence
+from ..errors import SlscanError
 from ..simulate.ground_truth import GroundTruth
 from ..triangulate.rangemap import RangeMap
 
@@ -44,7 +45,7 @@ def score_correspondence(corr: Correspondence, gt: GroundTruth) -> DecodeScore:
     lit = gt.lit_mask
     n_lit = int(lit.sum())
     if n_lit == 0:
-        raise ValueError("the ground truth has no projector-lit pixels")
+        raise SlscanError("the ground truth has no projector-lit pixels")
     dec = corr.mask & lit
     clean = dec & ~gt.mixed_mask
     mixed = dec & gt.mixed_mask
@@ -125,7 +126,7 @@ def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
     """
     P = np.asarray(points, dtype=np.float64)
     if len(P) < 4:
-        raise ValueError("a sphere fit needs at least 4 points")
+        raise SlscanError("a sphere fit needs at least 4 points")
     A = np.hstack([2 * P, np.ones((len(P), 1))])
     b = np.sum(P**2, axis=1)
     sol = np.linalg.lstsq(A, b, rcond=None)[0]

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..acquisition.capture_folder import Capture, CaptureError, CaptureWriter, read_capture
-from ..decode import Codec, CodecError, Correspondence, make_codec
+from ..decode import CodecError, Correspondence, make_codec
 from ..decode.frames import FrameError
 from ..simulate.ground_truth import GroundTruth
 from ..simulate.renderer import RenderSettings, VirtualRig
@@ -16,6 +17,9 @@ from ..simulate.scene import Scene
 from ..triangulate.rangemap import RangeMap
 from ..triangulate.rig import Rig, RigFileError
 from .progress import progress_bar
+
+if TYPE_CHECKING:
+    from ..decode import Codec
 
 RIG_FILE = "rig.yml"
 GROUND_TRUTH_FILE = "ground_truth.npz"

@@ -8,6 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import SlscanError
+
 _INVALID = (40, 40, 40)  # BGR grey for invalid pixels
 
 
@@ -17,7 +19,7 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     path = Path(path)
     ok, buf = cv2.imencode(".png", image)
     if not ok:
-        raise ValueError(f"{path}: the picture could not be encoded as PNG")
+        raise SlscanError(f"{path}: the picture could not be encoded as PNG")
     tmp = path.with_name(f".{path.name}.part")
     tmp.write_bytes(buf.tobytes())
     tmp.replace(path)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..errors import SlscanError
 from .features import DESCRIPTORS, describe, match_features
 from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .transforms import apply, fit_rigid, fit_rigid_batch, make_transform
@@ -49,7 +50,7 @@ def coarse_features(
 ) -> CoarseFeatures:
     """Downsample to ``voxel`` (default 5 point spacings) and describe every point."""
     if descriptor not in DESCRIPTORS:
-        raise ValueError(f"unknown descriptor {descriptor!r}; use one of {DESCRIPTORS}")
+        raise SlscanError(f"unknown descriptor {descriptor!r}; use one of {DESCRIPTORS}")
     cloud.require(20, "coarse alignment")
     voxel = voxel or 5.0 * cloud.spacing
     small = voxel_downsample(cloud, voxel).with_normals()

@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..errors import SlscanError
+
 DESCRIPTORS = ("fpfh", "spin")
 
 
@@ -87,7 +89,7 @@ def describe(points: np.ndarray, normals: np.ndarray, radius: float, kind: str) 
         return fpfh(points, normals, radius)
     if kind == "spin":
         return spin_images(points, normals, radius)
-    raise ValueError(f"unknown descriptor {kind!r}; use one of {DESCRIPTORS}")
+    raise SlscanError(f"unknown descriptor {kind!r}; use one of {DESCRIPTORS}")
 
 
 def match_features(

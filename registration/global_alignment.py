@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..errors import SlscanError
 from .coarse import CoarseFeatures, CoarseResult, four_pcs, pca_align, ransac
 from .coarse_frames import ransac_frames, ransac_surfels
 from .egi import egi_align
@@ -29,4 +30,4 @@ def coarse_align(
         return egi_align(source, target, seed=seed)
     if method == "pca":
         return pca_align(source, target)
-    raise ValueError(f"unknown coarse method {method!r}; use one of {COARSE_METHODS}")
+    raise SlscanError(f"unknown coarse method {method!r}; use one of {COARSE_METHODS}")

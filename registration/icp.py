@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..errors import SlscanError
 from .matching import MATCHINGS, Matcher, Matches
 from .pointcloud import PointCloud, RegistrationError, voxel_downsample
 from .result import RegistrationResult, point_to_plane_jacobian, unconstrained_directions
@@ -112,17 +113,17 @@ class ICPOptions:
             ("kernel", self.kernel, KERNELS),
         ):
             if value not in allowed:
-                raise ValueError(f"ICP {name} {value!r} is unknown; use one of {allowed}")
+                raise SlscanError(f"ICP {name} {value!r} is unknown; use one of {allowed}")
         if not self.gates or min(self.gates) <= 0:
-            raise ValueError("ICP gates must be positive multiples of the point spacing")
+            raise SlscanError("ICP gates must be positive multiples of the point spacing")
         if not 0 < self.trim <= 1:
-            raise ValueError(f"ICP trim must be in (0, 1], got {self.trim}")
+            raise SlscanError(f"ICP trim must be in (0, 1], got {self.trim}")
         if self.samples < 6 or self.max_iterations < 1:
-            raise ValueError("ICP needs samples >= 6 and max_iterations >= 1")
+            raise SlscanError("ICP needs samples >= 6 and max_iterations >= 1")
         if self.with_scale and self.metric != "point-to-point":
-            raise ValueError("scale estimation (with_scale) needs the point-to-point metric")
+            raise SlscanError("scale estimation (with_scale) needs the point-to-point metric")
         if not 0 < self.sparse_p <= 1:
-            raise ValueError(f"sparse ICP's p must be in (0, 1], got {self.sparse_p}")
+            raise SlscanError(f"sparse ICP's p must be in (0, 1], got {self.sparse_p}")
 
 
 @dataclass

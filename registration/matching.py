@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..errors import SlscanError
 from ..triangulate.lens import project
 from .pointcloud import OrganisedGrid, PointCloud
 from .transforms import row_norms
@@ -39,7 +40,7 @@ class Matcher:
 
     def __init__(self, target: PointCloud, method: str = "kdtree", workers: int = 1) -> None:
         if method not in MATCHINGS:
-            raise ValueError(f"unknown matching {method!r}; use one of {MATCHINGS}")
+            raise SlscanError(f"unknown matching {method!r}; use one of {MATCHINGS}")
         self.target = target
         self.method = method
         self.workers = workers
@@ -47,7 +48,7 @@ class Matcher:
         self.grid: OrganisedGrid | None = None
         if method == "projective":
             if target.grid is None:
-                raise ValueError(
+                raise SlscanError(
                     f"projective matching needs an organised target with its camera model "
                     f"(a range-map .npz); {target.name} has none: use kdtree matching"
                 )
@@ -60,7 +61,7 @@ class Matcher:
             return self._projective(points, max_distance)
         if self.method == "normal-shooting":
             if normals is None:
-                raise ValueError("normal shooting needs source normals")
+                raise SlscanError("normal shooting needs source normals")
             return self._normal_shooting(points, normals, max_distance)
         return self._closest(points, max_distance)
 

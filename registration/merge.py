@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..errors import SlscanError
 from ..triangulate.rangemap import RangeMap
 from .fusion import FusedModel, FusionOptions, fuse_points
 from .mesh import Mesh
@@ -65,9 +66,9 @@ class MergeOptions:
 
     def __post_init__(self) -> None:
         if self.method not in MERGE_METHODS:
-            raise ValueError(f"unknown merge method {self.method!r}; use one of {MERGE_METHODS}")
+            raise SlscanError(f"unknown merge method {self.method!r}; use one of {MERGE_METHODS}")
         if not self.voxel > 0 or not self.truncation > 0:
-            raise ValueError("the voxel and truncation must be positive")
+            raise SlscanError("the voxel and truncation must be positive")
 
 
 @dataclass

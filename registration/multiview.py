@@ -30,6 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from ..errors import SlscanError
 from .coarse import CoarseFeatures, coarse_features
 from .global_alignment import COARSE_METHODS, coarse_align
 from .icp import ICPOptions, PreparedTarget, icp, prepare_target
@@ -117,9 +118,9 @@ class MultiviewOptions:
 
     def __post_init__(self) -> None:
         if self.strategy not in STRATEGIES:
-            raise ValueError(f"unknown strategy {self.strategy!r}; use one of {STRATEGIES}")
+            raise SlscanError(f"unknown strategy {self.strategy!r}; use one of {STRATEGIES}")
         if self.coarse not in COARSE_METHODS:
-            raise ValueError(f"unknown coarse method {self.coarse!r}; use one of {COARSE_METHODS}")
+            raise SlscanError(f"unknown coarse method {self.coarse!r}; use one of {COARSE_METHODS}")
 
 
 def register_all(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import SlscanError
 from .coarse import CoarseFeatures, coarse_features
 from .global_alignment import COARSE_METHODS, coarse_align
 from .icp import ICPOptions, PreparedTarget, icp, prepare_target
@@ -41,7 +42,7 @@ def register_pair(
     start = np.eye(4) if init is None else np.asarray(init, float)
     if coarse is not None:
         if coarse not in COARSE_METHODS:
-            raise ValueError(f"unknown coarse method {coarse!r}; use one of {COARSE_METHODS}")
+            raise SlscanError(f"unknown coarse method {coarse!r}; use one of {COARSE_METHODS}")
         fs = source_features or coarse_features(source, descriptor=descriptor)
         ft = target_features or coarse_features(target, descriptor=descriptor)
         start = coarse_align(coarse, fs, ft, seed).transformation

@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..errors import SlscanError
 from ..triangulate.ply import PlyError, read_ply
 from ..triangulate.rangemap import RangeMap
 from ..triangulate.rig import Device
 from .transforms import mean_point, row_norms
 
 
-class RegistrationError(ValueError):
+class RegistrationError(SlscanError):
     """Input that registration cannot work with (empty, too small, degenerate, …)."""
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import SlscanError
 from .pointcloud import PointCloud
 from .result import point_to_plane_jacobian
 from .transforms import mean_point
@@ -27,7 +28,7 @@ def select(cloud: PointCloud, method: str, count: int, rng: np.random.Generator)
         return normal_space_sample(cloud.normals, count, rng)
     if method == "stable":
         return stable_sample(cloud.points, cloud.normals, count)
-    raise ValueError(f"unknown selection {method!r}; use one of {SELECTIONS}")
+    raise SlscanError(f"unknown selection {method!r}; use one of {SELECTIONS}")
 
 
 def normal_space_sample(
@@ -37,7 +38,7 @@ def normal_space_sample(
     polar angle and azimuth) and draw points from the buckets in turn, so that small
     features whose normals are rare are not drowned by large flat regions."""
     if normals is None:
-        raise ValueError("normal-space sampling needs normals")
+        raise SlscanError("normal-space sampling needs normals")
     theta = np.arccos(np.clip(normals[:, 2], -1, 1))
     phi = np.arctan2(normals[:, 1], normals[:, 0])
     cell = np.minimum((theta / np.pi * bins).astype(int), bins - 1) * (2 * bins) + np.minimum(
@@ -62,7 +63,7 @@ def stable_sample(points: np.ndarray, normals: np.ndarray | None, count: int) ->
     so that weakly constrained motions (sliding along a groove) keep their few informative
     points. Greedy: repeatedly serve the direction with the least accumulated constraint."""
     if normals is None:
-        raise ValueError("stable sampling needs normals")
+        raise SlscanError("stable sampling needs normals")
     centred = points - mean_point(points)
     J = point_to_plane_jacobian(centred, normals)
     scale = np.sqrt(np.mean(np.sum(centred * centred, axis=1)))

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import SlscanError
 from ..triangulate.lens import project
 from ..triangulate.rig import Device
 from .fusion import FusedModel, FusionOptions, PointFusion
@@ -63,7 +64,7 @@ class TrackingOptions:
 
     def __post_init__(self) -> None:
         if self.mode not in TRACKING_MODES:
-            raise ValueError(f"unknown tracking mode {self.mode!r}; use one of {TRACKING_MODES}")
+            raise SlscanError(f"unknown tracking mode {self.mode!r}; use one of {TRACKING_MODES}")
 
 
 @dataclass

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import SlscanError
+
 
 # NumPy's reductions along the long axis of narrow N×3 arrays are up to 10× slower than a
 # product or einsum on this kind of machine (0.8 ms against 0.08 ms for 40 000 points), and
@@ -108,7 +110,7 @@ def fit_rigid(
     w = np.ones(len(source)) if weights is None else np.asarray(weights, float)
     wsum = w.sum()
     if wsum <= 0:
-        raise ValueError("fit_rigid: the weights sum to zero")
+        raise SlscanError("fit_rigid: the weights sum to zero")
     mu_s = w @ source / wsum
     mu_t = w @ target / wsum
     S = source - mu_s

@@ -1,20 +1,19 @@
 """The virtual rig: scenes, Mitsuba rendering through a Rig, sensor and projector models,
 exact ground truth."""
 
-from .ground_truth import GroundTruth
-from .radiometry import ProjectorResponse, SensorModel
-from .renderer import RenderSettings, VirtualRig
-from .scene import Scene, SceneError, default_scene, plane_scene, sphere_scene
+from .._lazy import lazy_exports
 
-__all__ = [
-    "GroundTruth",
-    "ProjectorResponse",
-    "RenderSettings",
-    "Scene",
-    "SceneError",
-    "SensorModel",
-    "VirtualRig",
-    "default_scene",
-    "plane_scene",
-    "sphere_scene",
-]
+_EXPORTS = {
+    "GroundTruth": "ground_truth",
+    "ProjectorResponse": "radiometry",
+    "SensorModel": "radiometry",
+    "RenderSettings": "renderer",
+    "VirtualRig": "renderer",
+    "Scene": "scene",
+    "SceneError": "scene",
+    "default_scene": "scene",
+    "plane_scene": "scene",
+    "sphere_scene": "scene",
+}
+__all__ = list(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import SlscanError
 from ..triangulate.board import Board
 from ..triangulate.bundle import BundleResult, BundleView
 from ..triangulate.bundle import refine as bundle_refine
@@ -172,7 +173,7 @@ def draw_board_poses(
         ValueError: when the board cannot be placed (too large for the rig's field of view).
     """
     if partial and board.kind != "charuco":
-        raise ValueError("partial views need a ChArUco board (a chessboard must be seen whole)")
+        raise SlscanError("partial views need a ChArUco board (a chessboard must be seen whole)")
     outline = board_outline(board)
     corners = board.object_points()
     center = board_center(board)
@@ -203,7 +204,7 @@ def draw_board_poses(
                 poses.append(pose)
                 break
         else:
-            raise ValueError(
+            raise SlscanError(
                 f"cannot place the {board} board inside both the camera and the projector "
                 f"image at about {distance:.0f} mm: use a smaller board (fewer or smaller squares)"
             )

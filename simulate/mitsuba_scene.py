@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import SlscanError
 from ..triangulate.rig import Device, Rig
 from .scene import Material, Scene, SceneError, SceneObject
 
@@ -284,5 +285,5 @@ def scene_dict(
             "radiance": {"type": "rgb", "value": [scene.ambient] * 3},
         }
     else:
-        raise ValueError(f"light must be 'projector' or 'ambient', got {light!r}")
+        raise SlscanError(f"light must be 'projector' or 'ambient', got {light!r}")
     return d

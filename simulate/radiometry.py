@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import SlscanError
+
 
 @dataclass(frozen=True)
 class ProjectorResponse:
@@ -26,9 +28,9 @@ class ProjectorResponse:
 
     def __post_init__(self) -> None:
         if self.gamma <= 0:
-            raise ValueError("projector gamma must be > 0")
+            raise SlscanError("projector gamma must be > 0")
         if not 0 <= self.black_level < 1:
-            raise ValueError("projector black_level must lie in [0, 1)")
+            raise SlscanError("projector black_level must lie in [0, 1)")
 
     def emitted(self, pattern: np.ndarray) -> np.ndarray:
         """Pattern image (uint8, uint16, or float in [0, 1]) → float32 emitted values."""
@@ -80,9 +82,9 @@ class SensorModel:
 
     def __post_init__(self) -> None:
         if self.bits not in (8, 10, 12, 14, 16):
-            raise ValueError(f"ADC bit depth must be 8, 10, 12, 14 or 16, got {self.bits}")
+            raise SlscanError(f"ADC bit depth must be 8, 10, 12, 14 or 16, got {self.bits}")
         if self.exposure <= 0 or self.full_well <= 0 or self.read_noise < 0:
-            raise ValueError("exposure and full_well must be > 0, read_noise >= 0")
+            raise SlscanError("exposure and full_well must be > 0, read_noise >= 0")
 
     @property
     def max_dn(self) -> int:

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from ..errors import SlscanError
 from ..triangulate.lens import project
 from ..triangulate.rig import Rig
 from .ground_truth import GroundTruth
@@ -74,15 +75,15 @@ class RenderSettings:
 
     def __post_init__(self) -> None:
         if self.light not in LIGHT_MODES:
-            raise ValueError(f"light must be one of {LIGHT_MODES}, got {self.light!r}")
+            raise SlscanError(f"light must be one of {LIGHT_MODES}, got {self.light!r}")
         if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+            raise SlscanError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.samples_per_axis < 1 or self.samples_per_axis % 2 == 0:
-            raise ValueError("samples_per_axis must be odd (1, 3, 5, ...)")
+            raise SlscanError("samples_per_axis must be odd (1, 3, 5, ...)")
         if self.max_depth < 2:
-            raise ValueError("max_depth must be >= 2")
+            raise SlscanError("max_depth must be >= 2")
         if self.projector_filter not in ("bilinear", "nearest"):
-            raise ValueError("projector_filter must be 'bilinear' or 'nearest'")
+            raise SlscanError("projector_filter must be 'bilinear' or 'nearest'")
 
 
 class VirtualRig:
@@ -333,7 +334,7 @@ class VirtualRig:
         proj = self.rig.projector
         pat = np.asarray(pattern)
         if pat.shape[:2] != (proj.height, proj.width):
-            raise ValueError(
+            raise SlscanError(
                 f"pattern is {pat.shape[1]}x{pat.shape[0]} but the projector is "
                 f"{proj.width}x{proj.height}"
             )

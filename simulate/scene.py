@@ -34,8 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import SlscanError
 
-class SceneError(ValueError):
+
+class SceneError(SlscanError):
     """A scene file or description is malformed."""
 
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import SlscanError
+
 AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 
@@ -24,7 +26,7 @@ def parse_axis(text: str) -> np.ndarray:
     except ValueError:
         v = np.zeros(0)
     if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
-        raise ValueError(
+        raise SlscanError(
             f"turntable axis must be x, y, z or X,Y,Z (a non-zero vector), got {text!r}"
         )
     return v / np.linalg.norm(v)
@@ -46,7 +48,7 @@ def turntable_motions(views: int, axis: np.ndarray, center: np.ndarray) -> list[
     """Motions of ``views`` turntable steps: view k turned by k·360°/views about ``axis``
     through ``center`` (right-handed)."""
     if views < 1:
-        raise ValueError(f"the number of views must be at least 1, got {views}")
+        raise SlscanError(f"the number of views must be at least 1, got {views}")
     return [turntable_motion(axis, center, 2 * np.pi * k / views) for k in range(views)]
 
 

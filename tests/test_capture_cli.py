@@ -130,6 +130,30 @@ def test_patterns_command_writes_pngs(tmp_path):
     assert img.shape == (32, 64) and set(np.unique(img)) == {0, 255}
 
 
+def test_the_command_line_starts_without_the_heavy_modules():
+    """`slscan --help` and a bad option answer without importing SciPy, Numba, Mitsuba or
+    OpenCV (the commands import what they use), and the names the parser offers are the
+    library's own."""
+    import subprocess
+    import sys
+
+    from slscan.acquisition.capture_folder import LAYOUTS
+    from slscan.decode import CODECS
+    from slscan.pipeline import cli
+
+    assert cli.CODEC_NAMES == tuple(CODECS) and cli.LAYOUT_NAMES == LAYOUTS
+    probe = (
+        "import sys\n"
+        "from slscan.pipeline.cli import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "heavy = ('scipy', 'numba', 'mitsuba', 'cv2', 'pymeshlab', 'skimage', 'distributed')\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & set(heavy)))\n"
+    )
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-1] == "[]"
+
+
 @pytest.mark.parametrize(
     "command", ["rig", "patterns", "simulate", "decode", "reconstruct", "demo"]
 )
@@ -383,3 +407,41 @@ def test_simulate_without_a_scene_and_absurd_sizes(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["patterns", "gray", "--projector", "100000x100000", "--out", str(out)])
     assert "larger than any projector" in capsys.readouterr().err
+
+
+def test_one_error_type_for_bad_input_and_bugs_keep_their_traceback(monkeypatch, capsys):
+    """Every stage's bad-input error is a SlscanError (printed in one line, exit 2); any other
+    exception is a bug and propagates with its traceback."""
+    from slscan.acquisition.capture_folder import CaptureError
+    from slscan.decode import CodecError, FrameError
+    from slscan.errors import SlscanError
+    from slscan.pipeline import cli
+    from slscan.pipeline.dataset import DatasetError
+    from slscan.pipeline.dataset_spec import DatasetSpecError
+    from slscan.registration import RegistrationError
+    from slscan.simulate import SceneError
+    from slscan.triangulate import BoardError, CalibrationError, RigFileError
+    from slscan.triangulate.ply import PlyError
+    from slscan.triangulate.rangemap import RangeMapError
+    from slscan.triangulate.triangulation import TriangulationError
+
+    stage_errors = [
+        CaptureError, CodecError, FrameError, DatasetError, DatasetSpecError, RegistrationError,
+        SceneError, BoardError, CalibrationError, RigFileError, PlyError, RangeMapError,
+        TriangulationError,
+    ]  # fmt: skip
+    assert all(issubclass(e, SlscanError) for e in stage_errors)
+
+    def bad_input(args):
+        raise RigFileError("rig x.yml: camera_matrix is not 3x3")
+
+    monkeypatch.setattr(cli, "cmd_rig_default", bad_input)
+    assert cli.main(["rig", "default"]) == 2
+    assert capsys.readouterr().err == "slscan: error: rig x.yml: camera_matrix is not 3x3\n"
+
+    def bug(args):
+        raise ValueError("a bug, not bad input")
+
+    monkeypatch.setattr(cli, "cmd_rig_default", bug)
+    with pytest.raises(ValueError, match="a bug"):
+        cli.main(["rig", "default"])

@@ -70,6 +70,30 @@ def test_plane_and_sphere_with_a_colour_camera():
     assert abs(radius - 25) <= 0.1 and np.sqrt(np.mean(res**2)) <= 0.3
 
 
+@pytest.mark.parametrize("nir", [False, True])
+def test_compiled_alignment_equals_the_numpy_version(nir, monkeypatch):
+    """The Numba DP kernel gives the NumPy recurrences' matches exactly, on a rendered sphere
+    before a plane (both passes, edges already taken in the second)."""
+    import slscan.decode.debruijn as debruijn
+
+    if debruijn._align_rows is None:
+        pytest.skip("Numba is not installed")
+    rig = roi_rig(240, 200)
+    scene = sphere_scene()
+    vr = VirtualRig(scene, rig, COLOR)
+    codec = DeBruijn.nir(*rig.projector.size) if nir else DeBruijn(*rig.projector.size)
+    frames = vr.capture(codec.patterns())
+    compiled = codec.decode(frames)
+    reference = debruijn.DeBruijn._align
+    monkeypatch.setattr(
+        debruijn.DeBruijn, "_align", lambda self, *a: reference(self, *a, numpy=True)
+    )
+    plain = codec.decode(frames)
+    assert compiled.mask.sum() > 0.5 * compiled.mask.size
+    assert np.array_equal(compiled.u, plain.u, equal_nan=True)
+    assert np.array_equal(compiled.sigma_u, plain.sigma_u, equal_nan=True)
+
+
 def test_nir_parameter_set_on_a_plane():
     rig = roi_rig(320, 200)
     vr = VirtualRig(plane_scene(), rig, COLOR)

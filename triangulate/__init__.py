@@ -1,36 +1,28 @@
 """Geometry: the rig model and its file format, calibration, triangulation, range maps, PLY
 export."""
 
-from .board import Board, BoardError
-from .calibration import CalibrationError, CalibrationResult, calibrate, evaluate, observe_view
-from .ply import PlyData, read_ply, write_ply
-from .rangemap import RangeMap
-from .rig import Device, Rig, RigFileError, default_rig
-from .triangulation import (
-    TriangulationError,
-    triangulate_optimal,
-    triangulate_ray_plane,
-    triangulate_ray_ray,
-)
+from .._lazy import lazy_exports
 
-__all__ = [
-    "Board",
-    "BoardError",
-    "CalibrationError",
-    "CalibrationResult",
-    "Device",
-    "PlyData",
-    "RangeMap",
-    "Rig",
-    "RigFileError",
-    "TriangulationError",
-    "calibrate",
-    "default_rig",
-    "evaluate",
-    "observe_view",
-    "read_ply",
-    "triangulate_optimal",
-    "triangulate_ray_plane",
-    "triangulate_ray_ray",
-    "write_ply",
-]
+_EXPORTS = {
+    "Board": "board",
+    "BoardError": "board",
+    "CalibrationError": "calibration",
+    "CalibrationResult": "calibration",
+    "calibrate": "calibration",
+    "evaluate": "calibration",
+    "observe_view": "calibration",
+    "PlyData": "ply",
+    "read_ply": "ply",
+    "write_ply": "ply",
+    "RangeMap": "rangemap",
+    "Device": "rig",
+    "Rig": "rig",
+    "RigFileError": "rig",
+    "default_rig": "rig",
+    "TriangulationError": "triangulation",
+    "triangulate_optimal": "triangulation",
+    "triangulate_ray_plane": "triangulation",
+    "triangulate_ray_ray": "triangulation",
+}
+__all__ = list(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

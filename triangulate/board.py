@@ -20,8 +20,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..errors import SlscanError
 
-class BoardError(ValueError):
+
+class BoardError(SlscanError):
     """A malformed board description."""
 
 
@@ -175,7 +177,7 @@ class Board:
         if gray.ndim == 3:
             gray = cv2.cvtColor(gray, cv2.COLOR_RGB2GRAY)
         if gray.dtype != np.uint8:
-            raise ValueError("board detection needs an 8-bit image")
+            raise SlscanError("board detection needs an 8-bit image")
         if self.kind == "chess":
             flags = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
             found, corners = cv2.findChessboardCornersSB(gray, (self.cols, self.rows), flags=flags)

@@ -20,6 +20,8 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from ..errors import SlscanError
+
 # Which of OpenCV's (k1, k2, p1, p2, k3) each distortion model estimates.
 FREE_DISTORTION = {
     "none": (),
@@ -86,7 +88,7 @@ def projector_from_dlt(points_cam: np.ndarray, pixels: np.ndarray) -> tuple[np.n
         ValueError: fewer than 6 points or a degenerate (coplanar) set.
     """
     if len(points_cam) < 6:
-        raise ValueError("the projector DLT needs at least 6 corners")
+        raise SlscanError("the projector DLT needs at least 6 corners")
     # Hartley normalisation of both point sets.
     mx, mu = points_cam.mean(axis=0), pixels.mean(axis=0)
     sx = np.sqrt(3) / np.mean(np.linalg.norm(points_cam - mx, axis=1))
@@ -102,7 +104,7 @@ def projector_from_dlt(points_cam: np.ndarray, pixels: np.ndarray) -> tuple[np.n
     A[1::2, 8:12] = -x[:, 1:2] * Xh
     _, sing, vt = np.linalg.svd(A)
     if sing[-2] < 1e-9 * sing[0]:
-        raise ValueError("the projector DLT is degenerate (all corners coplanar?)")
+        raise SlscanError("the projector DLT is degenerate (all corners coplanar?)")
     Pn = vt[-1].reshape(3, 4)
     T2 = np.array([[su, 0, -su * mu[0]], [0, su, -su * mu[1]], [0, 0, 1]])
     T3 = np.diag([sx, sx, sx, 1.0])

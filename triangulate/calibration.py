@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from ..errors import SlscanError
 from .board import Board
 from .bundle import BundleResult, BundleView, projector_from_dlt
 from .bundle import refine as bundle_refine
@@ -41,7 +42,7 @@ DISTORTION_MODELS = {
 }
 
 
-class CalibrationError(ValueError):
+class CalibrationError(SlscanError):
     """Calibration cannot proceed: too few usable views, board not found, degenerate data."""
 
 

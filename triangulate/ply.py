@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import SlscanError
+
 _PLY_TYPES = {
     "char": "i1",
     "int8": "i1",
@@ -32,7 +34,7 @@ _PLY_TYPES = {
 }
 
 
-class PlyError(ValueError):
+class PlyError(SlscanError):
     """A PLY file that cannot be read."""
 
 

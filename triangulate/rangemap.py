@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..decode.correspondence import Correspondence
+from ..errors import SlscanError
 from .outliers import neighbours_close, reject_outliers
 from .ply import write_ply
 from .rig import Device, Rig
@@ -23,7 +24,7 @@ _NPZ_FIELDS = ("points", "normals", "colors", "mask", "confidence", "camera_matr
 _NPZ_FIELDS += ("camera_distortion", "camera_size")
 
 
-class RangeMapError(ValueError):
+class RangeMapError(SlscanError):
     """A range-map file that cannot be read."""
 
 
@@ -58,7 +59,7 @@ class RangeMap:
     def __post_init__(self) -> None:
         h, w = self.mask.shape
         if self.points.shape != (h, w, 3) or self.camera.size != (w, h):
-            raise ValueError(
+            raise SlscanError(
                 f"range map of {w}x{h} pixels does not match its arrays {self.points.shape} "
                 f"or its camera of {self.camera.width}x{self.camera.height}"
             )
@@ -98,11 +99,11 @@ class RangeMap:
                 pixels (see :mod:`slscan.triangulate.outliers`).
         """
         if method not in METHODS:
-            raise ValueError(f"unknown triangulation method {method!r}; use one of {METHODS}")
+            raise SlscanError(f"unknown triangulation method {method!r}; use one of {METHODS}")
         if method == "auto":
             method = "ray-ray" if corr.has_u and corr.has_v else "ray-plane"
         if method in ("ray-ray", "midpoint") and not (corr.has_u and corr.has_v):
-            raise ValueError(
+            raise SlscanError(
                 f"{method} triangulation needs projector columns and rows (u and v); this "
                 "codec decoded only one axis: use --method ray-plane"
             )
@@ -115,7 +116,7 @@ class RangeMap:
             sigma = np.full(corr.mask.shape, np.nan)
         else:
             if not corr.has_u:
-                raise ValueError("ray-plane triangulation needs projector columns (u)")
+                raise SlscanError("ray-plane triangulation needs projector columns (u)")
             points = triangulate_ray_plane(rig, corr.u, corr.mask)
             sigma = ray_plane_sigma(rig, corr.u, corr.mask, points, corr.sigma_u)
         mask = np.all(np.isfinite(points), axis=-1)

@@ -17,9 +17,10 @@ import cv2
 import numpy as np
 
 from ..decode.response import response_lut
+from ..errors import SlscanError
 
 
-class RigFileError(ValueError):
+class RigFileError(SlscanError):
     """A rig file is missing, unreadable or has a missing or malformed field."""
 
 
@@ -42,7 +43,7 @@ class Device:
         dist = np.zeros(5)
         d = np.asarray(self.dist, dtype=np.float64).ravel()
         if d.size > 5:
-            raise ValueError(f"only 5 distortion coefficients are supported, got {d.size}")
+            raise SlscanError(f"only 5 distortion coefficients are supported, got {d.size}")
         dist[: d.size] = d
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", dist)
@@ -94,7 +95,7 @@ class Device:
         """The same camera reading out only the window ``[x0, x0+width) × [y0, y0+height)``
         (a region of interest): the principal point shifts by ``(x0, y0)``."""
         if x0 < 0 or y0 < 0 or x0 + width > self.width or y0 + height > self.height:
-            raise ValueError(f"crop window exceeds the {self.width}x{self.height} sensor")
+            raise SlscanError(f"crop window exceeds the {self.width}x{self.height} sensor")
         K = self.K.copy()
         K[0, 2] -= x0
         K[1, 2] -= y0
@@ -127,14 +128,14 @@ class Rig:
         R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
         t = np.asarray(self.t, dtype=np.float64).reshape(3)
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-            raise ValueError("R is not a rotation matrix (R Rᵀ ≠ I or det(R) < 0)")
+            raise SlscanError("R is not a rotation matrix (R Rᵀ ≠ I or det(R) < 0)")
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
         if self.projector_response is not None:
             try:
                 lut = np.array(response_lut(self.projector_response))
             except ValueError as exc:
-                raise ValueError(f"projector_response: {exc}") from None
+                raise SlscanError(f"projector_response: {exc}") from None
             object.__setattr__(self, "projector_response", lut)
 
     @property

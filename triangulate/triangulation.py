@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import SlscanError
 from .lens import camera_rays, pixels_to_normalized, project
 from .rig import Rig
 
 
-class TriangulationError(ValueError):
+class TriangulationError(SlscanError):
     """Inputs that cannot be triangulated (wrong shapes, nothing valid, degenerate rig)."""
 
 
