@@ -219,6 +219,14 @@ class Capture:
         return dict(self.manifest["codec"].get("params", {}))
 
     @property
+    def pattern_names(self) -> list[str]:
+        """One name per frame (``frame N`` where the manifest names none)."""
+        return [
+            str(f.get("pattern") or f"frame {i}") if isinstance(f, dict) else f"frame {i}"
+            for i, f in enumerate(self.manifest.get("frames", []))
+        ] or [f"frame {i}" for i in range(len(self.frames))]
+
+    @property
     def rig_path(self) -> Path | None:
         rig = self.manifest.get("rig")
         return self.folder / rig if rig else None

@@ -209,7 +209,32 @@ def decode_capture(capture: Capture) -> Correspondence:
             f"capture {capture.folder}: not one pixel decoded ({capture.codec_name}): "
             f"{_likely_cause(capture.frames)}"
         )
+    _check_frame_order(capture, codec)
     return corr
+
+
+def _check_frame_order(capture: Capture, codec: Codec) -> None:
+    """Refuse a Gray / XOR capture whose frames are out of order (it would decode to a
+    confident, wrong map): see :mod:`slscan.decode.frame_order`. The rig, when the capture
+    has one, says which way the decoded values must run."""
+    from ..decode.frame_order import check_gray_order, expected_directions
+    from ..decode.gray import GrayCode
+
+    if not isinstance(codec, GrayCode):
+        return
+    directions = None
+    if capture.rig_path is not None and capture.rig_path.is_file():
+        try:
+            directions = expected_directions(Rig.load(capture.rig_path))
+        except RigFileError:
+            directions = None  # a bad rig is reported where it is used
+    names = capture.pattern_names
+    names = names if len(names) == len(capture.frames) else None
+    report = check_gray_order(codec, capture.frames, names, directions)
+    if not report.ok:
+        raise CaptureError(
+            f"capture {capture.folder}: the frames look out of order: {report.problem}"
+        )
 
 
 def _likely_cause(frames: list[np.ndarray]) -> str:

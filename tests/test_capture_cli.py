@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import cv2
@@ -445,3 +446,54 @@ def test_one_error_type_for_bad_input_and_bugs_keep_their_traceback(monkeypatch,
     monkeypatch.setattr(cli, "cmd_rig_default", bug)
     with pytest.raises(ValueError, match="a bug"):
         cli.main(["rig", "default"])
+
+
+def _swap(folder, pairs):
+    for i, j in pairs:
+        a, b = folder / f"frame_{i:03d}.png", folder / f"frame_{j:03d}.png"
+        tmp = folder / "swap.tmp"
+        a.rename(tmp)
+        b.rename(a)
+        tmp.rename(b)
+
+
+@pytest.mark.parametrize("code", ["gray", "xor04"])
+@pytest.mark.parametrize(
+    ("fault", "pairs", "named"),
+    [
+        # frames 2.. are the column bits, most significant first, pattern then inverse
+        ("pattern and inverse of a column bit", [(10, 11)], ["10", "11"]),
+        ("pattern and inverse of the finest column bit", [(22, 23)], ["22", "23"]),
+        ("two column bit planes", [(14, 16), (15, 17)], ["14", "15", "16", "17"]),
+        ("pattern and inverse of a row bit", [(30, 31)], ["30", "31"]),
+        ("patterns of two bits", [(6, 12)], ["6", "7", "12", "13"]),
+    ],
+)
+def test_frames_out_of_order_are_refused_naming_them(
+    cli_capture, tmp_path, capsys, code, fault, pairs, named
+):
+    """A swapped pattern/inverse pair, two swapped bit planes or two swapped patterns decode
+    to a confident wrong map; the capture is refused, naming the frames (the correct one
+    decodes: test_decode_and_reconstruct_from_the_command_line)."""
+    if code == "gray":
+        folder = _copy(cli_capture, tmp_path)
+    else:
+        folder = tmp_path / "xor"
+        rig_path = tmp_path / "rig.yml"
+        roi_rig(160, 128).save(rig_path)
+        scene_path = tmp_path / "scene.json"
+        scene_path.write_text(json.dumps(SCENE))
+        args = ["simulate", "--scene", str(scene_path), "--rig", str(rig_path)]
+        assert main([*args, "--codec", code, "--out", str(folder)]) == 0
+        capsys.readouterr()
+    assert main(["decode", str(folder), "--out", str(tmp_path / "ok.npz")]) == 0
+    _swap(folder, pairs)
+    out = tmp_path / "corr.npz"
+    assert main(["decode", str(folder), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("slscan: error: capture "), err
+    assert "out of order" in err[0]
+    said = err[0].split("out of order", 1)[1]
+    for frame in named:
+        assert re.search(rf"(?<![\d_(]){frame}(?![\d%)])", said), (frame, said)
+    assert not out.exists()
