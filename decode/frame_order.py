@@ -120,17 +120,20 @@ def check_gray_order(
     1}``, from the rig: :func:`expected_directions`); without it, either way passes as long
     as it is one way (a swap whose mirrored block covers the whole view then goes unseen)."""
     names = names or codec.pattern_names()
-    stack = to_float_stack(frames, codec.frame_count)
-    white, black = stack[0], stack[1]
-    contrast = white - black
-    lit = contrast > max(codec.min_contrast, 0.02)
+    full = to_float_stack(frames, codec.frame_count)
     report = OrderReport()
-    if lit.sum() < 100:
-        return report  # nothing to check; the decoder reports a dark capture itself
     k = 2
     for axis, bits, along in (("columns", codec.column_bits, 1), ("rows", codec.row_bits, 0)):
         if bits == 0:
             continue
+        # Every second line across the direction checked: the statistics need no more, and
+        # the check costs half a decode instead of a whole one.
+        stack = full[:, ::2, :] if along == 1 else full[:, :, ::2]
+        white, black = stack[0], stack[1]
+        contrast = white - black
+        lit = contrast > max(codec.min_contrast, 0.02)
+        if lit.sum() < 100:
+            return report  # nothing to check; the decoder reports a dark capture itself
         first = k
         pattern, inverse = stack[k : k + 2 * bits : 2], stack[k + 1 : k + 2 * bits : 2]
         k += 2 * bits
