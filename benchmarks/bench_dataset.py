@@ -76,9 +76,9 @@ def run(quick: bool = False) -> list[str]:
         "worker than in one process.",
         "",
         "| run | wall | cluster start-up + shut-down | scans/hour | per-scan median | "
-        "efficiency | Dask overhead per task (scheduling; task in a worker) | peak RSS per "
-        "worker |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "efficiency | Dask overhead per task (scheduling; task in a worker) | driver CPU "
+        "(scheduler, nannies; serial: the scans) | peak RSS per worker |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name in MODES:
         wall, cluster = med(name, "wall_seconds"), med(name, "cluster_seconds")
@@ -99,12 +99,16 @@ def run(quick: bool = False) -> list[str]:
         lines.append(
             f"| {name} | {wall:.1f} s | {cluster:.1f} s | {3600 * scans / wall:.0f} | "
             f"{med(name, 'median_scan_seconds'):.2f} s | {efficiency} | {overhead} | "
+            f"{med(name, 'driver_cpu_seconds'):.1f} s | "
             f"{max(t['peak_rss_mb'] for t in trials[name]):.0f} MB |"
         )
     lines.append("")
     lines.append(
         "Efficiency: the 1-worker time (without start-up and shut-down) over the N-worker "
-        "time × N. Each scan's files are identical in all three runs (tests/test_dataset.py)."
+        "time × N. Driver CPU: the CPU time of the `slscan dataset` process, which holds the "
+        "scheduler and the nannies of a local cluster: on 2 cores it competes with a worker "
+        "that renders with 2 threads. Each scan's files are identical in all three runs "
+        "(tests/test_dataset.py)."
     )
     return lines
 

@@ -194,6 +194,7 @@ def generate_dataset(
     out = Path(out).resolve()
     prepare_folder(spec, out, resume)
     start = time.monotonic()
+    cpu_start = _cpu_seconds()
     plans = [plan_scan(spec, i) for i in range(spec.scans)]
     folders = [out / scan_name(i, spec.scans) for i in range(spec.scans)]
     records: dict[int, dict[str, Any]] = {}
@@ -230,7 +231,17 @@ def generate_dataset(
             )
     finally:
         index.rewrite(list(records.values()))
+    cluster["driver_cpu_seconds"] = round(_cpu_seconds() - cpu_start, 2)
     return _summarise(spec, out, records, time.monotonic() - start, len(todo), cluster, serial)
+
+
+def _cpu_seconds() -> float:
+    """CPU time of this process so far (with a local cluster: the driver, the scheduler and
+    the nannies, which share this process; the workers are apart)."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def _run_serial(plans, folders, todo, retries, finished, log) -> None:
@@ -404,6 +415,7 @@ def _summarise(
         "workers": "serial" if serial else cluster["workers"],
         "cluster_startup_seconds": None if serial else cluster["startup_seconds"],
         "cluster_shutdown_seconds": None if serial else cluster["shutdown_seconds"],
+        "driver_cpu_seconds": cluster["driver_cpu_seconds"],
         "median_point_error_mm": _median([r.get("point_error_mm_median") for r in ok]),
         "median_coverage": _median([r.get("coverage") for r in ok]),
     }
