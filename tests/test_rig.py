@@ -146,3 +146,26 @@ def test_implausible_rig_files_are_refused(tmp_path, change, message):
     with pytest.raises(RigFileError, match=message) as err:
         Rig.load(path)
     assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('{"camera_matrix": [1, 2]}', "field 'camera_matrix' cannot be read"),  # JSON
+        ("[]\n", "not OpenCV FileStorage"),
+        ("%YAML:1.0\n---\ncamera_matrix: [1, 2]\n", "field 'camera_matrix' cannot be read"),
+        ("%YAML:1.0\n---\ncamera_matrix: seven\n", "field 'camera_matrix'"),
+        ("", "not OpenCV FileStorage"),
+    ],
+)
+def test_malformed_rig_files_give_one_line(tmp_path, capsys, text, message):
+    """JSON, a list, a matrix written as a YAML list or a word, an empty file: one line
+    naming the file (OpenCV 5 raises SystemError for some of them), never a traceback."""
+    path = tmp_path / "rig.yml"
+    path.write_text(text)
+    with pytest.raises(RigFileError, match=message):
+        Rig.load(path)
+    assert main(["simulate", "--rig", str(path), "--out", str(tmp_path / "cap")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"slscan: error: rig file {path}"), err
+    assert not (tmp_path / "cap").exists()

@@ -217,10 +217,11 @@ class Rig:
             raise RigFileError(f"rig file not found: {path}")
         try:
             fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-        except cv2.error as exc:
+        except (cv2.error, SystemError) as exc:
+            # OpenCV 5 wraps its parse error in a SystemError; the cause holds its message.
             raise RigFileError(
-                f"rig file {path} is not OpenCV FileStorage YAML/XML: {exc}"
-            ) from exc
+                f"rig file {path} is not OpenCV FileStorage YAML/XML: {_cv_reason(exc)}"
+            ) from None
         if not fs.isOpened():
             raise RigFileError(f"rig file {path} could not be opened as OpenCV FileStorage")
         try:
@@ -261,12 +262,19 @@ def _matrix(
     shape: tuple[int, int] | None,
     optional: bool = False,
 ) -> np.ndarray:
-    node = fs.getNode(key)
-    if node.empty():
+    try:
+        node = fs.getNode(key)
+        empty = node.empty()
+        mat = None if empty else node.mat()
+    except (cv2.error, SystemError) as exc:
+        raise RigFileError(
+            f"rig file {path}: field '{key}' cannot be read ({_cv_reason(exc)}): a rig file is "
+            "a map of named matrices (slscan rig default writes one)"
+        ) from None
+    if empty:
         if optional:
             return np.zeros(5)
         raise RigFileError(f"rig file {path}: missing field '{key}'")
-    mat = node.mat()
     if mat is None:
         raise RigFileError(f"rig file {path}: field '{key}' is not a matrix")
     mat = np.asarray(mat, dtype=np.float64)
@@ -277,6 +285,13 @@ def _matrix(
     if not np.all(np.isfinite(mat)):
         raise RigFileError(f"rig file {path}: field '{key}' contains NaN or infinity")
     return mat.reshape(shape) if shape is not None else mat.ravel()
+
+
+def _cv_reason(exc: BaseException) -> str:
+    """OpenCV's own message from a ``cv2.error`` (OpenCV 5 wraps it in a SystemError)."""
+    cause = exc.__cause__ if isinstance(exc, SystemError) and exc.__cause__ else exc
+    text = str(cause).strip().splitlines()[-1] if str(cause).strip() else type(cause).__name__
+    return text.split(" error: ", 1)[-1]
 
 
 def _response(fs: cv2.FileStorage, path: Path) -> tuple[float | None, np.ndarray | None]:
