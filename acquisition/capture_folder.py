@@ -187,19 +187,55 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
         raise CaptureError(f"{folder} is not a capture folder: no {MANIFEST}")
     try:
         manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CaptureError(f"{path} is not valid JSON: {exc}") from None
+    _check_manifest(manifest, path)
+    return manifest
+
+
+def _check_manifest(manifest: Any, path: Path) -> None:
+    """The manifest's structure, field by field: a malformed one is refused naming the field
+    (a hand-edited or truncated manifest must not surface as a KeyError or TypeError)."""
+
+    def bad(field: str, want: str, got: Any) -> CaptureError:
+        return CaptureError(f"{path}: '{field}' must be {want}, got {json.dumps(got)[:60]}")
+
+    if not isinstance(manifest, dict):
+        raise CaptureError(
+            f"{path}: the manifest must be a JSON object, got {type(manifest).__name__}"
+        )
     if manifest.get("format") != FORMAT:
         raise CaptureError(f"{path} is not an slscan capture manifest")
-    if manifest.get("format_version", 0) > FORMAT_VERSION:
+    version = manifest.get("format_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise bad("format_version", "a whole number", version)
+    if version > FORMAT_VERSION:
         raise CaptureError(
-            f"{path} has format version {manifest['format_version']}; this "
-            f"slscan reads up to {FORMAT_VERSION}: upgrade slscan"
+            f"{path} has format version {version}; this slscan reads up to "
+            f"{FORMAT_VERSION}: upgrade slscan"
         )
     for key in ("codec", "frames"):
         if key not in manifest:
             raise CaptureError(f"{path} has no '{key}'")
-    return manifest
+    codec = manifest["codec"]
+    if not isinstance(codec, dict) or not isinstance(codec.get("name"), str):
+        raise bad("codec", 'an object with a "name"', codec)
+    if not isinstance(codec.get("params", {}), dict):
+        raise bad("codec.params", "an object", codec.get("params"))
+    frames = manifest["frames"]
+    if not isinstance(frames, list):
+        raise bad("frames", "a list", frames)
+    for i, frame in enumerate(frames):
+        if not isinstance(frame, dict):
+            raise bad(f"frames[{i}]", "an object", frame)
+        if not isinstance(frame.get("file"), str) or not frame["file"]:
+            raise bad(f"frames[{i}].file", "a file name", frame.get("file"))
+    for key in ("rig", "ground_truth"):
+        if manifest.get(key) is not None and not isinstance(manifest[key], str):
+            raise bad(key, "a file name or null", manifest[key])
+    for key in ("camera", "turntable"):
+        if manifest.get(key) is not None and not isinstance(manifest[key], dict):
+            raise bad(key, "an object", manifest[key])
 
 
 @dataclass

@@ -497,3 +497,35 @@ def test_frames_out_of_order_are_refused_naming_them(
     for frame in named:
         assert re.search(rf"(?<![\d_(]){frame}(?![\d%)])", said), (frame, said)
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (lambda m: m["frames"][3].pop("file"), "frames[3].file"),
+        (lambda m: m["frames"][2].update(file=17), "frames[2].file"),
+        (lambda m: m.update(frames={"a": 1}), "frames"),
+        (lambda m: m.update(format_version="1"), "format_version"),
+        (lambda m: m.update(codec="gray"), "codec"),
+        (lambda m: m["codec"].update(params=[1]), "codec.params"),
+        (lambda m: m.update(rig=3), "rig"),
+        (lambda m: m.update(camera=[]), "camera"),
+    ],
+)
+def test_malformed_manifest_names_the_field(cli_capture, tmp_path, capsys, edit, field):
+    """A hand-edited manifest: one line naming the field, never a KeyError or TypeError."""
+    folder = _copy(cli_capture, tmp_path)
+    manifest = json.loads((folder / "capture.json").read_text())
+    edit(manifest)
+    (folder / "capture.json").write_text(json.dumps(manifest))
+    assert main(["decode", str(folder), "--out", str(tmp_path / "c.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("slscan: error: "), err
+    assert f"'{field}'" in err[0]
+
+
+def test_manifest_that_is_not_an_object(cli_capture, tmp_path, capsys):
+    folder = _copy(cli_capture, tmp_path)
+    (folder / "capture.json").write_text("[1, 2]")
+    assert main(["decode", str(folder), "--out", str(tmp_path / "c.npz")]) == 2
+    assert "must be a JSON object" in capsys.readouterr().err
