@@ -58,6 +58,20 @@ def cli_capture(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def xor_capture(tmp_path_factory):
+    """The same scene and rig as cli_capture, under XOR-04 codes."""
+    root = tmp_path_factory.mktemp("xor")
+    rig_path = root / "rig.yml"
+    roi_rig(160, 128).save(rig_path)
+    scene_path = root / "scene.json"
+    scene_path.write_text(json.dumps(SCENE))
+    out = root / "capture"
+    args = ["simulate", "--scene", str(scene_path), "--rig", str(rig_path), "--codec", "xor04"]
+    assert main([*args, "--out", str(out)]) == 0
+    return out
+
+
 def _copy(capture, tmp_path):
     dst = tmp_path / "copy"
     shutil.copytree(capture, dst)
@@ -470,22 +484,12 @@ def _swap(folder, pairs):
     ],
 )
 def test_frames_out_of_order_are_refused_naming_them(
-    cli_capture, tmp_path, capsys, code, fault, pairs, named
+    cli_capture, xor_capture, tmp_path, capsys, code, fault, pairs, named
 ):
     """A swapped pattern/inverse pair, two swapped bit planes or two swapped patterns decode
     to a confident wrong map; the capture is refused, naming the frames (the correct one
     decodes: test_decode_and_reconstruct_from_the_command_line)."""
-    if code == "gray":
-        folder = _copy(cli_capture, tmp_path)
-    else:
-        folder = tmp_path / "xor"
-        rig_path = tmp_path / "rig.yml"
-        roi_rig(160, 128).save(rig_path)
-        scene_path = tmp_path / "scene.json"
-        scene_path.write_text(json.dumps(SCENE))
-        args = ["simulate", "--scene", str(scene_path), "--rig", str(rig_path)]
-        assert main([*args, "--codec", code, "--out", str(folder)]) == 0
-        capsys.readouterr()
+    folder = _copy(cli_capture if code == "gray" else xor_capture, tmp_path)
     assert main(["decode", str(folder), "--out", str(tmp_path / "ok.npz")]) == 0
     _swap(folder, pairs)
     out = tmp_path / "corr.npz"

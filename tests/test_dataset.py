@@ -79,7 +79,7 @@ def test_serial_dataset_holds_every_scan_with_its_draws(serial):
     assert len({r["params"]["codec"]["name"] for r in rows}) >= 2
     assert len({r["params"]["object"]["source"] for r in rows}) >= 2
     summary = json.loads((serial / "summary.json").read_text())
-    assert summary["ok"] == 6 and summary["peak_rss_mb"] < 1500
+    assert summary["ok"] == 6 and summary["failed"] == 0
 
 
 def test_a_scan_depends_only_on_the_seed_and_its_index():
@@ -91,20 +91,6 @@ def test_a_scan_depends_only_on_the_seed_and_its_index():
     # Adding scans leaves the first ones unchanged.
     more = DatasetSpec.from_dict({**json.loads(SPEC.read_text()), "scans": 60}, SPEC.parent)
     assert plan_scan(more, 5)["render_seed"] == plan_scan(spec, 5)["render_seed"]
-
-
-def test_two_local_workers_make_the_same_files(serial, tmp_path):
-    out = tmp_path / "two"
-    run = subprocess.run(
-        [*SLSCAN, "dataset", str(SPEC), "--out", str(out), "--workers", "2"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert run.returncode == 0, run.stderr
-    assert "dashboard http://" in run.stderr and "6 of 6 scans ok" in run.stdout
-    _assert_same(out, serial)
-    assert len({r["worker"] for r in _rows(out)}) == 2  # both workers made scans
 
 
 def _wait_for(condition, timeout: float, what: str) -> None:
@@ -196,6 +182,10 @@ def test_a_killed_worker_loses_nothing_on_a_separate_scheduler(serial, tmp_path)
 
 
 def test_a_killed_driver_resumes_to_the_same_dataset(serial, tmp_path):
+    """A 2-worker local cluster (the default for 2 cores, as `--workers 2`), its driver and
+    workers SIGKILLed after two scans; `--resume` on a fresh cluster makes the rest. Every
+    frame and ground truth equals the serial run's, so the dataset does not depend on the
+    number of workers or on which worker made a scan."""
     out = tmp_path / "killed"
     cmd = [*SLSCAN, "dataset", str(SPEC), "--out", str(out), "--workers", "2"]
     driver = subprocess.Popen(
@@ -214,6 +204,12 @@ def test_a_killed_driver_resumes_to_the_same_dataset(serial, tmp_path):
     again = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
     assert f"{len(finished)} of 6 scans already done" in again.stderr
+    assert "Dask: 2 worker(s)" in again.stderr and "dashboard http://" in again.stderr
+    assert "6 of 6 scans ok" in again.stdout
+    rows = _rows(out)
+    assert len({r["worker"] for r in rows}) >= 3  # two clusters, both workers used
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["peak_rss_mb"] < 1200  # per worker process (MB), measured 0.62–0.77 GB
     # Finished scans were not made again; the rest were, to the same bytes.
     assert all((out / n / "scan.json").stat().st_mtime_ns == t for n, t in stamps.items())
     _assert_same(out, serial)
