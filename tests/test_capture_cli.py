@@ -32,44 +32,28 @@ SCENE = {
 }
 
 
-@pytest.fixture(scope="module")
-def cli_capture(tmp_path_factory):
-    """A capture folder written by `slscan simulate` with a small rig."""
-    root = tmp_path_factory.mktemp("cli")
+def _simulate(root, codec: str):
+    """A capture folder written by `slscan simulate` of SCENE with a small rig."""
     rig_path = root / "rig.yml"
     roi_rig(160, 128).save(rig_path)
     scene_path = root / "scene.json"
     scene_path.write_text(json.dumps(SCENE))
     out = root / "capture"
-    code = main(
-        [
-            "simulate",
-            "--scene",
-            str(scene_path),
-            "--rig",
-            str(rig_path),
-            "--codec",
-            "gray",
-            "--out",
-            str(out),
-        ]
-    )
-    assert code == 0
+    args = ["simulate", "--scene", str(scene_path), "--rig", str(rig_path), "--codec", codec]
+    assert main([*args, "--out", str(out)]) == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def cli_capture(tmp_path_factory):
+    """A Gray-code capture folder written by `slscan simulate` with a small rig."""
+    return _simulate(tmp_path_factory.mktemp("cli"), "gray")
 
 
 @pytest.fixture(scope="module")
 def xor_capture(tmp_path_factory):
     """The same scene and rig as cli_capture, under XOR-04 codes."""
-    root = tmp_path_factory.mktemp("xor")
-    rig_path = root / "rig.yml"
-    roi_rig(160, 128).save(rig_path)
-    scene_path = root / "scene.json"
-    scene_path.write_text(json.dumps(SCENE))
-    out = root / "capture"
-    args = ["simulate", "--scene", str(scene_path), "--rig", str(rig_path), "--codec", "xor04"]
-    assert main([*args, "--out", str(out)]) == 0
-    return out
+    return _simulate(tmp_path_factory.mktemp("xor"), "xor04")
 
 
 def _copy(capture, tmp_path):
