@@ -427,10 +427,21 @@ def _layout_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--projector", type=_size, help="projector WIDTHxHEIGHT (plain layouts)")
 
 
+def _output_file(path: str) -> Path:
+    """``--out FILE`` checked before any work: its folder exists and it is not a folder."""
+    out = Path(path)
+    if out.is_dir():
+        raise SlscanError(f"--out {out} is a folder; give a file name")
+    if not out.parent.is_dir():
+        raise SlscanError(f"--out {out}: {out.parent} is not an existing folder")
+    return out
+
+
 def cmd_decode(args: argparse.Namespace) -> None:
     from .jobs import decode_capture
     from .pictures import save_map
 
+    _output_file(args.out)
     capture = _read(args)
     corr = decode_capture(capture)
     corr.save(args.out)
@@ -450,7 +461,7 @@ def cmd_decode(args: argparse.Namespace) -> None:
 def cmd_reconstruct(args: argparse.Namespace) -> None:
     from .jobs import reconstruct
 
-    out = Path(args.out)
+    out = _output_file(args.out)
     if out.suffix.lower() not in (".ply", ".npz"):
         raise SlscanError(f"--out {out}: write a .ply (point cloud or mesh) or an .npz (range map)")
     if out.suffix.lower() == ".npz" and args.mesh:

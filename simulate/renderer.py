@@ -84,6 +84,8 @@ class RenderSettings:
             raise SlscanError("max_depth must be >= 2")
         if self.projector_filter not in ("bilinear", "nearest"):
             raise SlscanError("projector_filter must be 'bilinear' or 'nearest'")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise SlscanError(f"seed must be a whole number >= 0, got {self.seed!r}")
 
 
 class VirtualRig:

@@ -517,3 +517,19 @@ def test_manifest_that_is_not_an_object(cli_capture, tmp_path, capsys):
     (folder / "capture.json").write_text("[1, 2]")
     assert main(["decode", str(folder), "--out", str(tmp_path / "c.npz")]) == 2
     assert "must be a JSON object" in capsys.readouterr().err
+
+
+def test_arguments_are_checked_before_any_work(cli_capture, tmp_path, capsys):
+    """A negative seed, or an --out whose folder is missing or which is a folder: one line,
+    before anything is rendered or decoded, and no stub left behind."""
+    cases = [
+        (["simulate", "--seed", "-1", "--samples", "1", "--out", str(tmp_path / "c")], "seed"),
+        (["decode", str(cli_capture), "--out", str(tmp_path / "no" / "c.npz")], "existing folder"),
+        (["decode", str(cli_capture), "--out", str(tmp_path)], "is a folder"),
+        (["reconstruct", str(cli_capture), "--out", str(tmp_path / "no" / "s.ply")], "folder"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("slscan: error: ") and message in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
