@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..decode import CODECS, CodecError, make_codec
-from ..errors import SlscanError
+from ..errors import SlscanError, read_json
 
 PRODUCTS = ("frames", "ground_truth", "correspondence", "rangemap", "ply")
 PRIMITIVES = ("bunny", "sphere", "box")
@@ -73,14 +73,13 @@ def parse_draw(
     lo: float | None = None,
     hi: float | None = None,
     integer: bool = False,
-    numeric: bool = True,
 ) -> Draw:
     """A spec value → :class:`Draw`, checked against the bounds ``[lo, hi]``."""
     if isinstance(value, dict):
         if set(value) == {"choice"} and isinstance(value["choice"], list) and value["choice"]:
             values = tuple(value["choice"])
             for v in values:
-                _check_scalar(v, field, lo, hi, integer, numeric)
+                _check_scalar(v, field, lo, hi, integer)
             return Draw("choice", values, integer)
         if set(value) == {"uniform"}:
             value = value["uniform"]
@@ -90,24 +89,18 @@ def parse_draw(
                 f'{{"choice": [...]}}, got {json.dumps(value)}'
             )
     if isinstance(value, list):
-        if not numeric or len(value) != 2:
+        if len(value) != 2:
             raise DatasetSpecError(
                 f"dataset spec: '{field}' as a list must be [min, max], got {json.dumps(value)}"
             )
-        a, b = (_check_scalar(v, field, lo, hi, integer, numeric) for v in value)
+        a, b = (_check_scalar(v, field, lo, hi, integer) for v in value)
         if a > b:
             raise DatasetSpecError(f"dataset spec: '{field}': min {a} is greater than max {b}")
         return Draw("uniform", (a, b), integer)
-    return Draw("fixed", (_check_scalar(value, field, lo, hi, integer, numeric),), integer)
+    return Draw("fixed", (_check_scalar(value, field, lo, hi, integer),), integer)
 
 
-def _check_scalar(
-    v: Any, field: str, lo: float | None, hi: float | None, integer: bool, numeric: bool
-) -> Any:
-    if not numeric:
-        if not isinstance(v, str | dict):
-            raise DatasetSpecError(f"dataset spec: '{field}' must be a string, got {v!r}")
-        return v
+def _check_scalar(v: Any, field: str, lo: float | None, hi: float | None, integer: bool) -> Any:
     if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
         raise DatasetSpecError(f"dataset spec: '{field}' must be a number, got {v!r}")
     if integer and v != int(v):
@@ -118,6 +111,23 @@ def _check_scalar(
             f"{hi if hi is not None else 'inf'}], got {v!r}"
         )
     return int(v) if integer else float(v)
+
+
+def _whole_number(data: dict[str, Any], field: str, minimum: int, odd: bool = False) -> int:
+    """``data[field]`` checked to be a whole number ≥ ``minimum`` (and odd, with ``odd``)."""
+    v = data[field]
+    if isinstance(v, bool) or not isinstance(v, int) or v < minimum or (odd and v % 2 == 0):
+        kind = "odd and" if odd else "a whole number"
+        raise DatasetSpecError(f"dataset spec: '{field}' must be {kind} >= {minimum}, got {v!r}")
+    return v
+
+
+def _one_number(value: Any, field: str, lo: float, hi: float) -> float:
+    """A spec value that must be one number in ``[lo, hi]`` (no range, no choice)."""
+    draw = parse_draw(value, field, lo, hi)
+    if draw.kind != "fixed":
+        raise DatasetSpecError(f"dataset spec: '{field}' must be one number")
+    return draw.values[0]
 
 
 def _section(data: dict[str, Any], name: str, keys: dict[str, Any]) -> dict[str, Any]:
@@ -165,15 +175,7 @@ class DatasetSpec:
     @classmethod
     def load(cls, path: str | Path) -> DatasetSpec:
         path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise DatasetSpecError(f"dataset spec not found: {path}") from None
-        except IsADirectoryError:
-            raise DatasetSpecError(f"dataset spec {path} is a folder, not a JSON file") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DatasetSpecError(f"dataset spec {path} is not valid JSON: {exc}") from None
-        return cls.from_dict(data, path.parent)
+        return cls.from_dict(read_json(path, "dataset spec", DatasetSpecError), path.parent)
 
     @classmethod
     def from_dict(cls, data: Any, base_dir: Path | None = None) -> DatasetSpec:
@@ -205,19 +207,9 @@ class DatasetSpec:
                 f"dataset spec: unknown field '{unknown[0]}' (known: {', '.join(top)})"
             )
         raw = {**top, **data}
-        scans = raw["scans"]
-        if isinstance(scans, bool) or not isinstance(scans, int) or scans < 1:
-            raise DatasetSpecError(
-                f"dataset spec: 'scans' must be a whole number >= 1, got {scans!r}"
-            )
-        seed = raw["seed"]
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise DatasetSpecError(
-                f"dataset spec: 'seed' must be a whole number >= 0, got {seed!r}"
-            )
-        camera_scale = parse_draw(raw["camera_scale"], "camera_scale", 0.05, 4.0)
-        if camera_scale.kind != "fixed":
-            raise DatasetSpecError("dataset spec: 'camera_scale' must be one number")
+        scans = _whole_number(raw, "scans", 1)
+        seed = _whole_number(raw, "seed", 0)
+        camera_scale = _one_number(raw["camera_scale"], "camera_scale", 0.05, 4.0)
         rigs = _rigs(raw["rigs"], base)
 
         draws: dict[str, Draw] = {}
@@ -254,11 +246,9 @@ class DatasetSpec:
         bg = _section(
             raw, "background", {"probability": 0.5, "gap_mm": [40, 100], "albedo": [0.3, 0.8]}
         )
-        draws["background.probability"] = parse_draw(
-            bg["probability"], "background.probability", 0, 1
+        draws["background.probability"] = Draw(
+            "fixed", (_one_number(bg["probability"], "background.probability", 0, 1),)
         )
-        if draws["background.probability"].kind != "fixed":
-            raise DatasetSpecError("dataset spec: 'background.probability' must be one number")
         draws["background.gap_mm"] = parse_draw(bg["gap_mm"], "background.gap_mm", 0, 1e4)
         draws["background.albedo"] = parse_draw(bg["albedo"], "background.albedo", 0, 1)
         mat = _section(
@@ -280,9 +270,8 @@ class DatasetSpec:
                 "dataset spec: 'material.albedo_per_channel' must be true or false"
             )
         for name in ("texture_probability", "glossy_probability"):
-            draws[f"material.{name}"] = parse_draw(mat[name], f"material.{name}", 0, 1)
-            if draws[f"material.{name}"].kind != "fixed":
-                raise DatasetSpecError(f"dataset spec: 'material.{name}' must be one number")
+            field = f"material.{name}"
+            draws[field] = Draw("fixed", (_one_number(mat[name], field, 0, 1),))
         draws["material.roughness"] = parse_draw(mat["roughness"], "material.roughness", 0.001, 1)
         draws["material.specular"] = parse_draw(mat["specular"], "material.specular", 0, 1)
         textures = _textures(mat["textures"], base)
@@ -311,7 +300,7 @@ class DatasetSpec:
         draws["sensor.read_noise"] = parse_draw(sensor["read_noise"], "sensor.read_noise", 0, 1e4)
         draws["sensor.full_well"] = parse_draw(sensor["full_well"], "sensor.full_well", 1, 1e7)
         draws["sensor.bits"] = parse_draw(sensor["bits"], "sensor.bits", 8, 16, integer=True)
-        for b in _draw_values(draws["sensor.bits"]):
+        for b in draws["sensor.bits"].extremes:
             if b not in (8, 10, 12, 14, 16):
                 raise DatasetSpecError(
                     f"dataset spec: 'sensor.bits' must be 8, 10, 12, 14 or 16, got {b}"
@@ -320,16 +309,8 @@ class DatasetSpec:
             raise DatasetSpecError(
                 f"dataset spec: 'light' must be direct or global, got {raw['light']!r}"
             )
-        spa = raw["samples_per_axis"]
-        if isinstance(spa, bool) or not isinstance(spa, int) or spa < 1 or spa % 2 == 0:
-            raise DatasetSpecError(
-                f"dataset spec: 'samples_per_axis' must be odd and >= 1, got {spa!r}"
-            )
-        spp = raw["global_spp"]
-        if isinstance(spp, bool) or not isinstance(spp, int) or spp < 1:
-            raise DatasetSpecError(
-                f"dataset spec: 'global_spp' must be a whole number >= 1, got {spp!r}"
-            )
+        spa = _whole_number(raw, "samples_per_axis", 1, odd=True)
+        spp = _whole_number(raw, "global_spp", 1)
         keep = raw["keep"]
         if not isinstance(keep, list) or not keep or any(k not in PRODUCTS for k in keep):
             raise DatasetSpecError(
@@ -339,7 +320,7 @@ class DatasetSpec:
             raw=raw,
             scans=scans,
             seed=seed,
-            camera_scale=float(camera_scale.values[0]),
+            camera_scale=camera_scale,
             rigs=rigs,
             sources=_sources(raw["objects"], base),
             draws=draws,
@@ -363,16 +344,12 @@ class DatasetSpec:
         w, h = default_rig().projector.size
         for k, (name, params) in enumerate(self.codecs):
             base = {p: d.values[0] for p, d in params.items()}
-            trials = [base] + [{**base, p: v} for p, d in params.items() for v in _draw_values(d)]
+            trials = [base] + [{**base, p: v} for p, d in params.items() for v in d.extremes]
             for trial in trials:
                 try:
                     make_codec(name, width=w, height=h, **trial)
                 except (CodecError, ValueError, TypeError) as exc:
                     raise DatasetSpecError(f"dataset spec: 'codecs[{k}]' ({name}): {exc}") from None
-
-
-def _draw_values(d: Draw) -> tuple[Any, ...]:
-    return d.values
 
 
 def _rigs(value: Any, base: Path) -> tuple[str | None, ...]:

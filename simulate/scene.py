@@ -27,14 +27,13 @@ sRGB image file used as the albedo, mapped by the shape's uv coordinates), optio
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..errors import SlscanError
+from ..errors import SlscanError, read_json
 
 
 class SceneError(SlscanError):
@@ -92,13 +91,7 @@ class Scene:
     @classmethod
     def load(cls, path: str | Path) -> Scene:
         path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise SceneError(f"scene file not found: {path}") from None
-        except json.JSONDecodeError as exc:
-            raise SceneError(f"scene file {path} is not valid JSON: {exc}") from None
-        return cls.from_dict(data, path.parent)
+        return cls.from_dict(read_json(path, "scene file", SceneError), path.parent)
 
     @property
     def all_diffuse(self) -> bool:
