@@ -37,7 +37,9 @@ class CaptureError(SlscanError):
     """A capture folder that is missing, incomplete or inconsistent."""
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary file beside ``path``, flush it to disk, then rename: an
+    interrupted write leaves the previous file, never half of one."""
     tmp = path.with_name(f".{path.name}.part")
     with open(tmp, "wb") as fh:
         fh.write(data)
@@ -127,7 +129,7 @@ class CaptureWriter:
 
     def _save_manifest(self) -> None:
         data = json.dumps(self.manifest, indent=1).encode()
-        _atomic_write_bytes(self.folder / MANIFEST, data)
+        atomic_write_bytes(self.folder / MANIFEST, data)
 
     def missing_frames(self) -> list[int]:
         """Indices of frames not yet written (all of them for a new capture)."""
@@ -148,7 +150,7 @@ class CaptureWriter:
         ok, buf = cv2.imencode(".png", img)
         if not ok:
             raise CaptureError(f"frame {index}: PNG encoding failed")
-        _atomic_write_bytes(self.folder / entry["file"], buf.tobytes())
+        atomic_write_bytes(self.folder / entry["file"], buf.tobytes())
         entry["timestamp"] = time.time() if timestamp is None else float(timestamp)
         self._save_manifest()
 

@@ -31,14 +31,18 @@ from typing import Any
 
 import numpy as np
 
+from ..acquisition.capture_folder import atomic_write_bytes
 from ..errors import SlscanError
 from .dataset_scan import (
     ScanFailed,
+    is_done,
     plan_scan,
     read_record,
     run_scan,
     scan_name,
+    scan_record,
     tune_malloc,
+    write_json,
     write_record,
 )
 from .dataset_spec import DatasetSpec, DatasetSpecError
@@ -65,16 +69,6 @@ Progress = Callable[[int, int], None]
 
 class DatasetError(SlscanError):
     """A dataset folder or cluster that cannot be used; the message says what to do."""
-
-
-def _atomic_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.part")
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=1, sort_keys=True)
-        fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    tmp.replace(path)
 
 
 def prepare_folder(spec: DatasetSpec, out: Path, resume: bool) -> None:
@@ -104,7 +98,7 @@ def prepare_folder(spec: DatasetSpec, out: Path, resume: bool) -> None:
         )
     try:
         out.mkdir(parents=True, exist_ok=True)
-        _atomic_json(
+        write_json(
             marker,
             {
                 "format": FORMAT,
@@ -134,30 +128,32 @@ class _Index:
 
     def rewrite(self, rows: list[dict[str, Any]]) -> None:
         self.fh.close()
-        tmp = self.path.with_name(f".{self.path.name}.part")
-        with open(tmp, "w") as fh:
-            for row in sorted(rows, key=lambda r: r["id"]):
-                fh.write(json.dumps(row, sort_keys=True) + "\n")
-        tmp.replace(self.path)
+        lines = [
+            json.dumps(row, sort_keys=True) + "\n" for row in sorted(rows, key=lambda r: r["id"])
+        ]
+        atomic_write_bytes(self.path, "".join(lines).encode())
 
 
 def _failed_record(plan: dict[str, Any], folder: Path, error: str, attempts: int) -> dict:
-    record = {
-        "id": plan["index"],
-        "folder": folder.name,
-        "seed": plan["render_seed"],
-        "digest": plan["digest"],
-        "status": "failed",
-        "error": error,
-        "attempts": attempts,
-    }
+    record = scan_record(plan, folder) | {"status": "failed", "error": error, "attempts": attempts}
     if folder.is_dir():
         write_record(folder, record)
     return record
 
 
-def _task(plan: dict[str, Any], folder: str, threads: int | None) -> dict[str, Any]:
-    return run_scan(plan, folder, threads)
+def _settle(plan, folder: Path, exc: BaseException, attempt: int, retries: int, log: Log):
+    """The record of a scan whose ``attempt`` raised ``exc``, or None to try it again: a
+    :class:`ScanFailed` scan has failed for good (it wrote its record); anything else is
+    tried again up to ``retries`` times, then recorded as failed."""
+    if isinstance(exc, ScanFailed):
+        record = read_record(folder) or _failed_record(plan, folder, str(exc), attempt)
+        log(f"{folder.name} failed: {record.get('error')}")
+        return record
+    if attempt <= retries:
+        log(f"{folder.name}: {exc!r}; trying again ({attempt}/{retries})")
+        return None
+    log(f"{folder.name} failed after {attempt} attempts: {exc!r}")
+    return _failed_record(plan, folder, repr(exc), attempt)
 
 
 def generate_dataset(
@@ -200,11 +196,7 @@ def generate_dataset(
     records: dict[int, dict[str, Any]] = {}
     for i, (plan, folder) in enumerate(zip(plans, folders, strict=True)):
         record = read_record(folder)
-        if (
-            record is not None
-            and record.get("status") == "ok"
-            and record.get("digest") == plan["digest"]
-        ):
+        if is_done(record, plan):
             records[i] = record
     todo = [i for i in range(spec.scans) if i not in records]
     if records:
@@ -247,22 +239,13 @@ def _cpu_seconds() -> float:
 def _run_serial(plans, folders, todo, retries, finished, log) -> None:
     tune_malloc()
     for i in todo:
-        for attempt in range(1, retries + 2):
+        record, attempt = None, 0
+        while record is None:
+            attempt += 1
             try:
                 record = run_scan(plans[i], folders[i])
-            except ScanFailed:
-                record = read_record(folders[i]) or _failed_record(
-                    plans[i], folders[i], "failed", attempt
-                )
-                log(f"{folders[i].name} failed: {record.get('error')}")
-                break
-            except (OSError, MemoryError, RuntimeError) as exc:
-                if attempt <= retries:
-                    log(f"{folders[i].name}: {exc!r}; trying again ({attempt}/{retries})")
-                    continue
-                record = _failed_record(plans[i], folders[i], repr(exc), attempt)
-                log(f"{folders[i].name} failed after {attempt} attempts: {exc!r}")
-            break
+            except (ScanFailed, OSError, MemoryError, RuntimeError) as exc:
+                record = _settle(plans[i], folders[i], exc, attempt, retries, log)
         record["attempts"] = attempt
         finished(i, record)
 
@@ -335,7 +318,7 @@ def _run_dask(
         def submit(i: int):
             attempts[i] += 1
             future = client.submit(
-                _task,
+                run_scan,
                 plans[i],
                 str(folders[i]),
                 threads,
@@ -353,18 +336,10 @@ def _run_dask(
                 record = future.result()
             else:
                 exc = future.exception()
-                if isinstance(exc, ScanFailed):
-                    record = read_record(folders[i]) or _failed_record(
-                        plans[i], folders[i], str(exc), attempts[i]
-                    )
-                    log(f"{folders[i].name} failed: {record.get('error')}")
-                elif attempts[i] <= retries:
-                    log(f"{folders[i].name}: {exc!r}; trying again ({attempts[i]}/{retries})")
+                record = _settle(plans[i], folders[i], exc, attempts[i], retries, log)
+                if record is None:
                     pending.add(submit(i))
                     continue
-                else:
-                    record = _failed_record(plans[i], folders[i], repr(exc), attempts[i])
-                    log(f"{folders[i].name} failed after {attempts[i]} attempts: {exc!r}")
             record["attempts"] = attempts[i]
             finished(i, record)
     finally:
@@ -419,7 +394,7 @@ def _summarise(
         "median_point_error_mm": _median([r.get("point_error_mm_median") for r in ok]),
         "median_coverage": _median([r.get("coverage") for r in ok]),
     }
-    _atomic_json(out / SUMMARY_FILE, summary)
+    write_json(out / SUMMARY_FILE, summary)
     return summary
 
 

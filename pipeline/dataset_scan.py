@@ -21,7 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from ..acquisition.capture_folder import frame_filename
+from ..acquisition.capture_folder import atomic_write_bytes, frame_filename
+from ..errors import SlscanError
+from ..registration.transforms import random_rotation
 from .dataset_spec import DatasetSpec, ObjectSource
 
 SCAN_RECORD = "scan.json"
@@ -35,16 +37,6 @@ class ScanFailed(Exception):
 def scan_name(index: int, scans: int) -> str:
     """``scan_0003``: zero-padded to at least four digits, enough for ``scans``."""
     return f"scan_{index:0{max(4, len(str(scans - 1)))}d}"
-
-
-def _random_rotation(rng: np.random.Generator, angle_deg: float) -> np.ndarray:
-    """A rotation by ``angle_deg`` about a uniformly random axis."""
-    import cv2
-
-    axis = rng.standard_normal(3)
-    axis /= np.linalg.norm(axis)
-    R, _ = cv2.Rodrigues(axis * np.radians(angle_deg))
-    return R
 
 
 def _unit(rng: np.random.Generator) -> np.ndarray:
@@ -72,7 +64,7 @@ def plan_scan(spec: DatasetSpec, index: int) -> dict[str, Any]:
         "translation_mm": draw("rig.translation_mm"),
         "focal_percent": draw("rig.focal_percent"),
     }
-    R = _random_rotation(rng, perturbation["rotation_deg"]) @ rig.R
+    R = random_rotation(rng, np.radians(perturbation["rotation_deg"])) @ rig.R
     t = rig.t.reshape(3) + _unit(rng) * perturbation["translation_mm"]
     cam_K, proj_K = rig.camera.K.copy(), rig.projector.K.copy()
     for K in (cam_K, proj_K):
@@ -85,7 +77,7 @@ def plan_scan(spec: DatasetSpec, index: int) -> dict[str, Any]:
     rotation = draw("object.rotation_deg")
     distance = draw("object.distance_mm")
     offset = [draw("object.offset_mm"), draw("object.offset_mm")]
-    Robj = _random_rotation(rng, rotation)
+    Robj = random_rotation(rng, np.radians(rotation))
     target = np.array([offset[0], offset[1], distance])
     obj: dict[str, Any]
     if source.kind == "sphere":
@@ -202,22 +194,45 @@ def read_record(folder: Path) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
+def write_json(path: Path, data: Any) -> None:
+    """``data`` as indented JSON, written atomically (see ``atomic_write_bytes``)."""
+    atomic_write_bytes(path, (json.dumps(data, indent=1, sort_keys=True) + "\n").encode())
+
+
 def write_record(folder: Path, record: dict[str, Any]) -> None:
-    tmp = folder / f".{SCAN_RECORD}.part"
-    with open(tmp, "w") as fh:
-        json.dump(record, fh, indent=1, sort_keys=True)
-        fh.flush()
-        os.fsync(fh.fileno())
-    tmp.replace(folder / SCAN_RECORD)
+    write_json(folder / SCAN_RECORD, record)
 
 
-def is_done(folder: Path, plan: dict[str, Any]) -> bool:
-    record = read_record(folder)
+def is_done(record: dict[str, Any] | None, plan: dict[str, Any]) -> bool:
+    """Whether ``record`` (a folder's ``scan.json``) says its scan of ``plan`` is made."""
     return (
         record is not None
         and record.get("status") == "ok"
         and record.get("digest") == plan["digest"]
     )
+
+
+def scan_record(plan: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """The fields of a scan's record that its plan fixes: id, folder, seed, digest, and the
+    drawn parameters in a compact form."""
+    scene = plan["scene"]
+    materials = [
+        {k: v for k, v in o.items() if k in ("albedo", "texture", "roughness", "specular")}
+        for o in scene["objects"]
+    ]
+    return {
+        "id": plan["index"],
+        "folder": folder.name,
+        "seed": plan["render_seed"],
+        "digest": plan["digest"],
+        "params": {k: plan[k] for k in ("object", "projector", "sensor", "codec", "light")}
+        | {
+            "ambient": scene["ambient"],
+            "background": len(scene["objects"]) > 1,
+            "materials": materials,
+            "rig": {"source": plan["rig"]["source"], **plan["rig"]["perturbation"]},
+        },
+    }
 
 
 def build_scan(plan: dict[str, Any]):
@@ -306,38 +321,13 @@ def run_scan(
     """
     folder = Path(folder)
     record = read_record(folder)
-    if (
-        record is not None
-        and record.get("status") == "ok"
-        and record.get("digest") == plan["digest"]
-    ):
+    if is_done(record, plan):
         return record
     _set_threads(threads)
-    from ..acquisition.capture_folder import CaptureError
-    from ..decode import CodecError
-    from ..decode.frames import FrameError
-    from ..simulate.scene import SceneError
-    from ..triangulate.rig import RigFileError
     from .jobs import GROUND_TRUTH_FILE, load_ground_truth, reconstruct, simulate_capture
 
     start = time.monotonic()
-    base = {
-        "id": plan["index"],
-        "folder": folder.name,
-        "seed": plan["render_seed"],
-        "digest": plan["digest"],
-        "params": {k: plan[k] for k in ("object", "projector", "sensor", "codec", "light")}
-        | {
-            "ambient": plan["scene"]["ambient"],
-            "background": len(plan["scene"]["objects"]) > 1,
-            "materials": [
-                {k: v for k, v in o.items() if k in ("albedo", "texture", "roughness", "specular")}
-                for o in plan["scene"]["objects"]
-            ],
-            "rig": {"source": plan["rig"]["source"], **plan["rig"]["perturbation"]},
-        },
-        "worker": f"{socket.gethostname()}:{os.getpid()}",
-    }
+    base = scan_record(plan, folder) | {"worker": f"{socket.gethostname()}:{os.getpid()}"}
     try:
         scene, rig, codec, settings = build_scan(plan)
         simulate_capture(scene, rig, codec, folder, settings, resume=True)
@@ -356,7 +346,7 @@ def run_scan(
                 (folder / frame_filename(i)).unlink(missing_ok=True)
         if "ground_truth" not in keep:
             (folder / GROUND_TRUTH_FILE).unlink(missing_ok=True)
-    except (CaptureError, CodecError, FrameError, SceneError, RigFileError) as exc:
+    except SlscanError as exc:  # bad draws, not a crash: trying again would fail alike
         record = {**base, "status": "failed", "error": str(exc)}
         record["seconds"] = round(time.monotonic() - start, 3)
         write_record(folder, record)
