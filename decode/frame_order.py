@@ -62,11 +62,7 @@ def _decode(planes: np.ndarray, codec: GrayCode, bits: int) -> np.ndarray:
     code = np.zeros(planes.shape[1:], np.int32)
     for plane in planes:
         code = (code << 1) | plane
-    base = codec._base_bit(bits)
-    if base is not None:
-        others = ((1 << bits) - 1) & ~(1 << base)
-        code ^= ((code >> base) & 1) * others
-    return gray_decode(code, bits)
+    return gray_decode(codec.undo_xor(code, bits), bits)
 
 
 def _score(
@@ -217,8 +213,8 @@ def _locate(planes, bits, axis, first, names, score) -> tuple[str, list[int]]:
 
 def expected_directions(rig, distance: float | None = None) -> dict[str, int]:
     """Which way projector columns and rows run along camera rows and columns for ``rig``
-    (+1 increasing, −1 decreasing), at ``distance`` mm (default: where the projector's image
-    centre crosses the camera's optical axis, else 500)."""
+    (+1 increasing, −1 decreasing), seen at ``distance`` mm on the camera's axis (default
+    500, the default rig's working distance)."""
     cam = rig.camera
     z = distance or 500.0
     out = {}

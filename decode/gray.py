@@ -136,6 +136,15 @@ class GrayCode:
         base = {"gray": None, "xor02": 0, "xor04": 1}[self.code]
         return None if base is None or base >= bits - 1 else base
 
+    def undo_xor(self, code: np.ndarray, bits: int) -> np.ndarray:
+        """Observed codes (``bits`` planes, most significant first) → Gray codes: XOR codes
+        have every plane but the base XORed with the base plane; Gray codes pass unchanged."""
+        base = self._base_bit(bits)
+        if base is None:
+            return code
+        others = ((1 << bits) - 1) & ~(1 << base)
+        return code ^ ((code >> base) & 1) * others
+
     def _projected_codes(self, values: np.ndarray, bits: int) -> np.ndarray:
         """Bit planes as projected: Gray, or Gray with every plane but the base XORed with the
         base plane (Gupta et al. 2011), which turns the wide, interreflection-prone stripes
@@ -208,10 +217,9 @@ class GrayCode:
                 partial_bit <<= 1
                 partial_bit |= np.abs(diff) < threshold
             partial = popcount[partial_bit]
+            code = self.undo_xor(code, bits)
             base = self._base_bit(bits)
-            if base is not None:  # XOR codes: undo the XOR with the observed base plane
-                others = ((1 << bits) - 1) & ~(1 << base)
-                code ^= ((code >> base) & 1) * others
+            if base is not None:
                 # At a base-plane edge every XORed plane flips with it: one partial Gray bit
                 # (the base). Right on that edge all planes are grey and carry no information,
                 # so the base plane must keep a margin of XOR_BASE_MARGIN.

@@ -192,8 +192,9 @@ def codec_for(capture: Capture) -> Codec:
     return make_codec(capture.codec_name, **capture.codec_params)
 
 
-def decode_capture(capture: Capture) -> Correspondence:
-    """Decode a capture with the codec and parameters its manifest names.
+def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
+    """Decode a capture with the codec and parameters its manifest names; ``rig`` (default:
+    the capture's rig file, where it has one) orients the frame-order check.
 
     Raises:
         CaptureError: with the folder named, when the frames do not fit the codec, or when
@@ -209,25 +210,25 @@ def decode_capture(capture: Capture) -> Correspondence:
             f"capture {capture.folder}: not one pixel decoded ({capture.codec_name}): "
             f"{_likely_cause(capture.frames)}"
         )
-    _check_frame_order(capture, codec)
+    _check_frame_order(capture, codec, rig)
     return corr
 
 
-def _check_frame_order(capture: Capture, codec: Codec) -> None:
+def _check_frame_order(capture: Capture, codec: Codec, rig: Rig | None) -> None:
     """Refuse a Gray / XOR capture whose frames are out of order (it would decode to a
-    confident, wrong map): see :mod:`slscan.decode.frame_order`. The rig, when the capture
-    has one, says which way the decoded values must run."""
+    confident, wrong map): see :mod:`slscan.decode.frame_order`. The rig (``rig``, else the
+    capture's own when it has one) says which way the decoded values must run."""
     from ..decode.frame_order import check_gray_order, expected_directions
     from ..decode.gray import GrayCode
 
     if not isinstance(codec, GrayCode):
         return
-    directions = None
-    if capture.rig_path is not None and capture.rig_path.is_file():
+    if rig is None and capture.rig_path is not None and capture.rig_path.is_file():
         try:
-            directions = expected_directions(Rig.load(capture.rig_path))
+            rig = Rig.load(capture.rig_path)
         except RigFileError:
-            directions = None  # a bad rig is reported where it is used
+            rig = None  # a bad rig is reported where it is used
+    directions = None if rig is None else expected_directions(rig)
     names = capture.pattern_names
     names = names if len(names) == len(capture.frames) else None
     report = check_gray_order(codec, capture.frames, names, directions)
@@ -291,7 +292,7 @@ def reconstruct(
             f"the capture's patterns are for a {codec.width}x{codec.height} projector but the "
             f"rig's projector is {rig.projector.width}x{rig.projector.height}"
         )
-    corr = decode_capture(capture)
+    corr = decode_capture(capture, rig)
     rangemap = RangeMap.from_correspondence(rig, corr, method, reject=reject)
     if rangemap.count == 0:
         raise CaptureError(
