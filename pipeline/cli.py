@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..errors import SlscanError
+from .progress import progress_bar, stage_progress  # light: sys and time only
 
 if TYPE_CHECKING:
     from ..decode import Codec
@@ -237,12 +238,6 @@ def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) ->
     return make_codec(family, width=size[0], height=size[1], **params)
 
 
-def _stage_progress():
-    from .progress import stage_progress
-
-    return stage_progress()
-
-
 # ---------------------------------------------------------------------- subcommands
 def cmd_rig_default(args: argparse.Namespace) -> None:
     from ..triangulate.rig import default_rig
@@ -287,7 +282,7 @@ def _board(text: str) -> Board:
 def cmd_simulate(args: argparse.Namespace) -> None:
     from ..simulate.radiometry import ProjectorResponse, SensorModel
     from ..simulate.renderer import RenderSettings
-    from ..simulate.scene import Scene
+    from ..simulate.scene import Scene, default_scene
     from ..triangulate.rig import Rig, default_rig
     from .jobs import simulate_capture
 
@@ -331,8 +326,6 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         print(f"wrote {len(folders)} board views under {args.out} (Gray code, ground truth)")
         return
     if args.scene is None:
-        from ..simulate.scene import default_scene
-
         scene = default_scene()
         print("no --scene given: the built-in demo scene (the bunny before a board)")
     else:
@@ -575,7 +568,7 @@ def cmd_register(args: argparse.Namespace) -> None:
     icp_options = replace(
         MultiviewOptions().icp, **{k: v for k, v in chosen.items() if v is not None}
     )
-    progress = _stage_progress()
+    progress = stage_progress()
     outcome = register_scans(
         args.scans,
         args.out,
@@ -644,7 +637,7 @@ def cmd_merge(args: argparse.Namespace) -> None:
     from .merge import describe, merge_files
 
     outcome = merge_files(
-        args.scans, args.poses, args.out, _merge_options(args), progress=_stage_progress()
+        args.scans, args.poses, args.out, _merge_options(args), progress=stage_progress()
     )
     print("\n".join(describe(outcome, args.method)))
 
@@ -660,7 +653,7 @@ def cmd_scan_to_model(args: argparse.Namespace) -> None:
         merge=_merge_options(args),
         work=args.work,
         use_turntable=not args.no_turntable,
-        progress=_stage_progress(),
+        progress=stage_progress(),
     )
     reg = outcome.registration
     kept = sum(e.kept for e in reg.edges)
@@ -684,7 +677,7 @@ def cmd_track(args: argparse.Namespace) -> None:
         args.trajectory_out,
         rig=args.rig,
         options=TrackingOptions(mode=args.mode),
-        progress=_stage_progress(),
+        progress=stage_progress(),
     )
     r = outcome.result
     worst = min(range(len(r.fitness)), key=lambda k: r.fitness[k])
@@ -723,7 +716,6 @@ def cmd_demo(args: argparse.Namespace) -> None:
 def cmd_dataset(args: argparse.Namespace) -> None:
     from .dataset import generate_dataset
     from .dataset_spec import DatasetSpec
-    from .progress import progress_bar
 
     spec = DatasetSpec.load(args.spec)
     print(f"dataset: {spec.scans} scans from {args.spec} into {args.out}", file=sys.stderr)
