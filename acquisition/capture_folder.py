@@ -29,6 +29,8 @@ import numpy as np
 from ..errors import SlscanError
 
 MANIFEST = "capture.json"
+RIG_FILE = "rig.yml"  # the rig, where the capture knows it
+GROUND_TRUTH_FILE = "ground_truth.npz"  # exact ground truth of simulated captures
 FORMAT = "slscan-capture"
 FORMAT_VERSION = 1
 
@@ -128,7 +130,10 @@ class CaptureWriter:
             self._save_manifest()
 
     def _save_manifest(self) -> None:
-        data = json.dumps(self.manifest, indent=1).encode()
+        # Compact while frames are written (the C encoder: ~30x faster than indenting, which
+        # mattered at 44 rewrites of a growing manifest); indented once complete.
+        indent = 1 if self.manifest["complete"] else None
+        data = json.dumps(self.manifest, indent=indent).encode()
         atomic_write_bytes(self.folder / MANIFEST, data)
 
     def missing_frames(self) -> list[int]:
@@ -139,8 +144,16 @@ class CaptureWriter:
             if f["timestamp"] is None or not (self.folder / f["file"]).is_file()
         ]
 
-    def write_frame(self, index: int, image: np.ndarray, timestamp: float | None = None) -> None:
-        """Store frame ``index`` (uint8 or uint16, ``H×W`` or ``H×W×3`` RGB) as PNG."""
+    def write_frame(
+        self,
+        index: int,
+        image: np.ndarray,
+        timestamp: float | None = None,
+        info: dict[str, Any] | None = None,
+    ) -> None:
+        """Store frame ``index`` (uint8 or uint16, ``H×W`` or ``H×W×3`` RGB) as PNG;
+        ``info`` (JSON values: when it was shown and exposed, its check) goes into its
+        manifest entry."""
         img = np.asarray(image)
         if img.dtype not in (np.uint8, np.uint16):
             raise CaptureError(f"frame {index}: images must be uint8 or uint16, got {img.dtype}")
@@ -152,6 +165,21 @@ class CaptureWriter:
             raise CaptureError(f"frame {index}: PNG encoding failed")
         atomic_write_bytes(self.folder / entry["file"], buf.tobytes())
         entry["timestamp"] = time.time() if timestamp is None else float(timestamp)
+        if info is not None:
+            entry["acquisition"] = info
+        self._save_manifest()
+
+    def read_frame(self, index: int) -> np.ndarray:
+        """A frame already written (to resume a capture whose checks need it)."""
+        path = self.folder / self.manifest["frames"][index]["file"]
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise CaptureError(f"capture {self.folder}: cannot read {path.name}")
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img
+
+    def set_sync(self, sync: dict[str, Any]) -> None:
+        """Record how the frames were synchronised (settle time, latency calibration)."""
+        self.manifest["sync"] = sync
         self._save_manifest()
 
     def set_rig(self, filename: str) -> None:

@@ -21,6 +21,7 @@ from ..acquisition.capture_folder import (
     open_capture,
     read_capture,
 )
+from ..acquisition.simulated import simulate_capture
 from ..decode import GrayCode
 from ..decode.frames import FrameError
 from ..decode.response import ResponseCurve, ResponseRamp, fit_response
@@ -42,7 +43,7 @@ from ..triangulate.calibration import (
     observe_view,
 )
 from ..triangulate.rig import Rig, RigFileError
-from .jobs import simulate_capture
+from .progress import progress_bar
 
 BOARD_POSE_FILE = "board_pose.json"
 
@@ -79,7 +80,7 @@ def simulate_board_views(
             codec,
             folder,
             view_settings,
-            show_progress=show_progress,
+            progress=progress_bar if show_progress else None,
             resume=resume,
         )
         save_board_pose(folder / BOARD_POSE_FILE, board, pose)

@@ -280,11 +280,11 @@ def _board(text: str) -> Board:
 
 
 def cmd_simulate(args: argparse.Namespace) -> None:
+    from ..acquisition.simulated import simulate_capture
     from ..simulate.radiometry import ProjectorResponse, SensorModel
     from ..simulate.renderer import RenderSettings
     from ..simulate.scene import Scene, default_scene
     from ..triangulate.rig import Rig, default_rig
-    from .jobs import simulate_capture
 
     rig = Rig.load(args.rig) if args.rig else default_rig()
     if args.scene is not None and args.board is not None:
@@ -352,7 +352,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         )
         return
     out = simulate_capture(
-        scene, rig, codec, args.out, settings, show_progress=True, resume=args.resume
+        scene, rig, codec, args.out, settings, progress=progress_bar, resume=args.resume
     )
     print(f"wrote capture {out} ({codec.frame_count} frames, ground truth, rig)")
 

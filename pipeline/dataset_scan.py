@@ -324,7 +324,9 @@ def run_scan(
     if is_done(record, plan):
         return record
     _set_threads(threads)
-    from .jobs import GROUND_TRUTH_FILE, load_ground_truth, reconstruct, simulate_capture
+    from ..acquisition.capture_folder import GROUND_TRUTH_FILE
+    from ..acquisition.simulated import simulate_capture
+    from .jobs import load_ground_truth, reconstruct
 
     start = time.monotonic()
     base = scan_record(plan, folder) | {"worker": f"{socket.gethostname()}:{os.getpid()}"}

@@ -9,14 +9,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..acquisition.simulated import simulate_capture
 from ..decode.gray import GrayCode
 from ..simulate.renderer import RenderSettings
 from ..simulate.scene import default_scene
 from ..simulate.variant import mitsuba
 from ..triangulate.rig import Rig, default_rig
 from .evaluation import depth_error, score_correspondence, score_depth
-from .jobs import load_ground_truth, reconstruct, simulate_capture
+from .jobs import load_ground_truth, reconstruct
 from .pictures import save_map, save_montage, save_row
+from .progress import progress_bar
 
 CALIBRATION_BOARD = "chess:9x7:12"
 
@@ -52,7 +54,7 @@ def run_demo(
         codec,
         capture_dir,
         RenderSettings(seed=seed),
-        show_progress=True,
+        progress=progress_bar,
         resume=(capture_dir / "capture.json").exists(),
     )
     timings["render_s"] = time.perf_counter() - t0

@@ -8,11 +8,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..acquisition.capture_folder import Capture, CaptureError, CaptureWriter, read_capture
+from ..acquisition.capture_folder import Capture, CaptureError, read_capture
+from ..acquisition.simulated import simulate_capture
 from ..decode import CodecError, Correspondence, make_codec
 from ..decode.frames import FrameError
 from ..simulate.ground_truth import GroundTruth
-from ..simulate.renderer import RenderSettings, VirtualRig
+from ..simulate.renderer import RenderSettings
 from ..simulate.scene import Scene
 from ..triangulate.rangemap import RangeMap
 from ..triangulate.rig import Rig, RigFileError
@@ -20,95 +21,6 @@ from .progress import progress_bar
 
 if TYPE_CHECKING:
     from ..decode import Codec
-
-RIG_FILE = "rig.yml"
-GROUND_TRUTH_FILE = "ground_truth.npz"
-
-
-def simulate_capture(
-    scene: Scene,
-    rig: Rig,
-    codec: Codec,
-    out: str | Path,
-    settings: RenderSettings | None = None,
-    show_progress: bool = False,
-    resume: bool = False,
-    pose: np.ndarray | None = None,
-    turntable: tuple[np.ndarray, np.ndarray, float] | None = None,
-) -> Path:
-    """Render ``codec``'s patterns through the virtual rig into a capture folder (frames, rig
-    file, ground truth). With ``resume``, frames already in the folder are kept.
-
-    ``show_progress`` draws progress bars on stderr. ``pose`` is the view's pose stored in
-    the ground truth (4×4 camera → common frame; identity for a single view);
-    ``turntable`` (axis, centre in mm, angle in degrees) is recorded in the manifest, as a
-    rig with a turntable records it.
-    """
-    if codec.width != rig.projector.width or codec.height != rig.projector.height:
-        raise CodecError(
-            f"the codec is for a {codec.width}x{codec.height} projector but the rig's projector "
-            f"is {rig.projector.width}x{rig.projector.height}"
-        )
-    settings = settings or RenderSettings()
-    out = Path(out)
-    names = codec.pattern_names()
-    camera_info = {
-        "source": "slscan.simulate",
-        # What a resumed capture must match (CaptureWriter compares these).
-        "scene_sha256": _digest(repr(scene)),
-        "rig_sha256": _digest(
-            b"".join(np.ascontiguousarray(a, float).tobytes() for a in _rig_arrays(rig))
-        ),
-        "pose": None if pose is None else np.asarray(pose, float).round(9).tolist(),
-        "width": rig.camera.width,
-        "height": rig.camera.height,
-        "bit_depth": settings.sensor.bits,
-        "exposure": settings.sensor.exposure,
-        "light": settings.light,
-        "method": settings.method,
-        "seed": settings.seed,
-    }
-    writer = CaptureWriter(out, codec.name, codec.params(), names, camera_info, resume=resume)
-    if resume and writer.manifest.get("complete") and not writer.missing_frames():
-        return out  # resuming a complete capture does nothing
-    vr = VirtualRig(scene, rig, settings)
-    vr.precompute(
-        progress=progress_bar(
-            f"precompute ({settings.samples_per_axis}x{settings.samples_per_axis} sample passes)"
-        )
-        if show_progress
-        else None
-    )
-    rig.save(out / RIG_FILE)
-    writer.set_rig(RIG_FILE)
-    if turntable is not None:
-        axis, center, angle = turntable
-        writer.set_turntable(list(axis), list(center), angle)
-    gt = vr.ground_truth()
-    if pose is not None:
-        gt.pose = np.asarray(pose, float)
-    gt.save(out / GROUND_TRUTH_FILE)
-    writer.set_ground_truth(GROUND_TRUTH_FILE)
-    patterns = codec.patterns()
-    todo = writer.missing_frames()
-    progress = progress_bar(f"render {len(todo)} frames") if show_progress else None
-    for n, i in enumerate(todo):
-        writer.write_frame(i, vr.frame(patterns[i], i))
-        if progress is not None:
-            progress(n + 1, len(todo))
-    writer.finish()
-    return out
-
-
-def _digest(data: str | bytes) -> str:
-    import hashlib
-
-    return hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()
-
-
-def _rig_arrays(rig: Rig) -> list[np.ndarray]:
-    c, p = rig.camera, rig.projector
-    return [c.K, c.dist, np.asarray(c.size), p.K, p.dist, np.asarray(p.size), rig.R, rig.t]
 
 
 def simulate_views(
@@ -150,7 +62,7 @@ def simulate_views(
                 codec,
                 out / name,
                 settings,
-                show_progress,
+                progress_bar if show_progress else None,
                 resume,
                 pose,
                 table,

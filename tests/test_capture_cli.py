@@ -264,11 +264,11 @@ def test_interrupted_capture_keeps_frames_and_resumes(tmp_path):
     original = CaptureWriter.write_frame
     calls = {"n": 0}
 
-    def crashing_write(self, index, image, timestamp=None):
+    def crashing_write(self, index, image, timestamp=None, **kwargs):
         if calls["n"] == 20:
             raise Crash("power cut")
         calls["n"] += 1
-        original(self, index, image, timestamp)
+        original(self, index, image, timestamp, **kwargs)
 
     out = tmp_path / "cap"
     CaptureWriter.write_frame = crashing_write
@@ -304,10 +304,10 @@ def test_resume_must_continue_the_same_capture(tmp_path):
     out = tmp_path / "cap"
     original = CaptureWriter.write_frame
 
-    def stop_after_five(self, index, image, timestamp=None):
+    def stop_after_five(self, index, image, timestamp=None, **kwargs):
         if index == 5:
             raise KeyboardInterrupt
-        original(self, index, image, timestamp)
+        original(self, index, image, timestamp, **kwargs)
 
     CaptureWriter.write_frame = stop_after_five
     try:
