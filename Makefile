@@ -6,7 +6,10 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.slscan-installed
-APT_PACKAGES := libllvm19
+# libllvm19: Mitsuba's fast LLVM variant; Xorg's dummy driver, xrandr, xwd and openbox: the
+# projector-window tests (a real X server with two monitors, started by the test itself).
+APT_PACKAGES := libllvm19 xserver-xorg-core xserver-xorg-video-dummy x11-xserver-utils \
+	x11-apps x11-utils openbox
 BENCH_APT_PACKAGES := libusb-1.0-0
 
 .PHONY: demo test bench lint format system-deps apt-install clean
@@ -27,7 +30,7 @@ apt-install:
 	  for p in $(PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	  if [ -n "$$missing" ]; then \
 	    echo "installing Debian packages:$$missing"; \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	  fi; \
 	fi
 

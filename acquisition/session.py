@@ -50,6 +50,8 @@ class SyncPolicy:
         growth: each retake multiplies the settle time by this and adds one refresh.
         gamma: the projector's response exponent, for checking grey-level patterns.
         timeout: seconds to wait for one frame.
+        dark_reference: before the first pattern, take a frame of the black projector (not
+            written) for the first frame's check; off for replays, whose frames are given.
     """
 
     settle: float = 0.1
@@ -61,6 +63,7 @@ class SyncPolicy:
     growth: float = 2.0
     gamma: float = 1.0
     timeout: float = 5.0
+    dark_reference: bool = True
 
     def __post_init__(self) -> None:
         if not (self.settle >= 0 and math.isfinite(self.settle)):
@@ -167,7 +170,7 @@ class CaptureSession:
             needed = {j for k in todo for j in (verifier.relations[k] or {}) if j not in todo}
             accepted = {j: verifier.sample(writer.read_frame(j)) for j in sorted(needed)}
         previous: tuple[int | None, np.ndarray] | None = None
-        if verifier is not None:
+        if verifier is not None and policy.dark_reference:
             dark, _ = self.acquire(n)
             self._check_size(dark)
             previous = (None, verifier.sample(dark.image))

@@ -63,6 +63,7 @@ class SimProjector:
         self.jitter = float(jitter)
         self._rng = np.random.default_rng(seed)
         self.patterns: list[np.ndarray] = []
+        self.generation = 0
         # (time the light changed, pattern index or BLACK), in time order
         self.history: list[tuple[float, int | None]] = [(-math.inf, BLACK)]
 
@@ -77,6 +78,7 @@ class SimProjector:
     def upload(self, patterns: Sequence[np.ndarray]) -> None:
         check_patterns(patterns, self._size)
         self.patterns = [np.asarray(p) for p in patterns]
+        self.generation += 1  # what an index means changed: cameras drop what they cached
 
     def show(self, index: int) -> float:
         if not 0 <= index < len(self.patterns):
@@ -170,7 +172,7 @@ class SimCamera:
         self.seed = seed
         self._rng = np.random.default_rng([seed, 7])
         self.records: dict[int, FrameRecord] = {}
-        self._pure: dict[int | None, np.ndarray] = {}
+        self._pure: dict[tuple[int, int | None], np.ndarray] = {}
         self._queue: list[int] = []  # finished, unread frames (free-running)
         self._next_seq = self._first_after(clock.now())
         self._trigger_at: float | None = None
@@ -283,10 +285,11 @@ class SimCamera:
     def _render(self, seen: list[tuple[int | None, float]], seq: int) -> np.ndarray:
         if len(seen) == 1:
             index = seen[0][0]
-            if index not in self._pure:
+            cached = (self.projector.generation, index)
+            if cached not in self._pure:
                 key = BLACK_NOISE_KEY if index is None else index
-                self._pure[index] = self.rig.frame(self._pattern(index), key)
-            return self._pure[index]
+                self._pure[cached] = self.rig.frame(self._pattern(index), key)
+            return self._pure[cached]
         radiance = sum(w * self.rig.radiance(self._pattern(i), seq) for i, w in seen)
         rng = np.random.default_rng([self.rig.settings.seed, 1_000_003, seq])
         return self.rig.settings.sensor.capture(radiance, rng)

@@ -357,6 +357,142 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     print(f"wrote capture {out} ({codec.frame_count} frames, ground truth, rig)")
 
 
+def _sim_options(args: argparse.Namespace):
+    """The simulated rig behind --projector sim / --camera sim, or None."""
+    if "sim" not in (args.projector, args.camera):
+        return None
+    from ..acquisition.rig_capture import VirtualRigOptions
+    from ..simulate.renderer import RenderSettings
+    from ..simulate.scene import Scene, default_scene
+    from ..triangulate.rig import Rig, default_rig
+
+    if args.latency < 0 or args.jitter < 0 or args.buffered < 0 or args.camera_fps <= 0:
+        raise SlscanError("--latency, --jitter and --buffered must be >= 0, --camera-fps > 0")
+    rig = Rig.load(args.rig) if args.rig else default_rig()
+    if args.scene is None:
+        print("no --scene given: the built-in demo scene (the bunny before a board)")
+    scene = Scene.load(args.scene) if args.scene else default_scene()
+    return VirtualRigOptions(
+        scene,
+        rig,
+        RenderSettings(seed=args.seed),
+        latency=args.latency / 1e3,
+        jitter=args.jitter / 1e3,
+        buffered=args.buffered,
+        camera_fps=args.camera_fps,
+        realtime=args.realtime,
+    )
+
+
+def _open_devices(args: argparse.Namespace, grey: bool = True):
+    from ..acquisition.rig_capture import open_devices
+
+    sim = _sim_options(args)
+    rig = None
+    if sim is None and args.rig:
+        from ..triangulate.rig import Rig
+
+        rig = Rig.load(args.rig)
+    size = args.projector_size or (rig.projector.size if rig is not None else None)
+    return open_devices(args.projector, args.camera, size, grey, sim), rig
+
+
+def cmd_capture(args: argparse.Namespace) -> None:
+    from ..acquisition.rig_capture import run_capture
+    from ..acquisition.session import SyncPolicy
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise SlscanError(f"--out {out} is a file; give a folder for the capture")
+    if args.settle is not None and args.settle < 0:
+        raise SlscanError(f"--settle must be >= 0 ms, got {args.settle}")
+    devices, rig = _open_devices(args, grey=args.codec != "debruijn")
+    try:
+        replay = args.camera.startswith("folder:") or "%" in args.camera
+        gamma = args.projector_gamma
+        if gamma is None:  # the virtual projector's; a real one is checked as linear
+            gamma = devices.sim.settings.projector.gamma if devices.sim else 1.0
+        policy = SyncPolicy(
+            settle=0.0 if replay else (args.settle or 0.0) / 1e3,
+            exposure=None if args.exposure is None else args.exposure / 1e3,
+            verify=not args.no_verify,
+            retries=args.retries,
+            gamma=gamma,
+            dark_reference=not replay,
+        )
+        codec = _make_codec(args.codec, args, devices.projector.size)
+        info = {"source": f"{args.projector} + {args.camera}"}
+        if devices.sim is not None:
+            info |= devices.sim.record()
+        if args.exposure is not None:
+            info["exposure_ms"] = args.exposure
+        run_capture(
+            codec,
+            devices,
+            out,
+            policy,
+            info,
+            rig=rig,
+            calibrate=args.settle is None and not replay,
+            resume=args.resume,
+            progress=progress_bar,
+        )
+    finally:
+        devices.close()
+    from ..acquisition.capture_folder import read_capture
+
+    sync = read_capture(out).manifest.get("sync", {})
+    print(
+        f"wrote capture {out} ({codec.frame_count} frames; settle {sync.get('settle_ms')} ms, "
+        f"{sync.get('retakes', 0)} frames retaken, "
+        f"{1e3 * sync.get('seconds_per_pattern', 0):.0f} ms per pattern)"
+    )
+
+
+def cmd_calibrate_latency(args: argparse.Namespace) -> None:
+    import json
+
+    from ..acquisition.capture_folder import atomic_write_bytes
+    from ..acquisition.rig_capture import measure_latency
+
+    out = _output_file(args.out) if args.out else None
+    if args.steps < 1 or args.hold <= 0:
+        raise SlscanError("--steps must be >= 1 and --hold > 0 ms")
+    devices, _ = _open_devices(args)
+    try:
+        cal = measure_latency(devices, args.steps, args.hold / 1e3)
+    finally:
+        devices.close()
+    record = cal.record()
+    lat = record["latency_ms"]
+    print(
+        f"display latency {lat['median']:.1f} ms median, {lat['p95']:.1f} ms 95th percentile "
+        f"({lat['min']:.1f}-{lat['max']:.1f} over {lat['steps']} steps); settle time "
+        f"{record['settle_ms']:.1f} ms: slscan capture --settle {record['settle_ms']:.0f}"
+    )
+    if out is not None:
+        atomic_write_bytes(out, json.dumps(record, indent=1).encode())
+        print(f"wrote {out}")
+
+
+def cmd_devices(args: argparse.Namespace) -> None:
+    from ..acquisition.cameras import list_cameras
+    from ..acquisition.devices import DeviceError
+    from ..acquisition.screen import list_monitors
+
+    try:
+        monitors = list_monitors()
+        print("monitors (--projector screen:N):")
+        for m in monitors:
+            print(f"  {m.describe()}")
+    except DeviceError as exc:
+        print(f"monitors: none ({exc})")
+    cameras = list_cameras(args.max_index)
+    print("cameras (--camera opencv:N):" if cameras else "cameras: none found by OpenCV")
+    for index, w, h in cameras:
+        print(f"  {index}: {w}x{h}")
+
+
 def _view_motions(args: argparse.Namespace, scene):
     """The object motions of a multi-view simulation (None for one view), and the turntable
     (axis, centre) they step around (None for --view-poses)."""
@@ -778,6 +914,96 @@ def _merge_arguments(p: argparse.ArgumentParser) -> None:
 
 
 # ---------------------------------------------------------------------- parser
+def _device_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--projector",
+        required=True,
+        metavar="DEVICE",
+        help="screen:N (full screen on monitor N, see slscan devices), sim (the virtual "
+        "rig) or none (with a replayed camera)",
+    )
+    p.add_argument(
+        "--camera",
+        required=True,
+        metavar="DEVICE",
+        help="opencv:INDEX, opencv:URL, opencv:DIR/frame_%%03d.png (an image sequence), "
+        "folder:DIR (replay a folder of frames) or sim",
+    )
+    p.add_argument(
+        "--projector-size",
+        type=_size,
+        help="projector resolution WIDTHxHEIGHT (default: the rig's, else the monitor's)",
+    )
+    p.add_argument("--rig", help="rig file: its camera must match the frames (sim: the rig)")
+    g = p.add_argument_group("the virtual rig (--projector sim --camera sim)")
+    g.add_argument("--scene", help="scene (JSON; default: the demo's bunny scene)")
+    g.add_argument("--latency", type=float, default=30.0, help="display latency, ms (default 30)")
+    g.add_argument("--jitter", type=float, default=2.0, help="latency jitter ±ms (default 2)")
+    g.add_argument(
+        "--buffered",
+        type=int,
+        default=2,
+        help="stale frames the camera's driver buffers (default 2)",
+    )
+    g.add_argument("--camera-fps", type=float, default=30.0, help="camera frame rate (default 30)")
+    g.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run on the wall clock (default: a virtual clock, no waiting)",
+    )
+    g.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+
+
+def _capture_parsers(sub) -> None:
+    p = sub.add_parser(
+        "capture",
+        help="capture a scan with a projector and a camera (or the virtual rig), "
+        "verifying every frame",
+        description="Show each pattern, take the first frame exposed after the settle time, "
+        "check it from the images alone (a stale, blended or torn frame breaks the patterns' "
+        "relations) and retake it at a longer settle time if needed; frames are written as "
+        "they come, so an interrupted capture keeps them and --resume completes it.",
+    )
+    _device_options(p)
+    p.add_argument(
+        "--codec", choices=CODEC_NAMES, default="gray", help="pattern family (options below)"
+    )
+    p.add_argument("--out", required=True, help="capture folder to write")
+    p.add_argument("--resume", action="store_true", help="complete an interrupted capture")
+    p.add_argument(
+        "--settle",
+        type=float,
+        help="ms from a pattern's swap to the first exposure (default: measure the display "
+        "latency first, as slscan calibrate-latency does)",
+    )
+    p.add_argument(
+        "--exposure",
+        type=float,
+        help="camera exposure, ms (rounded to whole projector refresh periods)",
+    )
+    p.add_argument("--retries", type=int, default=4, help="retakes of a failing frame")
+    p.add_argument(
+        "--projector-gamma",
+        type=float,
+        help="the projector's gamma, for checking grey-level patterns (default: the "
+        "virtual projector's; 1 for a real one, whose binary patterns are checked exactly "
+        "whatever its response)",
+    )
+    p.add_argument("--no-verify", action="store_true", help="keep frames unchecked")
+    _codec_options(p, CODEC_NAMES)
+    p.set_defaults(func=cmd_capture)
+
+    p = sub.add_parser(
+        "calibrate-latency",
+        help="measure the display latency (black/white steps, free-running camera)",
+    )
+    _device_options(p)
+    p.add_argument("--steps", type=int, default=10, help="black/white step pairs (default 10)")
+    p.add_argument("--hold", type=float, default=500.0, help="ms each step is held (default 500)")
+    p.add_argument("--out", help="write the result as JSON")
+    p.set_defaults(func=cmd_calibrate_latency)
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The ``slscan`` parser. With ``command``, the options of other commands whose choices
     come from heavy modules (registration's methods) are left out, so that a command (or
@@ -943,6 +1169,14 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     _codec_options(p, PATTERN_FAMILIES)
     p.set_defaults(func=cmd_simulate)
+
+    if wants("capture", "calibrate-latency"):
+        _capture_parsers(sub)
+    p = sub.add_parser("devices", help="list the monitors and cameras a capture can use")
+    p.add_argument(
+        "--max-index", type=int, default=8, help="OpenCV camera indices to try (default 8)"
+    )
+    p.set_defaults(func=cmd_devices)
 
     p = sub.add_parser("decode", help="decode a capture folder to a correspondence .npz")
     p.add_argument("capture", help="capture folder")

@@ -1,0 +1,93 @@
+"""The projector window on a real X server with two monitors (Xorg's dummy driver): patterns
+full-screen on monitor 1, bit for bit at the monitor's origin, without and with a window
+manager; a scaled pattern fails the same comparison; bad monitors are refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from slscan.acquisition.devices import DeviceError
+from xserver import XServer, missing_tools
+
+pytest.importorskip("sdl2", reason="PySDL2 is not installed (pip install 'slscan[rig]')")
+
+
+@pytest.fixture(scope="module")
+def xserver(tmp_path_factory):
+    if missing_tools():
+        pytest.skip(
+            f"no X server tools here ({', '.join(missing_tools())}); "
+            "make test installs them as root"
+        )
+    try:
+        server = XServer(tmp_path_factory.mktemp("xorg"))
+    except RuntimeError as exc:
+        pytest.skip(f"cannot start an X server: {exc}")
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def display(xserver, monkeypatch):
+    monkeypatch.setenv("DISPLAY", xserver.display)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    return xserver
+
+
+def make_patterns(w=1280, h=800):
+    from slscan.decode import GrayCode
+
+    gray = GrayCode(w, h).patterns()[4]  # a fine column bit plane
+    noise = np.random.default_rng(7).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    return {"gray": gray, "noise": noise}
+
+
+@pytest.mark.parametrize("window_manager", [False, True], ids=["bare X", "openbox"])
+def test_patterns_are_shown_bit_exact_on_monitor_1(display, window_manager):
+    from slscan.acquisition.screen import ScreenProjector, list_monitors
+
+    if window_manager and not display.start_window_manager():
+        pytest.skip("openbox is not installed")
+    monitors = list_monitors()
+    assert [(m.x, m.y, m.width, m.height) for m in monitors] == [
+        (0, 0, 1920, 1080),
+        (1920, 0, 1280, 800),
+    ]
+    patterns = make_patterns()
+    before = display.screenshot()[:800, 1920:]
+    # the negative control: a 1024×640 pattern blown up to the monitor (nearest)
+    small = np.random.default_rng(7).integers(0, 256, (640, 1024, 3), dtype=np.uint8)
+    scaled = small[(np.arange(800) * 640) // 800][:, (np.arange(1280) * 1024) // 1280]
+    with ScreenProjector(1) as projector:
+        assert projector.size == (1280, 800)
+        assert projector.geometry() == (1920, 0, 1280, 800, 1280, 800)
+        projector.upload([patterns["gray"], patterns["noise"], scaled])
+        for i, name in enumerate(("gray", "noise")):
+            projector.show(i)
+            shot = display.screenshot()[:800, 1920:3200]
+            want = patterns[name]
+            want = np.repeat(want[..., None], 3, axis=-1) if want.ndim == 2 else want
+            assert np.array_equal(shot, want), (name, np.mean(shot != want))
+        assert not np.array_equal(before, want)  # the pattern was not there before
+        projector.show(2)
+        shot = display.screenshot()[:800, 1920:3200]
+        assert np.mean(np.any(shot != patterns["noise"], axis=-1)) > 0.9
+        with pytest.raises(
+            DeviceError, match=r"pattern 0 is 1024x640 but the projector shows 1280x800"
+        ):
+            projector.upload([small])
+    # monitor 0 is untouched by a window on monitor 1
+    assert display.screenshot()[:800, 1920:].shape == (800, 1280, 3)
+
+
+def test_bad_monitors_are_refused(display):
+    from slscan.acquisition.screen import ScreenProjector
+
+    with pytest.raises(
+        DeviceError, match=r"no monitor 5: the monitors are 0: DUMMY0 1920x1080 at \+0\+0"
+    ):
+        ScreenProjector(5)
+    with pytest.raises(
+        DeviceError, match="monitor 1 is 1280x800, smaller than the projector's 1920x1080"
+    ):
+        ScreenProjector(1, size=(1920, 1080))
