@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from slscan.acquisition.devices import DeviceError
-from xserver import XServer, missing_tools
+from xserver import ScreenCamera, XServer, missing_tools
 
 pytest.importorskip("sdl2", reason="PySDL2 is not installed (pip install 'slscan[rig]')")
 
@@ -91,3 +91,46 @@ def test_bad_monitors_are_refused(display):
         DeviceError, match="monitor 1 is 1280x800, smaller than the projector's 1920x1080"
     ):
         ScreenProjector(1, size=(1920, 1080))
+
+
+def test_a_capture_through_the_window_decodes_to_the_projector_pixels(display, tmp_path):
+    """The whole session through the real window: a camera that sees monitor 1 exactly as
+    it is (its screenshot) must decode every pixel to its own projector pixel, and every
+    frame passes its checks (the window showed the right pattern at each step)."""
+    from slscan.acquisition.capture_folder import CaptureWriter, read_capture
+    from slscan.acquisition.devices import MonotonicClock
+    from slscan.acquisition.screen import ScreenProjector
+    from slscan.acquisition.session import CaptureSession, SyncPolicy
+    from slscan.decode import GrayCode
+
+    codec = GrayCode(1280, 800, subpixel=False, axes="columns")  # 24 frames, 0.2 s each
+    writer = CaptureWriter(tmp_path / "cap", codec.name, codec.params(), codec.pattern_names())
+    with ScreenProjector(1) as projector:
+        camera = ScreenCamera(display, 1920, 0, 1280, 800)
+        session = CaptureSession(projector, camera, MonotonicClock(), SyncPolicy(settle=0.0))
+        records = session.capture(codec.patterns(), writer)
+    writer.finish()
+    assert all(r["check"]["ok"] for r in records) and session.retakes == 0
+    corr = codec.decode(read_capture(tmp_path / "cap").frames)
+    u = np.broadcast_to(np.arange(1280), (800, 1280))
+    assert corr.mask.mean() > 0.999
+    assert np.array_equal(corr.u[corr.mask], u[corr.mask])
+
+
+def test_capture_command_refuses_bad_monitors(display, tmp_path, capsys):
+    from slscan.pipeline.cli import main
+
+    base = ["capture", "--camera", "opencv:0", "--out", str(tmp_path / "out")]
+    for args, text in (
+        (["--projector", "screen:5"], "no monitor 5: the monitors are 0: DUMMY0"),
+        (
+            ["--projector", "screen:1", "--projector-size", "1920x1080"],
+            "monitor 1 is 1280x800, smaller than the projector's 1920x1080",
+        ),
+    ):
+        assert main([*base, *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("slscan: error: ") and text in err[0], err
+    assert main(["devices", "--max-index", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "1: DUMMY1 1280x800 at +1920+0, 60 Hz" in out

@@ -137,3 +137,46 @@ class XServer:
                     proc.wait(5)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+
+
+class ScreenCamera:
+    """A camera that sees one monitor as it is (a screenshot of it per frame, grey): the
+    projector window's output checked through the whole capture session."""
+
+    def __init__(self, server: XServer, x: int, y: int, width: int, height: int) -> None:
+        self.server = server
+        self.box = (x, y, width, height)
+        self._seq = 0
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.box[2], self.box[3]
+
+    @property
+    def triggered(self) -> bool:
+        return True
+
+    @property
+    def frame_period(self) -> float:
+        return 0.05
+
+    def configure(self, exposure=None, gain=None) -> dict:
+        return {}
+
+    def flush(self) -> None:
+        pass
+
+    def trigger(self) -> None:
+        pass
+
+    def read(self, timeout: float):
+        from slscan.acquisition.devices import Frame
+
+        x, y, w, h = self.box
+        t = time.monotonic()
+        shot = self.server.screenshot()[y : y + h, x : x + w]
+        self._seq += 1
+        return Frame(np.ascontiguousarray(shot[..., 1]), self._seq, t, None, time.monotonic())
+
+    def close(self) -> None:
+        pass
