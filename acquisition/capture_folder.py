@@ -15,6 +15,7 @@ way after each frame, so a capture interrupted at any point keeps every frame it
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
@@ -41,13 +42,19 @@ class CaptureError(SlscanError):
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to a temporary file beside ``path``, flush it to disk, then rename: an
-    interrupted write leaves the previous file, never half of one."""
+    interrupted write leaves the previous file, never half of one.
+
+    On Linux the data goes to an unnamed file (``O_TMPFILE``) that is given a name only
+    once complete, so even a process killed mid-write (SIGKILL) leaves no partial file;
+    elsewhere a named ``.NAME.part`` file, which a killed process may leave behind (and
+    which a resumed capture removes)."""
     tmp = path.with_name(f".{path.name}.part")
     try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+        if not _write_unnamed(path, tmp, data):
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
         tmp.replace(path)
     except OSError as exc:  # a full disk: no half-written file left, the file named
         tmp.unlink(missing_ok=True)
@@ -55,6 +62,55 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     except BaseException:  # Ctrl-C: likewise
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _write_unnamed(path: Path, tmp: Path, data: bytes) -> bool:
+    """Write ``data`` to an unnamed file in ``path``'s folder, synced, then link it as
+    ``tmp``; False where the system or file system has no ``O_TMPFILE``."""
+    flag = getattr(os, "O_TMPFILE", 0)
+    if not flag:
+        return False
+    try:
+        fd = os.open(path.parent, flag | os.O_WRONLY, 0o644)
+    except OSError as exc:
+        if exc.errno in (errno.EOPNOTSUPP, errno.EISDIR, errno.EINVAL, errno.ENOENT):
+            return False  # no O_TMPFILE here: the named way
+        raise
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+        os.fsync(fd)
+        tmp.unlink(missing_ok=True)
+        try:
+            _link_fd(fd, tmp)
+        except OSError as exc:
+            if exc.errno in (errno.ENOENT, errno.EXDEV, errno.EPERM, errno.ENOSYS):
+                return False  # no /proc here, or linkat refused: the named way
+            raise
+    finally:
+        os.close(fd)
+    return True
+
+
+def _link_fd(fd: int, path: Path) -> None:
+    """Give the open unnamed file ``fd`` the name ``path``: ``linkat`` of its
+    ``/proc/self/fd`` entry with ``AT_SYMLINK_FOLLOW`` (``os.link`` would link the
+    /proc symlink itself, which fails across file systems)."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    at_fdcwd, at_symlink_follow = -100, 0x400
+    src = f"/proc/self/fd/{fd}".encode()
+    if libc.linkat(at_fdcwd, src, at_fdcwd, os.fsencode(path), at_symlink_follow) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err), str(path))
+
+
+def remove_partial_files(folder: str | Path) -> None:
+    """Remove the ``.*.part`` files a killed writer may have left in ``folder``."""
+    for part in Path(folder).glob(".*.part"):
+        part.unlink(missing_ok=True)
 
 
 def is_capture_folder(folder: str | Path) -> bool:
@@ -132,6 +188,7 @@ class CaptureWriter:
                     "another folder"
                 )
             self.manifest = old
+            remove_partial_files(self.folder)
         else:
             self.manifest = fresh
             self._save_manifest()

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from .capture_folder import CaptureError, CaptureWriter
 from .devices import Camera, Clock, DeviceError, Frame, Projector
+from .hdr import hdr_frame
 from .verify import Check, FrameVerifier
 
 Progress = Callable[[int, int], None]
@@ -52,6 +54,8 @@ class SyncPolicy:
         timeout: seconds to wait for one frame.
         dark_reference: before the first pattern, take a frame of the black projector (not
             written) for the first frame's check; off for replays, whose frames are given.
+        hdr: exposures (s) to take of every pattern and merge into one linear 16-bit frame
+            (:mod:`.hdr`); empty for one exposure.
     """
 
     settle: float = 0.1
@@ -64,6 +68,7 @@ class SyncPolicy:
     gamma: float = 1.0
     timeout: float = 5.0
     dark_reference: bool = True
+    hdr: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not (self.settle >= 0 and math.isfinite(self.settle)):
@@ -72,6 +77,8 @@ class SyncPolicy:
             raise CaptureError(f"exposure must be > 0 s, got {self.exposure}")
         if self.retries < 0 or self.growth < 1:
             raise CaptureError("retries must be >= 0 and growth >= 1")
+        if len(self.hdr) == 1 or any(not e > 0 for e in self.hdr):
+            raise CaptureError(f"HDR needs two or more exposures > 0 s, got {list(self.hdr)}")
 
 
 NAIVE = SyncPolicy(settle=0.1, flush=False, use_timestamps=False, verify=False)
@@ -121,11 +128,25 @@ class CaptureSession:
         shown = self.projector.show(index)
         not_before = shown + settle
         self.clock.sleep_until(not_before)
+        if not policy.hdr:
+            return self._fresh_frame(not_before), shown
+        frames = []
+        for exposure in policy.hdr:  # the pattern stays on: each exposure right after
+            self.camera.configure(exposure=exposure)
+            frames.append(self._fresh_frame(max(not_before, self.clock.now())))
+        white = self.white_level or np.iinfo(frames[0].image.dtype).max
+        merged = hdr_frame([f.image for f in frames], policy.hdr, white)
+        first = frames[0]
+        return Frame(merged, first.sequence, first.exposure_start, None, frames[-1].received), shown
+
+    def _fresh_frame(self, not_before: float) -> Frame:
+        """The first frame whose exposure began at or after ``not_before``."""
+        policy = self.policy
         if policy.flush:
             self.camera.flush()
         if self.camera.triggered:
             self.camera.trigger()
-            return self._read(), shown
+            return self._read()
         frame = self._read()
         if policy.use_timestamps:
             if frame.exposure_start is None:
@@ -137,7 +158,7 @@ class CaptureSession:
                     frame = self._read()
                 else:
                     raise DeviceError("the camera keeps delivering frames older than the pattern")
-        return frame, shown
+        return frame
 
     def _read(self) -> Frame:
         self.frames_taken += 1
@@ -175,10 +196,11 @@ class CaptureSession:
             self._check_size(dark)
             previous = (None, verifier.sample(dark.image))
         records: dict[int, dict[str, Any]] = {}
-        for done, k in enumerate(todo):
-            previous = self._take(k, verifier, accepted, previous, writer, records)
-            if progress is not None:
-                progress(done + 1, len(todo))
+        with BackgroundWriter(writer) as background:
+            for done, k in enumerate(todo):
+                previous = self._take(k, verifier, accepted, previous, background, records)
+                if progress is not None:
+                    progress(done + 1, len(todo))
         return [records[k] for k in todo]
 
     def _take(
@@ -187,7 +209,7 @@ class CaptureSession:
         verifier: FrameVerifier | None,
         accepted: dict[int, np.ndarray],
         previous: tuple[int | None, np.ndarray] | None,
-        writer: CaptureWriter,
+        writer: BackgroundWriter,
         records: dict[int, dict[str, Any]],
     ) -> tuple[int | None, np.ndarray] | None:
         """Frame ``k``: acquired, verified (retaken as needed), written, its record in
@@ -229,15 +251,15 @@ class CaptureSession:
                     info.update(
                         check=old.get("check"), retries=old.get("retries", 0), retaken_for=k
                     )
-                    writer.write_frame(j, redo.image, info=info)
+                    writer.write(j, redo.image, info)
                     records[j] = info
                     accepted[j] = verifier.sample(redo.image)
         self.settle = settle  # a retake that worked: keep its settle time from now on
         info = _frame_info(frame, shown, settle)
         info.update(check=check.record(), retries=retries, verify_ms=round(verify_s * 1e3, 2))
         t0 = time.perf_counter()
-        writer.write_frame(k, frame.image, info=info)
-        info["write_ms"] = round((time.perf_counter() - t0) * 1e3, 2)
+        writer.write(k, frame.image, info)  # in the background: see BackgroundWriter
+        info["queue_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
         records[k] = info
         if sample is None:
             return None
@@ -251,6 +273,44 @@ class CaptureSession:
                 f"the camera delivered a {w}x{h} frame but says it is "
                 f"{self.camera.size[0]}x{self.camera.size[1]}"
             )
+
+
+class BackgroundWriter:
+    """Writes frames through ``writer`` in one background thread, in order, while the
+    session shows the next pattern and waits for it to settle (PNG encoding of a 1280×1024
+    frame takes ~12 ms; the GIL is released meanwhile). Leaving the ``with`` block waits
+    for every write (also on Ctrl-C: the frame being written is finished, not lost) and
+    raises the first write error (a full disk)."""
+
+    def __init__(self, writer: CaptureWriter) -> None:
+        self.writer = writer
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="slscan-writer")
+        self._pending: list[Future] = []
+
+    def write(self, index: int, image: np.ndarray, info: dict[str, Any]) -> None:
+        """Queue frame ``index``; ``info`` gets its ``write_ms`` once written."""
+        self._raise_errors()
+        self._pending.append(self._pool.submit(self._write, index, image, info))
+
+    def _write(self, index: int, image: np.ndarray, info: dict[str, Any]) -> None:
+        t0 = time.perf_counter()
+        self.writer.write_frame(index, image, info=info)
+        info["write_ms"] = round((time.perf_counter() - t0) * 1e3, 2)
+
+    def _raise_errors(self) -> None:
+        done = [f for f in self._pending if f.done()]
+        self._pending = [f for f in self._pending if not f.done()]
+        for f in done:
+            f.result()
+
+    def __enter__(self) -> BackgroundWriter:
+        return self
+
+    def __exit__(self, kind, exc, tb) -> None:
+        self._pool.shutdown(wait=True)
+        if kind is None:
+            for f in self._pending:
+                f.result()
 
 
 def _frame_info(frame: Frame, shown: float, settle: float) -> dict[str, Any]:

@@ -164,6 +164,7 @@ class SimCamera:
         self.clock = clock
         self._period = float(frame_period)
         self.exposure = float(exposure) if exposure is not None else 0.9 * self._period
+        self.base_exposure = self.exposure  # the virtual rig's sensor settings are for this
         self._triggered = triggered
         self.buffered = int(buffered)
         self.drop_rate, self.torn_rate = drop_rate, torn_rate
@@ -172,7 +173,7 @@ class SimCamera:
         self.seed = seed
         self._rng = np.random.default_rng([seed, 7])
         self.records: dict[int, FrameRecord] = {}
-        self._pure: dict[tuple[int, int | None], np.ndarray] = {}
+        self._pure: dict[tuple[int, int | None, float], np.ndarray] = {}
         self._queue: list[int] = []  # finished, unread frames (free-running)
         self._next_seq = self._first_after(clock.now())
         self._trigger_at: float | None = None
@@ -193,7 +194,7 @@ class SimCamera:
 
     def configure(self, exposure: float | None = None, gain: float | None = None) -> dict:
         if exposure is not None:
-            if not 0 < exposure <= self._period or (self._triggered and exposure <= 0):
+            if exposure <= 0 or (not self._triggered and exposure > self._period):
                 raise DeviceError(
                     f"exposure {exposure * 1e3:.1f} ms does not fit the camera's "
                     f"{self._period * 1e3:.1f} ms frame period"
@@ -283,16 +284,22 @@ class SimCamera:
         return self.projector.patterns[index]
 
     def _render(self, seen: list[tuple[int | None, float]], seq: int) -> np.ndarray:
+        gain = self.exposure / self.base_exposure  # light collected ∝ exposure time
         if len(seen) == 1:
             index = seen[0][0]
-            cached = (self.projector.generation, index)
+            cached = (self.projector.generation, index, self.exposure)
             if cached not in self._pure:
                 key = BLACK_NOISE_KEY if index is None else index
-                self._pure[cached] = self.rig.frame(self._pattern(index), key)
+                if gain == 1.0:
+                    self._pure[cached] = self.rig.frame(self._pattern(index), key)
+                else:
+                    rng = np.random.default_rng([self.rig.settings.seed, key, 7, round(gain * 1e6)])
+                    radiance = gain * self.rig.radiance(self._pattern(index), key)
+                    self._pure[cached] = self.rig.settings.sensor.capture(radiance, rng)
             return self._pure[cached]
         radiance = sum(w * self.rig.radiance(self._pattern(i), seq) for i, w in seen)
         rng = np.random.default_rng([self.rig.settings.seed, 1_000_003, seq])
-        return self.rig.settings.sensor.capture(radiance, rng)
+        return self.rig.settings.sensor.capture(gain * radiance, rng)
 
 
 def ideal_rig(

@@ -17,6 +17,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import bench_accuracy  # noqa: E402
+import bench_acquisition  # noqa: E402
 import bench_calibration  # noqa: E402
 import bench_dataset  # noqa: E402
 import bench_decode  # noqa: E402
@@ -36,6 +37,7 @@ BENCHMARKS = {
     "registration": bench_registration,
     "merge": bench_merge,
     "dataset": bench_dataset,
+    "acquisition": bench_acquisition,
 }
 
 
