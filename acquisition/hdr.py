@@ -1,9 +1,11 @@
 """High dynamic range: several exposures of one pattern merged into one linear frame.
 
 Each exposure's unsaturated pixels estimate the pixel's signal rate (DN per second); the
-estimates are averaged with weights proportional to the exposure (the rate's variance falls
-as 1/exposure where shot noise dominates). A pixel saturated in every exposure has no
-estimate: it is marked, and written at full scale, which every decoder treats as saturated.
+estimates are averaged with weights proportional to the squared exposure (the rate's
+variance falls as 1/exposure² where read noise and quantisation dominate, as they do in the
+dark pixels HDR is for; where shot noise dominates, every estimate is good). A pixel
+saturated in every exposure has no estimate: it is marked, and written at full scale, which
+every decoder treats as saturated.
 
 The merged frame is 16-bit: rate × shortest exposure, scaled so that the shortest exposure's
 saturation level is full scale (no unsaturated pixel can exceed it).
@@ -35,8 +37,8 @@ def merge_exposures(
     for frame, e in zip(frames, exposures, strict=True):
         f = np.asarray(frame, np.float32)
         ok = f < limit
-        total += np.where(ok, f, 0.0)  # weight e times rate f / e
-        weight += np.where(ok, np.float32(e), 0.0)
+        total += np.where(ok, f * np.float32(e), 0.0)  # weight e² times rate f / e
+        weight += np.where(ok, np.float32(e * e), 0.0)
     saturated = weight == 0
     rate = np.divide(total, weight, out=np.full_like(total, np.inf), where=~saturated)
     return rate, saturated

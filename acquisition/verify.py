@@ -33,7 +33,8 @@ EXACT = 0.01  # a relation holds in the patterns when its RMS residual is below 
 OUTLIER = 0.2  # a pixel breaks a relation when it misses by 20 % of its range over the frames
 MAX_OUTLIERS = 0.03  # a frame fails when more of its lit pixels than this break the relation
 MIN_CHANGE = 0.01  # a frame whose pattern changed must change on at least 1 % of lit pixels
-NOISE_FLOOR = 0.03  # differences under 3 % of full scale may be noise
+NOISE_SIGMAS = 4.0  # a pixel changed when it differs by more than 4 σ of the noise
+FULL_WELL_E = 5000.0  # electrons at full scale assumed for the shot noise
 LIT = 0.2  # lit pixels: range over the frames ≥ 20 % of the 99th percentile of ranges
 
 
@@ -176,12 +177,13 @@ class FrameVerifier:
         e_before = 0.0 if j is None else self.texels[j]
         if np.mean(np.abs(self.texels[k] - e_before) > 0.2) < 0.1:
             return Check(True, "none")  # the patterns barely differ: nothing to expect
-        span = np.abs(frame - before)
-        top = np.percentile(np.maximum(frame, before), 99) - np.percentile(
-            np.minimum(frame, before), 1
-        )
-        # A change must stand out of the noise: at least NOISE_FLOOR of full scale.
-        changed = float(np.mean(span > max(OUTLIER * top, NOISE_FLOOR * full)))
+        diff = np.abs(frame - before)
+        # A change must stand out of the two frames' noise, even where the scene is dark:
+        # shot noise of a sensor with a small full well (most hold more, so this errs on the
+        # side of calling a change noise), and two steps of 8-bit quantisation.
+        noise = np.sqrt(np.maximum(frame, before) * np.float32(full / FULL_WELL_E))
+        floor = 2.0 * full / 255.0
+        changed = float(np.mean(diff > np.maximum(NOISE_SIGMAS * np.sqrt(2) * noise, floor)))
         frames = [k] if j is None else [j, k]
         if changed < MIN_CHANGE:
             what = "the black screen" if j is None else f"frame {j}"

@@ -406,6 +406,11 @@ def cmd_capture(args: argparse.Namespace) -> None:
         raise SlscanError(f"--out {out} is a file; give a folder for the capture")
     if args.settle is not None and args.settle < 0:
         raise SlscanError(f"--settle must be >= 0 ms, got {args.settle}")
+    if args.retries < 0:
+        raise SlscanError(f"--retries must be >= 0, got {args.retries}")
+    if args.exposure is not None and not args.exposure > 0:
+        raise SlscanError(f"--exposure must be > 0 ms, got {args.exposure}")
+    hdr = _exposures(args.hdr)
     devices, rig = _open_devices(args, grey=args.codec != "debruijn")
     try:
         replay = args.camera.startswith("folder:") or "%" in args.camera
@@ -419,6 +424,7 @@ def cmd_capture(args: argparse.Namespace) -> None:
             retries=args.retries,
             gamma=gamma,
             dark_reference=not replay,
+            hdr=hdr,
         )
         codec = _make_codec(args.codec, args, devices.projector.size)
         info = {"source": f"{args.projector} + {args.camera}"}
@@ -447,6 +453,19 @@ def cmd_capture(args: argparse.Namespace) -> None:
         f"{sync.get('retakes', 0)} frames retaken, "
         f"{1e3 * sync.get('seconds_per_pattern', 0):.0f} ms per pattern)"
     )
+
+
+def _exposures(text: str | None) -> tuple[float, ...]:
+    """``--hdr 8,32`` (ms) → (0.008, 0.032) s."""
+    if not text:
+        return ()
+    try:
+        values = tuple(float(x) / 1e3 for x in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) < 2 or any(not v > 0 for v in values):
+        raise SlscanError(f"--hdr takes two or more exposures in ms, e.g. 8,32; got {text!r}")
+    return values
 
 
 def cmd_calibrate_latency(args: argparse.Namespace) -> None:
@@ -980,6 +999,13 @@ def _capture_parsers(sub) -> None:
         "--exposure",
         type=float,
         help="camera exposure, ms (rounded to whole projector refresh periods)",
+    )
+    p.add_argument(
+        "--hdr",
+        metavar="MS,MS,...",
+        help="take every pattern at these exposures and merge them into one linear 16-bit "
+        "frame (saturated pixels marked); lower the codec's contrast threshold by the "
+        "exposures' ratio",
     )
     p.add_argument("--retries", type=int, default=4, help="retakes of a failing frame")
     p.add_argument(

@@ -161,3 +161,78 @@ def test_latency_calibration_recovers_the_latency(virtual):
             assert abs(cal.median - latency) < CAMERA_PERIOD, (latency, cal.latencies)
             assert cal.settle >= latency + jitter * 0.8
             assert cal.settle <= latency + jitter + CAMERA_PERIOD + 1 / 60
+
+
+def test_hdr_merges_exposures_linearly_and_masks_saturation():
+    from slscan.acquisition.hdr import hdr_frame, merge_exposures
+
+    rng = np.random.default_rng(0)
+    rate = np.geomspace(50, 200000, 4096).astype(np.float32)  # DN per second
+    exposures = (0.001, 0.004, 0.016)
+    frames = [
+        np.clip(np.rint(rate * e + rng.normal(0, 0.5, rate.shape)), 0, 255).astype(np.uint8)
+        for e in exposures
+    ]
+    merged, saturated = merge_exposures(frames, exposures, 255)
+    assert np.array_equal(saturated, rate * 0.001 >= 0.98 * 255 + 1)  # over in every exposure
+    ok = ~saturated & (rate * 0.016 > 20)  # above the quantisation in the long exposure
+    error = merged[ok] / rate[ok] - 1  # the noise of 0.5 DN + quantisation, at ≥ 20 DN
+    assert np.sqrt(np.mean(error**2)) < 0.015 and np.abs(error).max() < 0.08
+    out = hdr_frame(frames, exposures, 255)
+    assert out.dtype == np.uint16 and np.all(out[saturated] == 65535)
+    assert out[~saturated].max() < 65535
+
+
+def test_hdr_capture_decodes_bright_and_dark_surfaces(tmp_path):
+    """A white sphere before a 3 % grey wall: the short exposure sees the sphere and not the
+    wall, the long one the wall with the sphere saturated; their HDR merge decodes the sphere
+    as well as the short exposure and several times more of the wall (phase shift, its
+    modulation threshold lowered by the exposure ratio as the README says)."""
+    from slscan.simulate.scene import Scene
+
+    scene = Scene.from_dict(
+        {
+            "ambient": 0.0,
+            "objects": [
+                {
+                    "shape": "plane",
+                    "point": [0, 0, 560],
+                    "normal": [0, 0, -1],
+                    "size": [800, 800],
+                    "albedo": 0.03,
+                },
+                {"shape": "sphere", "center": [0, 0, 500], "radius": 40, "albedo": 1.0},
+            ],
+        }
+    )
+    rig = default_rig()
+    rig = rig.with_camera(rig.camera.scaled(0.1))
+    vr = VirtualRig(scene, rig, RenderSettings(seed=1))
+    vr.precompute()
+    gt = vr.ground_truth()
+    codec = make_codec("phase", width=1280, height=800, gamma=GAMMA, min_modulation=0.0025)
+    sphere, wall = gt.lit_mask & (gt.depth < 545), gt.lit_mask & (gt.depth > 545)
+    scores = {}
+    for name, hdr, exposure in (
+        ("short", (), 0.008),
+        ("long", (), 0.032),
+        ("hdr", (0.008, 0.032), 0.008),
+    ):
+        clock = VirtualClock()
+        projector = SimProjector(rig.projector.size, clock)
+        cam = SimCamera(vr, projector, clock, triggered=True, exposure=0.008)
+        cam.configure(exposure=exposure)
+        writer = CaptureWriter(tmp_path / name, codec.name, codec.params(), codec.pattern_names())
+        policy = SyncPolicy(settle=0.05, gamma=GAMMA, hdr=hdr)
+        CaptureSession(projector, cam, clock, policy).capture(codec.patterns(), writer)
+        corr = codec.decode(read_capture(tmp_path / name).frames)
+        err = np.abs(corr.u - gt.u)
+        scores[name] = (
+            corr.mask[sphere].mean(),
+            corr.mask[wall].mean(),
+            np.median(err[corr.mask & sphere]),
+        )
+    short, long, hdr = scores["short"], scores["long"], scores["hdr"]
+    assert long[0] < 0.3 and short[1] < 0.05  # each single exposure misses one surface
+    assert hdr[0] >= short[0] - 0.01 and hdr[2] <= 1.1 * short[2]
+    assert hdr[1] > 5 * short[1] + 0.2
