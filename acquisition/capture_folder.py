@@ -461,7 +461,7 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
     Raises:
         CaptureError: an unknown layout, a wrong number of frames, or unreadable frames.
     """
-    from ..decode.gray import n_bits
+    from ..decode.gray import opencv_frame_order
 
     folder = Path(folder)
     if layout not in LAYOUTS or layout == "slscan":
@@ -475,14 +475,14 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
         key=_natural_key,
     )
     width, height = projector
-    n_patterns = 2 * (n_bits(width) + n_bits(height))
-    if len(files) != n_patterns + 2:
+    indices = opencv_frame_order(width, height)
+    if len(files) != len(indices):
         raise CaptureError(
             f"{folder}: layout opencv-graycode for a {width}x{height} projector needs "
-            f"{n_patterns} patterns + white + black = {n_patterns + 2} images, found "
+            f"{len(indices) - 2} patterns + white + black = {len(indices)} images, found "
             f"{len(files)}"
         )
-    order = [files[-2], files[-1], *files[:n_patterns]]
+    order = [files[i] for i in indices]
     frames = []
     for path in order:
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)

@@ -40,6 +40,15 @@ def n_bits(size: int) -> int:
     return max(1, int(np.ceil(np.log2(size))))
 
 
+def opencv_frame_order(width: int, height: int) -> list[int]:
+    """Where each frame of slscan's Gray order (white, black, then every pattern and its
+    inverse, columns then rows, most significant bit first) sits among the frames of OpenCV's
+    ``structured_light.GrayCodePattern(width, height)``: its patterns in that same pattern
+    order, then the all-white and the all-black frame."""
+    n = 2 * (n_bits(width) + n_bits(height))
+    return [n, n + 1, *range(n)]
+
+
 def gray_encode(values: np.ndarray) -> np.ndarray:
     return values ^ (values >> 1)
 

@@ -15,9 +15,9 @@ import numpy as np
 
 from ..acquisition.capture_folder import (
     IMAGE_SUFFIXES,
-    MANIFEST,
     Capture,
     CaptureError,
+    is_capture_folder,
     open_capture,
     read_capture,
 )
@@ -90,7 +90,7 @@ def simulate_board_views(
 
 def _is_view(folder: Path, layout: str) -> bool:
     if layout == "slscan":
-        return (folder / MANIFEST).is_file()
+        return is_capture_folder(folder)
     return any(p.suffix.lower() in IMAGE_SUFFIXES for p in folder.iterdir())
 
 

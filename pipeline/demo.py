@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..acquisition.capture_folder import is_capture_folder
 from ..acquisition.simulated import simulate_capture
 from ..decode.gray import GrayCode
 from ..simulate.renderer import RenderSettings
@@ -55,7 +56,7 @@ def run_demo(
         capture_dir,
         RenderSettings(seed=seed),
         progress=progress_bar,
-        resume=(capture_dir / "capture.json").exists(),
+        resume=is_capture_folder(capture_dir),
     )
     timings["render_s"] = time.perf_counter() - t0
 
@@ -151,7 +152,7 @@ def _calibrate(rig: Rig, folder: Path, seed: int) -> tuple[dict, Path]:
 
     board = Board.parse(CALIBRATION_BOARD)
     views = folder / "views"
-    if not (views / "view_07" / "capture.json").is_file():
+    if not is_capture_folder(views / "view_07"):
         simulate_board_views(board, rig, 8, views, seed=seed, show_progress=True, resume=True)
     rig_path = folder / "rig.yml"
     result = calibrate_folders([views], board, rig_path, pictures=folder / "pictures")

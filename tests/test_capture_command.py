@@ -19,20 +19,8 @@ from conftest import small_rig
 from slscan.acquisition import read_capture
 from slscan.decode import make_codec
 from slscan.pipeline.cli import main
+from test_capture_cli import SCENE  # a sphere before a wall
 
-SCENE = {
-    "ambient": 0.02,
-    "objects": [
-        {
-            "shape": "plane",
-            "point": [0, 0, 560],
-            "normal": [0, 0, -1],
-            "size": [800, 800],
-            "albedo": 0.6,
-        },
-        {"shape": "sphere", "center": [0, 0, 500], "radius": 30, "albedo": 0.8},
-    ],
-}
 SLSCAN = [sys.executable, "-m", "slscan.pipeline.cli"]
 
 
