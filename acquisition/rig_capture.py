@@ -1,7 +1,7 @@
-"""A capture from device names: ``screen:1`` / ``sim`` / ``none`` for the projector,
-``opencv:0`` / ``opencv:URL`` / ``opencv:dir/frame_%03d.png`` / ``folder:DIR`` / ``sim`` for
-the camera, through the capture session into a capture folder (what ``slscan capture`` and
-``slscan calibrate-latency`` run).
+"""A capture from device names: ``screen:1`` / ``sim`` / ``none`` for the projector;
+``opencv:0`` / ``opencv:URL`` / ``opencv:dir/frame_%03d.png`` / ``genicam:0[@producer.cti]`` /
+``folder:DIR`` / ``sim`` for the camera; through the capture session into a capture folder
+(what ``slscan capture`` and ``slscan calibrate-latency`` run).
 """
 
 from __future__ import annotations
@@ -23,7 +23,10 @@ if TYPE_CHECKING:
     from ..triangulate.rig import Rig
 
 PROJECTORS = "screen:N (monitor N), sim (the virtual rig) or none (replays)"
-CAMERAS = "opencv:INDEX, opencv:URL, opencv:PATTERN%03d.png, folder:DIR or sim"
+CAMERAS = (
+    "opencv:INDEX, opencv:URL, opencv:PATTERN%03d.png, genicam:INDEX[@PRODUCER.cti], "
+    "folder:DIR or sim"
+)
 
 
 @dataclass
@@ -150,6 +153,13 @@ def _open_camera(spec: str, grey: bool, clock: Clock) -> Camera:
         from .cameras import ReplayCamera
 
         return ReplayCamera(arg, grey, clock)
+    if kind == "genicam":
+        from .genicam import GenICamCamera
+
+        index, _, cti = arg.partition("@")
+        if not index.isdigit():
+            raise DeviceError(f"--camera {spec}: give the camera's number, e.g. genicam:0")
+        return GenICamCamera(int(index), cti or None, grey, clock)
     raise DeviceError(f"unknown camera {spec!r}: use {CAMERAS}")
 
 

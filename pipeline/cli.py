@@ -510,6 +510,15 @@ def cmd_devices(args: argparse.Namespace) -> None:
     print("cameras (--camera opencv:N):" if cameras else "cameras: none found by OpenCV")
     for index, w, h in cameras:
         print(f"  {index}: {w}x{h}")
+    from ..acquisition.genicam import list_genicam
+
+    try:
+        found = list_genicam(args.producer)
+        print("GenICam cameras (--camera genicam:N):" if found else "GenICam cameras: none")
+        for line in found:
+            print(f"  {line}")
+    except DeviceError as exc:
+        print(f"GenICam cameras: none ({exc})")
 
 
 def _view_motions(args: argparse.Namespace, scene):
@@ -946,7 +955,8 @@ def _device_options(p: argparse.ArgumentParser) -> None:
         required=True,
         metavar="DEVICE",
         help="opencv:INDEX, opencv:URL, opencv:DIR/frame_%%03d.png (an image sequence), "
-        "folder:DIR (replay a folder of frames) or sim",
+        "genicam:INDEX[@PRODUCER.cti] (GenICam through harvesters), folder:DIR (replay a "
+        "folder of frames) or sim",
     )
     p.add_argument(
         "--projector-size",
@@ -1202,6 +1212,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument(
         "--max-index", type=int, default=8, help="OpenCV camera indices to try (default 8)"
     )
+    p.add_argument("--producer", metavar="CTI", help="a GenTL producer for GenICam cameras")
     p.set_defaults(func=cmd_devices)
 
     p = sub.add_parser("decode", help="decode a capture folder to a correspondence .npz")
