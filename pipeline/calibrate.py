@@ -17,6 +17,7 @@ from ..acquisition.capture_folder import (
     IMAGE_SUFFIXES,
     Capture,
     CaptureError,
+    atomic_write_bytes,
     is_capture_folder,
     open_capture,
     read_capture,
@@ -43,6 +44,7 @@ from ..triangulate.calibration import (
     observe_view,
 )
 from ..triangulate.rig import Rig, RigFileError
+from .jobs import check_frame_order
 from .progress import progress_bar
 
 BOARD_POSE_FILE = "board_pose.json"
@@ -171,8 +173,12 @@ def observe_folders(
                     f"view {name}: frames are {capture.size[0]}x{capture.size[1]} but most "
                     f"views are {camera_size[0]}x{camera_size[1]}"
                 )
-            corr = calibration_codec(capture).decode(capture.frames)
+            codec = calibration_codec(capture)
+            corr = codec.decode(capture.frames)
             obs = observe_view(name, corr.white, corr.u, corr.v, corr.mask, board, half_window)
+            # Frames out of order decode to confident wrong corners (a swapped pattern and
+            # inverse gave a rig with 26 px held-out error): refuse the view instead.
+            check_frame_order(capture, codec)
         except (CaptureError, CalibrationError, ValueError) as exc:
             skipped.append((name, str(exc)))
             log(f"skipping {exc}" if str(exc).startswith("view") else f"skipping {name}: {exc}")
@@ -270,9 +276,16 @@ def calibrate_folders(
     half_window: int | None = None,
     pictures: str | Path | None = None,
     log=print,
+    keep_flagged: bool = False,
 ) -> CalibrationResult:
     """Calibrate a rig from capture folders; write it to ``out`` (OpenCV YAML) with a
-    ``.json`` summary beside it, and diagnostics PNGs into ``pictures``."""
+    ``.json`` summary beside it, and diagnostics PNGs into ``pictures``.
+
+    Raises:
+        CalibrationError: no usable view; or, unless ``keep_flagged``, views that look bad
+            (their held-out error far above the others'): such a rig is not written, the
+            message names them (``drop_bad`` leaves them out instead).
+    """
     observations, skipped, camera_size, projector_size = observe_folders(
         folders, board, layout, projector, half_window, log
     )
@@ -285,6 +298,13 @@ def calibrate_folders(
         drop_bad=drop_bad,
         dropped=skipped,
     )
+    flagged = [e for e in result.views if e.flag]
+    if out is not None and flagged and not keep_flagged:
+        raise CalibrationError(
+            f"the rig was not written: {'; '.join(f'{e.name}: {e.flag}' for e in flagged)} "
+            f"(stereo RMS {result.stereo_rms:.3f} px with them): rerun with --drop-bad to "
+            "leave them out, or --keep-flagged to write this rig anyway"
+        )
     if out is not None:
         out = Path(out)
         if out.is_file():  # keep a radiometric calibration the file already holds
@@ -295,7 +315,8 @@ def calibrate_folders(
                 projector_response=previous.projector_response,
             )
         result.rig.save(out)
-        out.with_suffix(".json").write_text(json.dumps(result_summary(result), indent=1))
+        summary = json.dumps(result_summary(result), indent=1).encode()
+        atomic_write_bytes(out.with_suffix(".json"), summary)
     if pictures is not None:
         from .calibration_pictures import save_calibration_pictures
 

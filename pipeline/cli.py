@@ -677,6 +677,7 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
         args.window,
         args.pictures,
         log,
+        args.keep_flagged,
     )
     print(format_view_table(result.views))
     for name, reason in result.dropped:
@@ -689,7 +690,7 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
         print(line)
     flagged = [e.name for e in result.views if e.flag]
     if flagged:
-        print(f"flagged views: {', '.join(flagged)} (rerun with --drop-bad to leave them out)")
+        print(f"flagged views: {', '.join(flagged)} (kept: --keep-flagged)")
     if len(result.views) < 5:
         print(
             f"warning: {len(result.views)} views constrain the principal points and the "
@@ -1286,6 +1287,11 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         "--drop-bad",
         action="store_true",
         help="drop flagged views one at a time, worst first, recalibrating each time",
+    )
+    p.add_argument(
+        "--keep-flagged",
+        action="store_true",
+        help="write the rig even though views look bad (by default it is not written)",
     )
     p.add_argument(
         "--window",

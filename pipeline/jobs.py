@@ -122,11 +122,11 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
             f"capture {capture.folder}: not one pixel decoded ({capture.codec_name}): "
             f"{_likely_cause(capture.frames)}"
         )
-    _check_frame_order(capture, codec, rig)
+    check_frame_order(capture, codec, rig)
     return corr
 
 
-def _check_frame_order(capture: Capture, codec: Codec, rig: Rig | None) -> None:
+def check_frame_order(capture: Capture, codec: Codec, rig: Rig | None = None) -> None:
     """Refuse a Gray / XOR capture whose frames are out of order (it would decode to a
     confident, wrong map): see :mod:`slscan.decode.frame_order`. The rig (``rig``, else the
     capture's own when it has one) says which way the decoded values must run."""

@@ -184,6 +184,57 @@ def test_bad_view_is_flagged_and_dropped(board_views):
     assert len(dropped.views) == 4 and dropped.stereo_rms < 0.2
 
 
+def test_a_view_with_swapped_frames_is_refused_and_the_rest_calibrate(
+    board_views, tmp_path, capsys
+):
+    """The issue's case: four views, one with a pattern and its inverse swapped (it gave a
+    rig with 26 px held-out error). The view is refused as out of order, named, and the rig
+    comes from the other three at the error of good views."""
+    _, folders = board_views
+    views = []
+    for f in folders[:4]:
+        shutil.copytree(f, tmp_path / f.name)
+        views.append(tmp_path / f.name)
+    a, b = views[2] / "frame_012.png", views[2] / "frame_013.png"  # col_bit05 and its inverse
+    data = a.read_bytes()
+    a.write_bytes(b.read_bytes())
+    b.write_bytes(data)
+    out = tmp_path / "rig.yml"
+    assert main(["calibrate", *map(str, views), "--board", "chess:9x7:12", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "not used: view_02" in text and "frames 12 (col_bit05) and 13" in text
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["stereo_rms_px"] < 0.1, summary["stereo_rms_px"]
+
+
+def test_a_rig_with_flagged_views_is_not_written(board_views, tmp_path, capsys, monkeypatch):
+    """A view whose projector corners are off (a bump between views): the rig is not
+    written, the view named; --keep-flagged writes it anyway, --drop-bad without the view."""
+    import slscan.pipeline.calibrate as calibrate_module
+
+    observe = calibrate_module.observe_view
+
+    def bumped(name, *args, **kwargs):
+        obs = observe(name, *args, **kwargs)
+        if name == "view_02":
+            obs.projector_points += np.array([2.5, -1.5])
+        return obs
+
+    monkeypatch.setattr(calibrate_module, "observe_view", bumped)
+    _, folders = board_views
+    out = tmp_path / "rig.yml"
+    args = ["calibrate", *map(str, folders[:5]), "--board", "chess:9x7:12", "--out", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("slscan: error: the rig was not written: view_02")
+    assert not out.exists() and not out.with_suffix(".json").exists()
+    assert main([*args, "--keep-flagged"]) == 0 and out.is_file()
+    out.unlink()
+    assert main([*args, "--drop-bad"]) == 0
+    assert "not used: view_02" in capsys.readouterr().out
+    assert json.loads(out.with_suffix(".json").read_text())["stereo_rms_px"] < 0.1
+
+
 def test_cli_calibrate_and_evaluate(board_views, tmp_path, capsys):
     _, folders = board_views
     out = tmp_path / "rig.yml"
