@@ -146,6 +146,7 @@ class CaptureWriter:
         resume: bool = False,
     ) -> None:
         self.folder = Path(folder)
+        self._created = not self.folder.exists()
         self.folder.mkdir(parents=True, exist_ok=True)
         manifest_path = self.folder / MANIFEST
         fresh = {
@@ -192,6 +193,17 @@ class CaptureWriter:
         else:
             self.manifest = fresh
             self._save_manifest()
+
+    def abandon(self) -> None:
+        """After a run that failed before its first frame: remove the manifest it wrote (and
+        the folder, if this run created it and it is now empty), leaving no stub behind."""
+        if any(f["timestamp"] is not None for f in self.manifest["frames"]):
+            return  # frames were written: keep them, the capture resumes
+        for name in (MANIFEST, RIG_FILE, GROUND_TRUTH_FILE):
+            (self.folder / name).unlink(missing_ok=True)
+        remove_partial_files(self.folder)
+        if self._created and not any(self.folder.iterdir()):
+            self.folder.rmdir()
 
     def _save_manifest(self) -> None:
         # Compact while frames are written (the C encoder: ~30x faster than indenting, which

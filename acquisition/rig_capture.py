@@ -209,6 +209,23 @@ def run_capture(
     )
     if resume and writer.manifest.get("complete") and not writer.missing_frames():
         return out
+    try:
+        return _capture_into(codec, devices, writer, policy, rig, calibrate, progress)
+    except BaseException:
+        writer.abandon()  # failed before its first frame: no stub left behind
+        raise
+
+
+def _capture_into(
+    codec: Codec,
+    devices: Devices,
+    writer: CaptureWriter,
+    policy: SyncPolicy,
+    rig: Rig | None,
+    calibrate: bool,
+    progress: Callable[[str], Progress] | None,
+) -> Path:
+    out = writer.folder
     sync: dict[str, Any] = {}
     if calibrate:
         cal = calibrate_latency(devices.projector, devices.camera, devices.clock)

@@ -354,16 +354,19 @@ def simulate_capture(
     )
     if resume and writer.manifest.get("complete") and not writer.missing_frames():
         return out  # resuming a complete capture does nothing
-    virtual = VirtualRig(scene, rig, settings)
-    n = settings.samples_per_axis
-    virtual.precompute(progress(f"precompute ({n}x{n} sample passes)") if progress else None)
-    write_simulation_files(writer, virtual, pose, turntable)
-    projector, camera, clock = ideal_rig(virtual)
-    session = CaptureSession(projector, camera, clock, IDEAL)
-    todo = len(writer.missing_frames())
-    session.capture(
-        codec.patterns(), writer, progress(f"render {todo} frames") if progress else None
-    )
+    try:
+        virtual = VirtualRig(scene, rig, settings)
+        n = settings.samples_per_axis
+        virtual.precompute(progress(f"precompute ({n}x{n} sample passes)") if progress else None)
+        write_simulation_files(writer, virtual, pose, turntable)
+        projector, camera, clock = ideal_rig(virtual)
+        session = CaptureSession(projector, camera, clock, IDEAL)
+        todo = len(writer.missing_frames())
+        bar = progress(f"render {todo} frames") if progress else None
+        session.capture(codec.patterns(), writer, bar)
+    except BaseException:
+        writer.abandon()  # a run that failed before its first frame leaves no stub
+        raise
     writer.finish()
     return out
 

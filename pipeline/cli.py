@@ -93,9 +93,12 @@ def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
         g.add_argument(
             "--precompensate-gamma",
             type=float,
-            default=1.0,
+            default=None,
             metavar="GAMMA",
-            help="projector gamma the patterns are pre-compensated for (default 1: none)",
+            help="projector gamma the patterns are pre-compensated for (default: the "
+            "projector's known gamma where the codec needs it — triangular, and phase with "
+            "fewer than 6 steps — i.e. the virtual projector's in simulate and the rig's "
+            "calibrated projector_gamma in capture; otherwise 1, none)",
         )
         g.add_argument(
             "--response-from",
@@ -190,7 +193,22 @@ def _measured_response(args: argparse.Namespace) -> list[float] | None:
     return rig.projector_response.tolist()
 
 
-def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) -> Codec:
+def _gamma(family: str, args: argparse.Namespace, known: float | None) -> float:
+    """The gamma to pre-compensate patterns for: the one asked for, else the projector's
+    known gamma where the codec's decoding assumes a linear projector (the intensity ratio of
+    triangular patterns; phase shifting with under 6 steps, whose gamma harmonics alias into
+    the phase), else none."""
+    if args.precompensate_gamma is not None:
+        return args.precompensate_gamma
+    needs = family == "triangular" or (family == "phase" and (args.steps or 8) < 6)
+    return known if needs and known else 1.0
+
+
+def _make_codec(
+    family: str, args: argparse.Namespace, size: tuple[int, int], known_gamma: float | None = None
+) -> Codec:
+    """The codec ``family`` from the command-line options; ``known_gamma`` is the
+    projector's gamma where known (see :func:`_gamma`)."""
     from ..decode import make_codec
 
     if family == "ramp":
@@ -211,7 +229,7 @@ def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) ->
             "steps": args.steps or 8,
             "period": args.period,
             "unwrapping": args.unwrapping,
-            "gamma": args.precompensate_gamma,
+            "gamma": _gamma(family, args, known_gamma),
             "min_modulation": args.min_modulation,
             "response": _measured_response(args),
         }
@@ -231,7 +249,7 @@ def _make_codec(family: str, args: argparse.Namespace, size: tuple[int, int]) ->
             "axes": args.axes,
             "steps": args.steps or 6,
             "pitch": args.pitch,
-            "gamma": args.precompensate_gamma,
+            "gamma": _gamma(family, args, known_gamma),
             "max_misfit": args.max_misfit,
             "response": _measured_response(args),
         }
@@ -330,7 +348,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         print("no --scene given: the built-in demo scene (the bunny before a board)")
     else:
         scene = Scene.load(args.scene)
-    codec = _make_codec(args.codec, args, rig.projector.size)
+    # The virtual rig knows its projector's response, as if calibrate-response had been run.
+    codec = _make_codec(args.codec, args, rig.projector.size, args.gamma)
     motions, turntable = _view_motions(args, scene)
     if motions is not None:
         from .jobs import simulate_views
@@ -375,7 +394,8 @@ def _sim_options(args: argparse.Namespace):
     return VirtualRigOptions(
         scene,
         rig,
-        RenderSettings(seed=args.seed),
+        # the virtual projector of slscan simulate's defaults (a lens that blurs)
+        RenderSettings(seed=args.seed, projector_filter="bilinear"),
         latency=args.latency / 1e3,
         jitter=args.jitter / 1e3,
         buffered=args.buffered,
@@ -426,7 +446,10 @@ def cmd_capture(args: argparse.Namespace) -> None:
             dark_reference=not replay,
             hdr=hdr,
         )
-        codec = _make_codec(args.codec, args, devices.projector.size)
+        known = devices.sim.settings.projector.gamma if devices.sim else None
+        if rig is not None and rig.projector_gamma is not None:
+            known = rig.projector_gamma  # from slscan calibrate-response
+        codec = _make_codec(args.codec, args, devices.projector.size, known)
         info = {"source": f"{args.projector} + {args.camera}"}
         if devices.sim is not None:
             info |= devices.sim.record()
@@ -645,8 +668,8 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
         format_view_table,
     )
 
-    def log(message: str) -> None:
-        print(message, file=sys.stderr)
+    def log(message: str) -> None:  # views skipped: on stdout with the view table
+        print(message)
 
     if args.evaluate:
         errors = evaluate_folders(
@@ -857,6 +880,10 @@ def cmd_track(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
+    if not 0 < args.camera_scale <= 4:
+        raise SlscanError(f"--camera-scale must be in (0, 4], got {args.camera_scale}")
+    if args.seed < 0:
+        raise SlscanError(f"--seed must be >= 0, got {args.seed}")
     if args.single or args.calibrate:
         from .demo import format_summary, run_demo
 
@@ -1041,6 +1068,17 @@ def _capture_parsers(sub) -> None:
     p.set_defaults(func=cmd_calibrate_latency)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the one-line error of every other bad input (not usage + error)."""
+
+    def error(self, message: str):
+        self.exit(
+            2,
+            f"slscan: error: {self.prog.removeprefix('slscan ')}: {message} "
+            f"(see {self.prog} --help)\n",
+        )
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The ``slscan`` parser. With ``command``, the options of other commands whose choices
     come from heavy modules (registration's methods) are left out, so that a command (or
@@ -1049,7 +1087,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     def wants(*names: str) -> bool:
         return command is None or command in names
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="slscan",
         description="Structured-light 3D scanning with a projector and a camera "
         "(and a Mitsuba-rendered virtual rig).",
@@ -1194,9 +1232,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument(
         "--projector-filter",
         choices=["nearest", "bilinear"],
-        default="nearest",
-        help="projector pixels: ideal sharp (nearest, default) or blended over one "
-        "pixel like a real lens (bilinear; use it for phase shifting)",
+        default="bilinear",
+        help="projector pixels blended over one pixel like a real lens (bilinear, "
+        "default) or ideal sharp pixels (nearest: phase shifting then sees a staircase)",
     )
     p.add_argument(
         "--color-camera",

@@ -82,6 +82,10 @@ class RenderSettings:
             raise SlscanError("samples_per_axis must be odd (1, 3, 5, ...)")
         if self.max_depth < 2:
             raise SlscanError("max_depth must be >= 2")
+        for name in ("global_spp", "ambient_spp"):  # 0 samples: a floating-point exception
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise SlscanError(f"{name} (samples per pixel) must be >= 1, got {value!r}")
         if self.projector_filter not in ("bilinear", "nearest"):
             raise SlscanError("projector_filter must be 'bilinear' or 'nearest'")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:

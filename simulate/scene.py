@@ -177,6 +177,10 @@ def _material(obj: dict[str, Any], where: str, base_dir: Path) -> Material:
         tex_path = Path(texture) if Path(texture).is_absolute() else base_dir / texture
         if not tex_path.is_file():
             raise SceneError(f"scene: '{where}.texture' file not found: {tex_path}")
+        import cv2  # only scenes with textures need it
+
+        if cv2.imread(str(tex_path), cv2.IMREAD_UNCHANGED) is None:
+            raise SceneError(f"scene: '{where}.texture': {tex_path} is not an image OpenCV reads")
     roughness = obj.get("roughness")
     if roughness is not None:
         roughness = _number(roughness, f"{where}.roughness")
@@ -219,6 +223,7 @@ def _parse_object(obj: Any, index: int, base_dir: Path) -> SceneObject:
             raise SceneError(f"scene: {where}.path must be a .ply or .obj file, got {path}")
         if not mesh_path.is_file():
             raise SceneError(f"scene: {where}.path file not found: {mesh_path}")
+        _check_mesh_header(mesh_path, f"{where}.path")
         p["path"] = str(mesh_path)
         p["pose"] = _pose(obj.get("pose", np.eye(4)), f"{where}.pose")
         p["scale"] = _number(obj.get("scale", 1.0), f"{where}.scale")
@@ -226,6 +231,21 @@ def _parse_object(obj: Any, index: int, base_dir: Path) -> SceneObject:
         p["pose"] = _pose(obj.get("pose", np.eye(4)), f"{where}.pose")
         p["height"] = _number(obj.get("height", 150.0), f"{where}.height")
     return SceneObject(shape, p, _material(obj, where, base_dir))
+
+
+def _check_mesh_header(path: Path, where: str) -> None:
+    """Refuse a file that is not what its extension says before the renderer chokes on it:
+    a PLY starts with ``ply``; an OBJ is text whose first statement is a known keyword."""
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+    if path.suffix.lower() == ".ply":
+        ok = head.startswith(b"ply")
+    else:
+        keywords = (b"#", b"v", b"vt", b"vn", b"f", b"o", b"g", b"s", b"mtllib", b"usemtl", b"l")
+        first = next((ln.split()[0] for ln in head.splitlines() if ln.strip()), b"")
+        ok = b"\0" not in head and first.split(b"#")[0] in (*keywords, b"")
+    if not ok:
+        raise SceneError(f"scene: {where}: {path} is not a {path.suffix[1:].upper()} mesh file")
 
 
 def default_scene() -> Scene:

@@ -81,14 +81,22 @@ class Device:
         """The same lens on a sensor with ``factor`` times as many pixels along each axis.
 
         Pixel centres stay at integers, so ``c' = (c + 0.5) * factor - 0.5``.
+
+        Raises:
+            SlscanError: a factor that is not positive, or leaves fewer than 2×2 pixels.
         """
+        size = (round(self.width * factor), round(self.height * factor))
+        if not factor > 0 or min(size) < 2:
+            raise SlscanError(
+                f"scale factor {factor!r} leaves a {size[0]}x{size[1]} sensor "
+                f"(from {self.width}x{self.height}): it must be > 0 and keep at least 2x2 pixels"
+            )
         K = self.K.copy()
         K[0, 0] *= factor
         K[1, 1] *= factor
         K[0, 1] *= factor
         K[0, 2] = (K[0, 2] + 0.5) * factor - 0.5
         K[1, 2] = (K[1, 2] + 0.5) * factor - 0.5
-        size = (round(self.width * factor), round(self.height * factor))
         return Device(K, self.dist.copy(), size)
 
     def cropped(self, x0: int, y0: int, width: int, height: int) -> Device:
