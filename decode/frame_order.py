@@ -116,22 +116,31 @@ def check_gray_order(
     1}``, from the rig: :func:`expected_directions`); without it, either way passes as long
     as it is one way (a swap whose mirrored block covers the whole view then goes unseen)."""
     names = names or codec.pattern_names()
-    full = to_float_stack(frames, codec.frame_count)
+    if len(frames) != codec.frame_count:
+        to_float_stack(frames, codec.frame_count)  # raises, saying what is wrong
     report = OrderReport()
     k = 2
     for axis, bits, along in (("columns", codec.column_bits, 1), ("rows", codec.row_bits, 0)):
         if bits == 0:
             continue
         # Every second line across the direction checked: the statistics need no more, and
-        # the check costs half a decode instead of a whole one.
-        stack = full[:, ::2, :] if along == 1 else full[:, :, ::2]
+        # the check costs half a decode instead of a whole one. Only those lines of this
+        # axis's frames are converted to float (converting every frame whole took 1 s of the
+        # 1.1 s at 1280×1024).
+        lines = (
+            (slice(None, None, 2), slice(None))
+            if along == 1
+            else (slice(None), slice(None, None, 2))
+        )
+        picked = [0, 1, *range(k, k + 2 * bits)]
+        stack = to_float_stack([np.asarray(frames[i])[lines] for i in picked], len(picked))
         white, black = stack[0], stack[1]
         contrast = white - black
         lit = contrast > max(codec.min_contrast, 0.02)
         if lit.sum() < 100:
             return report  # nothing to check; the decoder reports a dark capture itself
         first = k
-        pattern, inverse = stack[k : k + 2 * bits : 2], stack[k + 1 : k + 2 * bits : 2]
+        pattern, inverse = stack[2::2], stack[3::2]
         k += 2 * bits
         diffs = pattern - inverse
         weak = np.abs(diffs) < codec.edge_margin * contrast

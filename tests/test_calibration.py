@@ -210,17 +210,21 @@ def test_a_view_with_swapped_frames_is_refused_and_the_rest_calibrate(
 def test_a_rig_with_flagged_views_is_not_written(board_views, tmp_path, capsys, monkeypatch):
     """A view whose projector corners are off (a bump between views): the rig is not
     written, the view named; --keep-flagged writes it anyway, --drop-bad without the view."""
+    import copy
+
     import slscan.pipeline.calibrate as calibrate_module
 
-    observe = calibrate_module.observe_view
+    observe, observed = calibrate_module.observe_folders, []
 
-    def bumped(name, *args, **kwargs):
-        obs = observe(name, *args, **kwargs)
-        if name == "view_02":
-            obs.projector_points += np.array([2.5, -1.5])
-        return obs
+    def bumped(*args, **kwargs):  # decoded once, then the same observations for each run
+        if not observed:
+            observed.append(observe(*args, **kwargs))
+            for obs in observed[0][0]:
+                if obs.name == "view_02":
+                    obs.projector_points += np.array([2.5, -1.5])
+        return copy.deepcopy(observed[0])
 
-    monkeypatch.setattr(calibrate_module, "observe_view", bumped)
+    monkeypatch.setattr(calibrate_module, "observe_folders", bumped)
     _, folders = board_views
     out = tmp_path / "rig.yml"
     args = ["calibrate", *map(str, folders[:5]), "--board", "chess:9x7:12", "--out", str(out)]
