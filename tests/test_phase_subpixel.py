@@ -60,10 +60,15 @@ def test_frame_counts_and_names():
     assert het.pattern_names()[2] == "col_phase0_step0"
 
 
+# Measured RMS / theory: 0.92 for both unwrappings (theory 0.0232 px, RMS 0.0213 px); the
+# bounds are that ± 0.07, from both sides (a decoder below the noise floor is as suspect).
+RATIO_LOW, RATIO_HIGH = 0.85, 0.99
+
+
 @pytest.mark.parametrize("unwrapping", ["gray", "heterodyne"])
 def test_phase_shift_reaches_the_noise_floor_on_a_plane(plane_rig, unwrapping):
-    """RMS error of u within 1.25× of σ_u = (P/2π)·√(2/N)·σ_I/B, with σ_I the simulated sensor
-    noise at the pixel's mean level and B the noise-free fringe amplitude."""
+    """RMS error of u against σ_u = (P/2π)·√(2/N)·σ_I/B, with σ_I the simulated sensor noise
+    at the pixel's mean level and B the noise-free fringe amplitude: within [0.85, 0.99]×."""
     rig, vr = plane_rig
     codec = PhaseShift(*rig.projector.size, steps=8, unwrapping=unwrapping)
     patterns = codec.patterns()
@@ -78,11 +83,16 @@ def test_phase_shift_reaches_the_noise_floor_on_a_plane(plane_rig, unwrapping):
     dn *= sensor.max_dn / sensor.full_well
     delta = 2 * np.pi * np.arange(8) / 8
     b = (2 / 8) * np.abs(np.tensordot(np.exp(1j * delta), dn, axes=1))
-    sigma_i = np.sqrt(
-        (dn.mean(0) + sensor.read_noise**2) * sensor.max_dn / sensor.full_well + 1 / 12
-    )
+    # Noise in DN²: shot noise (electrons × gain², i.e. DN × gain), read noise (electrons ×
+    # gain)², quantisation 1/12, with gain = DN per electron.
+    gain = sensor.max_dn / sensor.full_well
+    sigma_i = np.sqrt(dn.mean(0) * gain + (sensor.read_noise * gain) ** 2 + 1 / 12)
     theory = np.sqrt(np.mean(((16 / (2 * np.pi)) * np.sqrt(2 / 8) * sigma_i / b) ** 2))
-    assert score.rms_u <= 1.25 * theory
+    print(
+        f"{unwrapping}: RMS u {score.rms_u:.4f} px, theory {theory:.4f} px, "
+        f"ratio {score.rms_u / theory:.3f}"
+    )
+    assert RATIO_LOW * theory <= score.rms_u <= RATIO_HIGH * theory
     assert score.rms_u < 0.05
     # The decoder's own prediction (from the capture's noise) is honest to within 25 %.
     predicted = np.sqrt(np.nanmean(corr.sigma_u[corr.mask] ** 2))
