@@ -37,8 +37,10 @@ apt-install:
 demo: system-deps $(STAMP)
 	$(BIN)/slscan demo --out demo-out
 
+# Test files run in parallel, one process per core (each file's tests in one process, so
+# their module fixtures are built once).
 test: system-deps $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 bench: system-deps $(STAMP)
 	@$(MAKE) --no-print-directory apt-install PACKAGES="$(BENCH_APT_PACKAGES)"
