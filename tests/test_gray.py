@@ -97,11 +97,13 @@ def test_bad_frames():
 
 
 def test_gray_on_plane_at_default_noise(gray_plane):
+    """Measured: every lit pixel decoded to its exact column and row, none off, none false;
+    asserted with a margin of 1e-4."""
     score = score_correspondence(gray_plane.corr, gray_plane.gt)
-    assert score.exact >= 0.990
-    assert score.off_by_more_than_one <= 0.0005
-    assert score.coverage >= 0.995
-    assert score.false_positive <= 0.002
+    assert score.exact >= 0.9999
+    assert score.off_by_more_than_one <= 1e-4
+    assert score.coverage >= 0.9999
+    assert score.false_positive <= 1e-4
 
 
 def test_gray_on_sphere_at_default_noise(gray_sphere):

@@ -33,8 +33,9 @@ def _sphere_fit(rig, corr):
     rm = RangeMap.from_correspondence(rig, corr)
     sel = rm.mask & (np.linalg.norm(rm.points - [0, 0, 500], axis=-1) < 30)
     assert sel.sum() > 40000
-    _, radius, residuals = fit_sphere(rm.points[sel])
-    return radius - 25.0, float(np.sqrt(np.mean(residuals**2)))
+    centre, radius, residuals = fit_sphere(rm.points[sel])
+    centre_error = float(np.linalg.norm(centre - [0, 0, 500]))
+    return radius - 25.0, float(np.sqrt(np.mean(residuals**2))), centre_error
 
 
 def test_phase_shift_ideal_frames_all_unwrappings():
@@ -122,8 +123,10 @@ def test_phase_shift_sphere_probing(sphere_rig, unwrapping):
     corr = codec.decode(vr.capture(codec.patterns()))
     score = score_correspondence(corr, vr.ground_truth())
     assert score.gross <= 0.0005
-    radius_error, form = _sphere_fit(rig, corr)
-    assert abs(radius_error) <= 0.02 and form <= 0.05
+    # Measured: radius +0.0005 mm, form RMS 0.016 mm, centre 0.0012 mm off (gray and
+    # heterodyne alike); the centre catches a depth offset the radius alone would not.
+    radius_error, form, centre_error = _sphere_fit(rig, corr)
+    assert abs(radius_error) <= 0.002 and form <= 0.02 and centre_error <= 0.004
 
 
 def test_subpixel_gray_sphere_probing(sphere_rig):
@@ -132,9 +135,10 @@ def test_subpixel_gray_sphere_probing(sphere_rig):
     corr = codec.decode(vr.capture(codec.patterns()))
     score = score_correspondence(corr, vr.ground_truth())
     assert score.gross <= 0.0005
-    assert score.rms_u < 0.15
-    radius_error, form = _sphere_fit(rig, corr)
-    assert abs(radius_error) <= 0.05 and form <= 0.15
+    # Measured: RMS u 0.0889 px, radius +0.0048 mm, form 0.0369 mm, centre 0.0070 mm off.
+    assert score.rms_u < 0.1
+    radius_error, form, centre_error = _sphere_fit(rig, corr)
+    assert abs(radius_error) <= 0.01 and form <= 0.045 and centre_error <= 0.012
 
 
 def test_subpixel_gray_on_the_ideal_pixelated_projector():
