@@ -12,7 +12,6 @@ exposure): erring early only makes the session wait one frame longer, never keep
 
 from __future__ import annotations
 
-import re
 import threading
 import warnings
 from collections import deque
@@ -25,12 +24,6 @@ import cv2
 import numpy as np
 
 from .devices import Clock, DeviceError, Frame, MonotonicClock, check_patterns
-
-IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
-
-
-def _natural_key(path: Path) -> list:
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
 
 
 def _as_frame_image(img: np.ndarray, grey: bool) -> np.ndarray:
@@ -181,7 +174,7 @@ class ReplayCamera:
     through the session, as a regression test or to re-verify it."""
 
     def __init__(self, folder: str | Path, grey: bool = True, clock: Clock | None = None) -> None:
-        from .capture_folder import is_capture_folder, read_capture
+        from .capture_folder import image_files, is_capture_folder, read_capture
 
         folder = Path(folder)
         if not folder.is_dir():
@@ -189,12 +182,8 @@ class ReplayCamera:
         if is_capture_folder(folder):
             self._images = list(read_capture(folder).frames)
         else:
-            files = sorted(
-                (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
-                key=_natural_key,
-            )
             self._images = []
-            for path in files:
+            for path in image_files(folder):
                 img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
                 if img is None:
                     raise DeviceError(f"replay camera: cannot read {path} as an image")

@@ -454,11 +454,18 @@ def expand_bit_depth(frames: list[np.ndarray], bits: object = None) -> list[np.n
 
 
 LAYOUTS = ("slscan", "opencv-graycode")
-IMAGE_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg")  # frames of plain layouts
+IMAGE_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")  # frames of plain layouts
 
 
 def _natural_key(path: Path) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+
+def image_files(folder: Path) -> list[Path]:
+    """The images in ``folder``, sorted by name with numbers in numeric order."""
+    return sorted(
+        (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key
+    )
 
 
 def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int]) -> Capture:
@@ -482,10 +489,7 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
         raise CaptureError(f"unknown layout {layout!r}; known: {', '.join(LAYOUTS)}")
     if not folder.is_dir():
         raise CaptureError(f"capture folder not found: {folder}")
-    files = sorted(
-        (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
-        key=_natural_key,
-    )
+    files = image_files(folder)
     width, height = projector
     indices = opencv_frame_order(width, height)
     if len(files) != len(indices):

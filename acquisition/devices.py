@@ -127,16 +127,25 @@ class Camera(Protocol):
     def close(self) -> None: ...
 
 
-def pattern_size_error(pattern: np.ndarray, index: int, size: tuple[int, int]) -> DeviceError:
-    h, w = np.shape(pattern)[:2]
-    return DeviceError(
-        f"pattern {index} is {w}x{h} but the projector shows {size[0]}x{size[1]}: "
-        "patterns are shown 1:1, never scaled (make the codec for the projector's resolution)"
-    )
-
-
 def check_patterns(patterns: Sequence[np.ndarray], size: tuple[int, int]) -> None:
     """Refuse a pattern that is not exactly ``size`` (width, height)."""
     for i, p in enumerate(patterns):
-        if tuple(np.shape(p)[:2]) != (size[1], size[0]):
-            raise pattern_size_error(p, i, size)
+        h, w = np.shape(p)[:2]
+        if (w, h) != tuple(size):
+            raise DeviceError(
+                f"pattern {i} is {w}x{h} but the projector shows {size[0]}x{size[1]}: patterns "
+                "are shown 1:1, never scaled (make the codec for the projector's resolution)"
+            )
+
+
+SATURATED = 0.98  # of the camera's white level: a pixel at or above it may have clipped
+
+
+def white_level(dtype: np.dtype | None, given: float | None = None) -> float:
+    """The camera's white level in DN: ``given`` (a camera with fewer bits than its frames'
+    type), else the full scale of ``dtype`` (uint8 when unknown)."""
+    from ..decode.frames import full_scale
+
+    if given is not None:
+        return float(given)
+    return full_scale(np.dtype(dtype if dtype is not None else np.uint8))

@@ -17,9 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .devices import DeviceError
-
-SATURATED = 0.98  # of the camera's white level
+from .devices import SATURATED, DeviceError
 
 
 def merge_exposures(

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from .capture_folder import CaptureError, CaptureWriter
-from .devices import Camera, Clock, DeviceError, Frame, Projector
+from .devices import Camera, Clock, DeviceError, Frame, Projector, white_level
 from .hdr import hdr_frame
 from .verify import Check, FrameVerifier
 
@@ -122,19 +122,23 @@ class CaptureSession:
 
     # ------------------------------------------------------------------ one frame
     def acquire(self, index: int, settle: float | None = None) -> tuple[Frame, float]:
-        """Show pattern ``index`` and take its frame; returns (frame, time shown)."""
+        """Show pattern ``index`` and take its frame; returns (frame, time shown).
+
+        Raises:
+            DeviceError: the camera delivered a frame of another size than it says.
+        """
         policy = self.policy
         settle = policy.settle if settle is None else settle
         shown = self.projector.show(index)
         not_before = shown + settle
         self.clock.sleep_until(not_before)
         if not policy.hdr:
-            return self._fresh_frame(not_before), shown
+            return self._check_size(self._fresh_frame(not_before)), shown
         frames = []
         for exposure in policy.hdr:  # the pattern stays on: each exposure right after
             self.camera.configure(exposure=exposure)
-            frames.append(self._fresh_frame(max(not_before, self.clock.now())))
-        white = self.white_level or np.iinfo(frames[0].image.dtype).max
+            frames.append(self._check_size(self._fresh_frame(max(not_before, self.clock.now()))))
+        white = white_level(frames[0].image.dtype, self.white_level)
         merged = hdr_frame([f.image for f in frames], policy.hdr, white)
         first = frames[0]
         return Frame(merged, first.sequence, first.exposure_start, None, frames[-1].received), shown
@@ -193,7 +197,6 @@ class CaptureSession:
         previous: tuple[int | None, np.ndarray] | None = None
         if verifier is not None and policy.dark_reference:
             dark, _ = self.acquire(n)
-            self._check_size(dark)
             previous = (None, verifier.sample(dark.image))
         records: dict[int, dict[str, Any]] = {}
         with BackgroundWriter(writer) as background:
@@ -219,7 +222,6 @@ class CaptureSession:
         retries = 0
         while True:
             frame, shown = self.acquire(k, settle)
-            self._check_size(frame)
             t0 = time.perf_counter()
             check = Check(True, "none")
             sample = None
@@ -245,7 +247,6 @@ class CaptureSession:
                 # used may be the wrong one. Retake those too (in order), then this one.
                 for j in check.frames[:-1]:
                     redo, redo_shown = self.acquire(j, settle)
-                    self._check_size(redo)
                     info = _frame_info(redo, redo_shown, settle)
                     old = records.get(j, {})
                     info.update(
@@ -266,13 +267,14 @@ class CaptureSession:
         accepted[k] = sample
         return k, sample
 
-    def _check_size(self, frame: Frame) -> None:
+    def _check_size(self, frame: Frame) -> Frame:
         h, w = frame.image.shape[:2]
         if (w, h) != tuple(self.camera.size):
             raise DeviceError(
                 f"the camera delivered a {w}x{h} frame but says it is "
                 f"{self.camera.size[0]}x{self.camera.size[1]}"
             )
+        return frame
 
 
 class BackgroundWriter:

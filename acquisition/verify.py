@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .devices import SATURATED, white_level
+
 TEXEL_SAMPLES = 8192  # projector texels the relations are fitted on
 CAMERA_SAMPLES = 65536  # camera pixels a frame is checked on (a regular sub-grid)
 RELATION_WINDOW = 8  # how many preceding frames a relation may use
@@ -124,12 +126,6 @@ class FrameVerifier:
         step = max(1, round(float(np.sqrt(img.shape[0] * img.shape[1] / CAMERA_SAMPLES))))
         return img[::step, ::step].astype(np.float32).ravel()
 
-    def _saturation(self, dtype: np.dtype | None) -> float:
-        if self.white_level is not None:
-            return 0.98 * float(self.white_level)
-        top = np.iinfo(dtype if dtype is not None else np.uint8).max
-        return 0.98 * float(top)
-
     def check(
         self,
         k: int,
@@ -142,12 +138,13 @@ class FrameVerifier:
         frames (index → sample) — by its relation when all its frames are accepted, else
         against ``previous``: (pattern index or ``None`` for black, its sample), the frame
         shown just before."""
+        full = white_level(dtype, self.white_level)
         relation = self.relations[k]
         if relation is not None and all(j in accepted for j in relation):
-            return self._check_relation(k, frame, relation, accepted, dtype)
+            return self._check_relation(k, frame, relation, accepted, full)
         if previous is None:
             return Check(True, "none")
-        return self._check_change(k, frame, previous, self._saturation(dtype) / 0.98)
+        return self._check_change(k, frame, previous, full)
 
     def _check_relation(
         self,
@@ -155,12 +152,12 @@ class FrameVerifier:
         frame: np.ndarray,
         relation: dict[int, float],
         accepted: dict[int, np.ndarray],
-        dtype: np.dtype | None,
+        full: float,
     ) -> Check:
         stack = np.stack([accepted[j] for j in relation] + [frame])
         prediction = np.tensordot(np.array(list(relation.values()), np.float32), stack[:-1], 1)
         span = stack.max(axis=0) - stack.min(axis=0)
-        usable = stack.max(axis=0) < self._saturation(dtype)
+        usable = stack.max(axis=0) < SATURATED * full
         lit = usable & (span >= LIT * np.percentile(span, 99))
         frames = sorted([*relation, k])
         if lit.mean() < 0.005:

@@ -18,6 +18,7 @@ from ..acquisition.capture_folder import (
     Capture,
     CaptureError,
     atomic_write_bytes,
+    image_files,
     is_capture_folder,
     open_capture,
     read_capture,
@@ -125,7 +126,7 @@ def _first_frame_size(folder: Path) -> tuple[int, int] | None:
     """(width, height) of a folder's first image, read cheaply; None if there is none."""
     if not folder.is_dir():
         return None
-    images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    images = image_files(folder)
     if not images:
         return None
     img = cv2.imread(str(images[0]), cv2.IMREAD_UNCHANGED)

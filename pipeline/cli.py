@@ -301,7 +301,6 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     from ..acquisition.simulated import simulate_capture
     from ..simulate.radiometry import ProjectorResponse, SensorModel
     from ..simulate.renderer import RenderSettings
-    from ..simulate.scene import Scene, default_scene
     from ..triangulate.rig import Rig, default_rig
 
     rig = Rig.load(args.rig) if args.rig else default_rig()
@@ -343,11 +342,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         )
         print(f"wrote {len(folders)} board views under {args.out} (Gray code, ground truth)")
         return
-    if args.scene is None:
-        scene = default_scene()
-        print("no --scene given: the built-in demo scene (the bunny before a board)")
-    else:
-        scene = Scene.load(args.scene)
+    scene = _scene(args.scene)
     # The virtual rig knows its projector's response, as if calibrate-response had been run.
     codec = _make_codec(args.codec, args, rig.projector.size, args.gamma)
     motions, turntable = _view_motions(args, scene)
@@ -376,23 +371,29 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     print(f"wrote capture {out} ({codec.frame_count} frames, ground truth, rig)")
 
 
+def _scene(path: str | None):
+    """The scene file given, or the built-in demo scene (said so)."""
+    from ..simulate.scene import Scene, default_scene
+
+    if path is not None:
+        return Scene.load(path)
+    print("no --scene given: the built-in demo scene (the bunny before a board)")
+    return default_scene()
+
+
 def _sim_options(args: argparse.Namespace):
     """The simulated rig behind --projector sim / --camera sim, or None."""
     if "sim" not in (args.projector, args.camera):
         return None
     from ..acquisition.rig_capture import VirtualRigOptions
     from ..simulate.renderer import RenderSettings
-    from ..simulate.scene import Scene, default_scene
     from ..triangulate.rig import Rig, default_rig
 
     if args.latency < 0 or args.jitter < 0 or args.buffered < 0 or args.camera_fps <= 0:
         raise SlscanError("--latency, --jitter and --buffered must be >= 0, --camera-fps > 0")
     rig = Rig.load(args.rig) if args.rig else default_rig()
-    if args.scene is None:
-        print("no --scene given: the built-in demo scene (the bunny before a board)")
-    scene = Scene.load(args.scene) if args.scene else default_scene()
     return VirtualRigOptions(
-        scene,
+        _scene(args.scene),
         rig,
         # the virtual projector of slscan simulate's defaults (a lens that blurs)
         RenderSettings(seed=args.seed, projector_filter="bilinear"),
