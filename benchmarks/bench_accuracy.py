@@ -4,7 +4,9 @@ The default rig at default noise, seen through windows of its full-resolution ca
 real pixel footprint, fewer pixels), with the projector's lens blur modelled (bilinear
 texels). Errors are in projector pixels against the continuous ground truth; gross outliers
 (> 1 px) are counted over decoded lit pixels whose footprint does not straddle a depth
-discontinuity, and separately over those mixed pixels.
+discontinuity, and separately over those mixed pixels. "σ honesty" is the RMS error of u over
+the RMS of the decoder's predicted σ on the same (not gross) pixels: 1.00 is an honest σ,
+above 1 an over-confident one.
 """
 
 from __future__ import annotations
@@ -75,9 +77,9 @@ def run(quick: bool = False) -> list[str]:
         "",
         __doc__.strip().replace("\n", " "),
         "",
-        "| scene | codec | frames | coverage | RMS u (px) | p99 u (px) | gross | gross, mixed "
-        "pixels | sphere radius error (mm) | sphere form RMS (mm) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| scene | codec | frames | coverage | RMS u (px) | p99 u (px) | σ honesty | gross "
+        "| gross, mixed pixels | sphere radius error (mm) | sphere form RMS (mm) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for scene_name, scene, rig, settings in scenes(quick):
         vr = VirtualRig(scene, rig, settings)
@@ -101,7 +103,8 @@ def run(quick: bool = False) -> list[str]:
                 radius, form = f"{r - 25:+.4f}", f"{np.sqrt(np.mean(res**2)):.4f}"
             lines.append(
                 f"| {scene_name} | {codec_name} | {codec.frame_count} | {s.coverage:.2%} | "
-                f"{s.rms_u:.4f} | {s.p99_u:.3f} | {s.gross:.3%} | {s.gross_mixed:.1%} | "
+                f"{s.rms_u:.4f} | {s.p99_u:.3f} | {s.sigma_ratio_u:.2f} | {s.gross:.3%} | "
+                f"{s.gross_mixed:.1%} | "
                 f"{radius} | {form} |"
             )
     return lines

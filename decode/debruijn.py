@@ -29,6 +29,12 @@ from ..errors import SlscanError
 from .correspondence import Correspondence, confidence_from_sigma
 from .frames import FrameError, full_scale
 
+# RMS error (camera px) of the three-point parabola through the colour gradient at a blurred
+# step, over the step's sub-pixel phase, without noise: the peak of a sampled, blurred step is
+# not a parabola. Measured noise-free on the virtual rig's lens-blurred stripes (0.04 projector
+# px at about one projector pixel per camera pixel, from two edges of 0.05 px each).
+EDGE_BIAS = np.float32(0.07)
+
 try:
     from .debruijn_kernel import align_rows as _align_rows
 except ImportError:  # pragma: no cover - Numba is a dependency; the NumPy path is the fallback
@@ -189,7 +195,7 @@ class DeBruijn:
         # detector and by the stripe-colour check.
         low = minimum_filter1d(rgb, self.window, axis=1)
         high = maximum_filter1d(rgb, self.window, axis=1)
-        xs, vecs, strength, counts = self._edges(rgb, high - low)
+        xs, vecs, edge_sigma, counts = self._edges(rgb, high - low)
         if counts.max() == 0:
             raise FrameError(
                 f"no colour edges above {self.min_edge:.0%} of full scale: the "
@@ -204,7 +210,7 @@ class DeBruijn:
             first = self._align(vecs[sl], counts[sl], expected, np.full(xs[sl].shape, -1))
             match[sl] = self._align(vecs[sl], counts[sl], expected, first)  # second pass
         match = self._keep_runs(match, counts)
-        u, sigma = self._interpolate(xs, match, strength, W, rgb, low, high)
+        u, sigma = self._interpolate(xs, match, edge_sigma, W, rgb, low, high)
         # Rows are matched independently; a run matched at a wrong offset disagrees with the
         # rows above and below, which a correct one agrees with (surfaces are continuous
         # in at least one vertical direction).
@@ -224,8 +230,8 @@ class DeBruijn:
         )
 
     def _edges(self, rgb: np.ndarray, local_range: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Per row: sub-pixel edge positions, unit change vectors, step sizes, counts (padded
-        to the row with most edges)."""
+        """Per row: sub-pixel edge positions, unit change vectors, the standard deviation of
+        each position (camera px) and counts (padded to the row with most edges)."""
         H = rgb.shape[0]
         d = rgb[:, 1:] - rgb[:, :-1]  # change between pixel x and x + 1
         e = np.linalg.norm(d, axis=2)
@@ -249,7 +255,7 @@ class DeBruijn:
         m = int(counts.max()) if counts.size else 0
         xs = np.full((H, max(m, 1)), np.nan, np.float32)
         vecs = np.zeros((H, max(m, 1), 3), np.float32)
-        strength = np.zeros((H, max(m, 1)), np.float32)
+        edge_sigma = np.zeros((H, max(m, 1)), np.float32)
         rows, cols = np.nonzero(peak)
         slot = np.arange(rows.size) - np.searchsorted(rows, rows)  # index within its row
         # Parabola through the gradient magnitude around the peak.
@@ -257,12 +263,16 @@ class DeBruijn:
         den = e0 - 2 * e1 + e2
         offset = np.where(den < 0, 0.5 * (e0 - e2) / np.where(den < 0, den, -1), 0.0)
         xs[rows, slot] = cols + 0.5 + np.clip(offset, -0.5, 0.5)
+        # The offset's noise: ∂offset/∂e0 ≈ −∂offset/∂e2 ≈ 0.5/den at the peak, and each
+        # gradient sample carries the noise of a two-pixel difference (√2 σ of one pixel).
+        noise = pixel_noise(rgb, local_range)
+        curvature = np.maximum(-den, np.float32(1e-3))
+        edge_sigma[rows, slot] = np.sqrt(EDGE_BIAS**2 + (noise / curvature) ** 2)
         w = wide[rows, cols] / span[rows, cols + 1]
         if self.channels == 2:
             w[:, 2] = 0.0  # blue carries only crosstalk in the two-colour set
         vecs[rows, slot] = w / np.linalg.norm(w, axis=1, keepdims=True)
-        strength[rows, slot] = step[rows, cols]
-        return xs, vecs, strength, counts
+        return xs, vecs, edge_sigma, counts
 
     def _align(
         self,
@@ -361,11 +371,48 @@ class DeBruijn:
             length[:, i] = np.where(link[:, i + 1], length[:, i + 1], length[:, i])
         return np.where(length >= self.min_run, match, -1)
 
+    def _curvature(
+        self,
+        xs: np.ndarray,
+        match: np.ndarray,
+        rr: np.ndarray,
+        ii: np.ndarray,
+        x0: np.ndarray,
+        x1: np.ndarray,
+        reach: np.ndarray,
+    ) -> np.ndarray:
+        """Half the second derivative of u(x) (projector px per camera px²) on each segment
+        (edges ``ii``, ``ii + 1`` of row ``rr``), or 0 where it cannot be estimated.
+
+        A curved or slanted surface bends the camera-to-projector mapping, which a straight
+        line between two edges several pixels apart misses by up to an eighth of the bend.
+        The bend comes from the slopes of the chords to the matched edges ``reach`` slots
+        before and after the segment (a chord's slope is the derivative at its middle): chords
+        about 10 camera px wide, because edge positions carry noise that a second difference
+        amplifies, and no wider, because the bend itself changes across the surface.
+        """
+        sw = np.float32(self.stripe_width)
+        m = xs.shape[1]
+        a0, a1 = match[rr, ii], match[rr, ii + 1]
+        left = np.clip(ii - reach, 0, m - 1)
+        right = np.clip(ii + 1 + reach, 0, m - 1)
+        ml, mr = match[rr, left], match[rr, right]
+        ok = (ii - reach >= 0) & (ii + 1 + reach < m) & (ml >= 0) & (mr >= 0)
+        ok &= (ml < a0) & (mr > a1) & (a0 - ml <= 2 * reach) & (mr - a1 <= 2 * reach)
+        xl, xr = xs[rr, left], xs[rr, right]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope_l = (a0 - ml) * sw / (x0 - xl)
+            slope_r = (mr - a1) * sw / (xr - x1)
+            bend = 0.5 * (slope_r - slope_l) / (0.5 * (x1 + xr) - 0.5 * (xl + x0))
+        # Across a narrower stripe the bend moves u by less than the noise it brings.
+        ok &= np.isfinite(bend) & (x1 - x0 >= 6.0)
+        return np.where(ok, bend, 0).astype(np.float32)
+
     def _interpolate(
         self,
         xs: np.ndarray,
         match: np.ndarray,
-        strength: np.ndarray,
+        edge_sigma: np.ndarray,
         W: int,
         rgb: np.ndarray,
         low: np.ndarray,
@@ -403,9 +450,23 @@ class DeBruijn:
         inside = (x >= 0) & (x < W)
         seg, x = seg[inside], x[inside]
         frac = (x - x0[seg]) / (x1[seg] - x0[seg])
-        u[rr[seg], x] = u0[seg] + frac * sw
-        # Edge localisation ~0.1 camera px at a full-contrast edge, worse for weak edges.
-        s_edge = 0.1 * 0.5 / np.maximum(np.minimum(strength[rr, ii], strength[rr, ii + 1]), 0.05)
-        px = sw / (x1 - x0)  # projector px per camera px
-        sigma[rr[seg], x] = (s_edge * px)[seg]
+        reach = np.clip(np.ceil(10.0 / np.maximum(x1 - x0, 1.0)), 1, 3).astype(np.int64)
+        curve = self._curvature(xs, match, rr, ii, x0, x1, reach)
+        u[rr[seg], x] = u0[seg] + frac * sw + (x - x0[seg]) * (x - x1[seg]) * curve[seg]
+        # The two edges' errors are independent: weight each by its share of the blend.
+        s0, s1 = edge_sigma[rr, ii][seg], edge_sigma[rr, ii + 1][seg]
+        px = (sw / (x1 - x0))[seg]  # projector px per camera px
+        sigma[rr[seg], x] = px * np.sqrt(((1 - frac) * s0) ** 2 + (frac * s1) ** 2)
         return u, sigma
+
+
+def pixel_noise(rgb: np.ndarray, local_range: np.ndarray) -> np.float32:
+    """Noise of one pixel's channel (fraction of full scale), from the differences of
+    horizontal neighbours where the pattern is lit: the stripes are several pixels wide, so
+    most neighbours see the same stripe and their difference is noise (√2 σ; the median of
+    its absolute value is 0.674 of its σ)."""
+    d = np.abs(rgb[:, 1:] - rgb[:, :-1])
+    lit = local_range[:, 1:].max(axis=2) > 0.1
+    if not np.any(lit):
+        return np.float32(0.0)
+    return np.float32(np.median(d[lit]) / (0.6745 * np.sqrt(2.0)))

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -173,7 +174,8 @@ class Triangular(AxisPatterns):
                 self.steps * inv_c**2
             )
             scale = 4.0 * self.steps**2 if self.steps > 2 else 16.0
-            sigma = self.pitch * np.sqrt(var_y / scale)
+            floor = pattern_floor(self, size)
+            sigma = np.sqrt(self.pitch**2 * var_y / scale + floor**2)
             # Misfit beyond noise: the model error allowed plus 3σ of the per-sample noise.
             allowed = self.max_misfit + 3.0 * np.sqrt(var_y / self.steps)
             ok = consistent & (misfit <= allowed) & ~np.any(tri >= 0.999, axis=0)
@@ -186,6 +188,21 @@ class Triangular(AxisPatterns):
             a[~mask] = np.nan
         conf = confidence_from_sigma(np.where(np.isnan(su), sv, su), np.where(np.isnan(sv), su, sv))
         return Correspondence(u, v, mask, conf, white=white, black=black, sigma_u=su, sigma_v=sv)
+
+    def emitted(self, size: int) -> np.ndarray:
+        """``steps×size`` light each triangular pattern's pixels emit along an axis of
+        ``size`` pixels (normalised: white 1, black 0), through the response the patterns were
+        pre-compensated for: the ideal triangles up to 8-bit quantisation."""
+        s = (np.arange(size) + 0.5) / self.pitch
+        levels = np.stack(
+            [
+                precompensate(triangle(s - i / self.steps), self.gamma, self.response)
+                for i in range(self.steps)
+            ]
+        )
+        if self.response is not None:
+            return np.asarray(self.response)[levels]
+        return (levels / 255.0) ** self.gamma
 
     def _ratio(self, y: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Position within the pitch, s = r / 2N in [0, 1), and the RMS model misfit."""
@@ -208,3 +225,25 @@ class Triangular(AxisPatterns):
             best_s = np.where(better, s, best_s)
             best_r = np.where(better, resid, best_r)
         return np.mod(best_s, 1.0), np.sqrt(best_r / n)
+
+
+@lru_cache(maxsize=16)
+def pattern_floor(codec: Triangular, size: int) -> float:
+    """RMS error (projector px) of the decode of noise-free light from ``codec``'s patterns
+    along an axis of ``size`` pixels: the error that noise does not explain.
+
+    The projector's pixels blend into their neighbours (a lens blurs them: modelled as
+    linear interpolation between pixel centres), which rounds every corner of the triangle
+    waves, and the pattern levels are quantised to 8 bits; the intensity ratio assumes sharp,
+    exact triangles. Decoding that light at 8 positions per pixel measures the effect: about
+    0.04 px for N = 3 and 6, 0.07 px for N = 4 and 0.10 px for N = 2 at a 16 px pitch, which
+    the decoder adds to its noise σ in quadrature.
+    """
+    emitted = codec.emitted(size)
+    x = np.linspace(0.0, size - 1.0, 8 * (size - 1) + 1)
+    y = np.stack([np.interp(x, np.arange(size), e) for e in emitted])[:, None, :]
+    true = (x + 0.5) / codec.pitch
+    half = np.floor(2 * true).astype(np.int64)[None, :]
+    s, _ = codec._ratio(y, half)
+    err = (np.mod(s[0] - true + 0.5, 1.0) - 0.5) * codec.pitch
+    return float(np.sqrt(np.mean(err**2)))

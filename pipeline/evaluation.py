@@ -23,7 +23,10 @@ class DecodeScore:
     (projector pixels, against the continuous truth) over decoded lit pixels that are not
     mixed (footprint across a depth discontinuity): ``rms_u``, ``rms_v``, ``p99_u``, and
     ``gross``: the fraction with an error above 1 px; ``gross_mixed``: the same among the
-    decoded mixed pixels, whose pixel-centre truth is ambiguous.
+    decoded mixed pixels, whose pixel-centre truth is ambiguous. ``sigma_ratio_u``: how
+    honest the decoder's predicted σ is, RMS error of u over RMS predicted ``sigma_u`` on the
+    same pixels (not mixed, not gross; 1.0: honest, above 1: over-confident; NaN without a
+    predicted σ).
     """
 
     lit_pixels: int
@@ -36,6 +39,7 @@ class DecodeScore:
     p99_u: float
     gross: float
     gross_mixed: float
+    sigma_ratio_u: float = float("nan")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -52,7 +56,7 @@ def score_correspondence(corr: Correspondence, gt: GroundTruth) -> DecodeScore:
     exact = dec.copy()
     far = np.zeros_like(dec)
     gross = np.zeros_like(dec)
-    rms, p99 = [], float("nan")
+    rms, p99, ratio = [], float("nan"), float("nan")
     for axis, truth in (("u", gt.u), ("v", gt.v)):
         value = getattr(corr, axis)
         if not np.any(np.isfinite(value)):
@@ -66,6 +70,7 @@ def score_correspondence(corr: Correspondence, gt: GroundTruth) -> DecodeScore:
         rms.append(float(np.sqrt(np.mean(e**2))) if e.size else float("nan"))
         if axis == "u" and e.size:
             p99 = float(np.percentile(np.abs(e), 99))
+            ratio = _sigma_ratio(e, None if corr.sigma_u is None else corr.sigma_u[clean])
     return DecodeScore(
         lit_pixels=n_lit,
         coverage=float(dec.sum() / n_lit),
@@ -77,7 +82,19 @@ def score_correspondence(corr: Correspondence, gt: GroundTruth) -> DecodeScore:
         p99_u=p99,
         gross=float((gross & clean).sum() / max(clean.sum(), 1)),
         gross_mixed=float((gross & mixed).sum() / max(mixed.sum(), 1)),
+        sigma_ratio_u=ratio,
     )
+
+
+def _sigma_ratio(err: np.ndarray, sigma: np.ndarray | None) -> float:
+    """RMS of ``err`` over RMS of ``sigma`` where both are finite and the error is not gross
+    (> 1 px: a wrong decode, counted separately, not noise)."""
+    if sigma is None:
+        return float("nan")
+    keep = np.isfinite(err) & np.isfinite(sigma) & (np.abs(err) <= 1)
+    if not keep.any():
+        return float("nan")
+    return float(np.sqrt(np.mean(err[keep] ** 2) / np.mean(sigma[keep] ** 2)))
 
 
 @dataclass(frozen=True)

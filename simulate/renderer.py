@@ -50,10 +50,10 @@ class RenderSettings:
             pixel centre is one of them) in direct light; integrates the pixel footprint.
         global_spp: samples per pixel for global-illumination renders.
         max_depth: Mitsuba path depth for global illumination (2 is direct light).
-        projector_filter: ``nearest`` (default: an ideal pixelated projector with sharp pixel
-            edges, as Mitsuba's projector with nearest texels) or ``bilinear`` (neighbouring
-            projector pixels blend over one pixel, like the blur of a real lens; phase-shift
-            codecs need it, or any blur, to leave the piecewise-constant staircase).
+        projector_filter: ``bilinear`` (default: neighbouring projector pixels blend over one
+            pixel, like the blur of a real lens; phase-shift codecs need it, or any blur, to
+            leave the piecewise-constant staircase) or ``nearest`` (an ideal pixelated
+            projector with sharp pixel edges, as Mitsuba's projector with nearest texels).
         ambient_spp: samples per pixel of the ambient-light image.
         reference_distance: mm at which a white surface facing the projector under full
             white has radiance 1.0 (defaults to the projector-to-scene working distance 500).
@@ -66,7 +66,7 @@ class RenderSettings:
     samples_per_axis: int = 3
     global_spp: int = 64
     max_depth: int = 6
-    projector_filter: str = "nearest"
+    projector_filter: str = "bilinear"
     ambient_spp: int = 4
     reference_distance: float = 500.0
     projector: ProjectorResponse = field(default_factory=ProjectorResponse)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from slscan.decode import Correspondence, GrayCode
 from slscan.pipeline.demo_model import BUNNY_ON_TURNTABLE
-from slscan.simulate import GroundTruth, VirtualRig, plane_scene, sphere_scene
+from slscan.simulate import GroundTruth, RenderSettings, VirtualRig, plane_scene, sphere_scene
 from slscan.triangulate import Rig, default_rig
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -47,7 +47,8 @@ class SimulatedGray:
 
 def _simulate(scene, rig: Rig, subpixel: bool = False) -> SimulatedGray:
     codec = GrayCode(*rig.projector.size, subpixel=subpixel)
-    vr = VirtualRig(scene, rig)
+    # The ideal pixelated projector (sharp pixel edges): the integer decode must be exact.
+    vr = VirtualRig(scene, rig, RenderSettings(projector_filter="nearest"))
     frames = vr.capture(codec.patterns())
     return SimulatedGray(rig, codec, frames, vr.ground_truth(), codec.decode(frames))
 

@@ -1,7 +1,7 @@
 """Every codec with its default options, through `slscan simulate`'s defaults, scans the
 accuracy table's sphere within that codec's row: a user who changes nothing gets the scan
 the README promises (the virtual projector blurs like a lens, and the codecs that need the
-projector's gamma use the one the virtual rig knows)."""
+projector's gamma use the one the virtual rig knows), with a predicted σ that is honest."""
 
 from __future__ import annotations
 
@@ -60,7 +60,9 @@ def test_default_options_meet_the_sphere_row(setup, codec):
     coverage, rms = TABLE[codec]
     print(
         f"{codec}: coverage {score.coverage:.4f} (row {coverage}), RMS u {score.rms_u:.4f} "
-        f"(row {rms})"
+        f"(row {rms}), actual/predicted σ {score.sigma_ratio_u:.2f}"
     )
     assert score.coverage >= coverage - 0.002
     assert score.rms_u <= 1.02 * rms
+    # The predicted σ is honest within ±25 % (measured 0.90 … 1.18 on this sphere).
+    assert 0.75 <= score.sigma_ratio_u <= 1.25

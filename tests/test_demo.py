@@ -26,8 +26,12 @@ def test_single_view_demo_writes_scan_pictures_and_summary(tmp_path, capsys):
         assert (out / name).is_file(), name
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 44
-    assert summary["decode"]["coverage"] > 0.8
-    assert summary["depth_mm"]["median_abs"] < 1.0
+    # At a quarter of the resolution a camera pixel spans four projector columns, so the
+    # finest stripes blur out: measured coverage 0.759, median depth error 0.260 mm, the
+    # predicted σ honest (actual / predicted 1.00); margins 0.02, 10 %, ±25 %.
+    assert summary["decode"]["coverage"] > 0.74
+    assert summary["depth_mm"]["median_abs"] < 0.29
+    assert 0.75 <= summary["uncertainty"]["actual_error_rms_over_predicted_rms"] <= 1.25
     ms = pymeshlab.MeshSet()
     ms.load_new_mesh(str(out / "scan_mesh.ply"))
     assert ms.current_mesh().face_number() > 10000
