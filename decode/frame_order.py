@@ -36,6 +36,7 @@ if TYPE_CHECKING:
 MAX_BACKWARD = 0.12
 MAX_JUMPS = 0.06
 MAX_VIOLATIONS = 0.15
+MAX_OUTSIDE = 0.2  # decoded values beyond the projector: a flipped high bit moves them there
 STRIDE = 6  # pixels between the two values of a step: several projector pixels, beyond noise
 STEP_LIMIT = 64  # larger jumps are depth edges, not steps along a surface
 
@@ -109,12 +110,16 @@ def check_gray_order(
     frames,
     names: list[str] | None = None,
     directions: dict[str, int] | None = None,
+    numbers: list[int] | None = None,
 ) -> OrderReport:
     """Check a Gray / XOR capture's frame order (frames in :meth:`GrayCode.pattern_names`
     order); ``names`` (one per frame) only words the problem. ``directions`` says which way
     projector columns and rows run along camera rows and columns (``{"columns": 1, "rows":
     1}``, from the rig: :func:`expected_directions`); without it, either way passes as long
-    as it is one way (a swap whose mirrored block covers the whole view then goes unseen)."""
+    as it is one way (a swap whose mirrored block covers the whole view then goes unseen).
+    ``numbers``: the frames' numbers in a larger capture they were taken from (the report
+    names those, and ``names`` is then that capture's)."""
+    numbers = numbers or list(range(len(frames)))
     names = names or codec.pattern_names()
     if len(frames) != codec.frame_count:
         to_float_stack(frames, codec.frame_count)  # raises, saying what is wrong
@@ -156,12 +161,13 @@ def check_gray_order(
         report.violations[axis] = per_pair[worst]
         if per_pair[worst] > MAX_VIOLATIONS and report.problem is None:
             bad = [b for b in range(bits) if per_pair[b] > MAX_VIOLATIONS]
-            frames_named = [first + 2 * b + j for b in bad for j in (0, 1)]
-            report.suspects = frames_named
+            report.suspects = [numbers[first + 2 * b + j] for b in bad for j in (0, 1)]
             report.problem = (
                 f"{axis}: pattern + inverse differs from white + black at "
                 f"{per_pair[worst]:.0%} of the lit pixels for "
-                + ", ".join(f"frames {first + 2 * b} and {first + 2 * b + 1}" for b in bad)
+                + ", ".join(
+                    f"frames {numbers[first + 2 * b]} and {numbers[first + 2 * b + 1]}" for b in bad
+                )
                 + " (a correct pair: under 1 %): frames of different bits, or a stray frame"
             )
             continue
@@ -170,33 +176,39 @@ def check_gray_order(
         direction = (directions or {}).get(axis, 0)
 
         score = partial(_score, codec, bits, size, usable, clean, along, direction)
-        backward, jumps, _ = score(planes)
+        backward, jumps, outside = score(planes)
         report.backward[axis] = backward
         report.jumps[axis] = jumps
-        if (backward <= MAX_BACKWARD and jumps <= MAX_JUMPS) or report.problem is not None:
+        regular = backward <= MAX_BACKWARD and jumps <= MAX_JUMPS and outside <= MAX_OUTSIDE
+        if regular or report.problem is not None:
             continue
-        report.problem, report.suspects = _locate(planes, bits, axis, first, names, score)
+        report.problem, report.suspects = _locate(
+            planes, bits, axis, [numbers[i] for i in range(first, first + 2 * bits)], names, score
+        )
     return report
 
 
-def _locate(planes, bits, axis, first, names, score) -> tuple[str, list[int]]:
+def _locate(planes, bits, axis, pair_frames, names, score) -> tuple[str, list[int]]:
     """The flips or swaps of bit planes that restore a regular map, and the frames they name
-    (several when the view cannot tell them apart)."""
+    (several when the view cannot tell them apart); ``pair_frames``: the capture's numbers
+    of the planes' frames (pattern, inverse, most significant first)."""
     back, jumps, outside = score(planes)
     said = (
         f"{axis}: the decoded values run backwards in {back:.0%} of the steps along the image "
         f"and jump in {jumps:.0%} (a correct capture: a few %)"
+        if outside <= MAX_OUTSIDE
+        else f"{axis}: {outside:.0%} of the decoded values lie beyond the projector"
     )
     trials: list[tuple[float, list[int]]] = []
     for b in range(bits):
         trial = planes.copy()
         trial[b] ^= 1
-        trials.append((sum(score(trial)), [first + 2 * b, first + 2 * b + 1]))
+        trials.append((sum(score(trial)), pair_frames[2 * b : 2 * b + 2]))
     for a in range(bits):
         for b in range(a + 1, bits):
             trial = planes.copy()
             trial[[a, b]] = trial[[b, a]]
-            pairs = [first + 2 * a, first + 2 * a + 1, first + 2 * b, first + 2 * b + 1]
+            pairs = [*pair_frames[2 * a : 2 * a + 2], *pair_frames[2 * b : 2 * b + 2]]
             trials.append((sum(score(trial)), pairs))
     best = min(t[0] for t in trials)
     if best > (MAX_BACKWARD + MAX_JUMPS) / 2 + outside or best > 0.5 * (back + jumps) + outside:

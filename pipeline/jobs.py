@@ -118,6 +118,7 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
     except FrameError as exc:
         raise CaptureError(f"capture {capture.folder}: {exc}") from None
     if not corr.mask.any():
+        check_frame_order(capture, codec, rig)  # frames out of order say so first
         raise CaptureError(
             f"capture {capture.folder}: not one pixel decoded ({capture.codec_name}): "
             f"{_likely_cause(capture.frames)}"
@@ -127,13 +128,22 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
 
 
 def check_frame_order(capture: Capture, codec: Codec, rig: Rig | None = None) -> None:
-    """Refuse a Gray / XOR capture whose frames are out of order (it would decode to a
-    confident, wrong map): see :mod:`slscan.decode.frame_order`. The rig (``rig``, else the
-    capture's own when it has one) says which way the decoded values must run."""
+    """Refuse a Gray / XOR, phase-shift or triangular capture whose frames are out of order
+    (it would decode to a confident, wrong map): see :mod:`slscan.decode.frame_order` and
+    :mod:`slscan.decode.periodic_order`. The rig (``rig``, else the capture's own when it has
+    one) says which way the decoded values must run. (A one-shot De Bruijn capture has no
+    order.)"""
     from ..decode.frame_order import check_gray_order, expected_directions
     from ..decode.gray import GrayCode
+    from ..decode.periodic_order import check_periodic_order
+    from ..decode.phase_shift import PhaseShift
+    from ..decode.triangular import Triangular
 
-    if not isinstance(codec, GrayCode):
+    if isinstance(codec, GrayCode):
+        check = check_gray_order
+    elif isinstance(codec, (PhaseShift, Triangular)):
+        check = check_periodic_order
+    else:
         return
     if rig is None and capture.rig_path is not None and capture.rig_path.is_file():
         try:
@@ -143,7 +153,7 @@ def check_frame_order(capture: Capture, codec: Codec, rig: Rig | None = None) ->
     directions = None if rig is None else expected_directions(rig)
     names = capture.pattern_names
     names = names if len(names) == len(capture.frames) else None
-    report = check_gray_order(codec, capture.frames, names, directions)
+    report = check(codec, capture.frames, names, directions)
     if not report.ok:
         raise CaptureError(
             f"capture {capture.folder}: the frames look out of order: {report.problem}"

@@ -202,8 +202,9 @@ def test_all_black_capture(cli_capture, tmp_path, capsys):
 
 def test_nothing_decoded_is_an_error_with_the_likely_cause(cli_capture, tmp_path, capsys):
     """White and black fine, but every inverse frame a copy of its pattern (a broken
-    capture loop): no pixel decodes, and that is an error naming the capture and a likely
-    cause, with no file written (it used to write an empty correspondence, exit 0)."""
+    capture loop): no pixel decodes, and that is an error naming the capture and the likely
+    cause (here the frame-order check's: every pair breaks pattern + inverse = white +
+    black), with no file written (it used to write an empty correspondence, exit 0)."""
     cap = _copy(cli_capture, tmp_path)
     manifest = json.loads((cap / "capture.json").read_text())
     files = {f["pattern"]: f["file"] for f in manifest["frames"]}
@@ -212,10 +213,10 @@ def test_nothing_decoded_is_an_error_with_the_likely_cause(cli_capture, tmp_path
             shutil.copy(cap / files[pattern.removesuffix("_inv")], cap / name)
     out = tmp_path / "c.npz"
     err = _error(capsys, ["decode", str(cap), "--out", str(out)])
-    assert "not one pixel decoded" in err and "check the frame order" in err
+    assert "look out of order" in err and "pattern + inverse differs" in err
     assert not out.exists()
     err = _error(capsys, ["reconstruct", str(cap), "--out", str(tmp_path / "s.ply")])
-    assert "not one pixel decoded" in err and not (tmp_path / "s.ply").exists()
+    assert "look out of order" in err and not (tmp_path / "s.ply").exists()
 
 
 def test_rig_resolution_mismatch(cli_capture, tmp_path, capsys):
