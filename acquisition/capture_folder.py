@@ -362,9 +362,12 @@ class Capture:
 
     @property
     def pattern_names(self) -> list[str]:
-        """One name per frame (``frame N`` where the manifest names none)."""
+        """One name per frame: its pattern, else its file (a plain folder of frames), else
+        ``frame N``."""
         return [
-            str(f.get("pattern") or f"frame {i}") if isinstance(f, dict) else f"frame {i}"
+            str(f.get("pattern") or f.get("file") or f"frame {i}")
+            if isinstance(f, dict)
+            else f"frame {i}"
             for i, f in enumerate(self.manifest.get("frames", []))
         ] or [f"frame {i}" for i in range(len(self.frames))]
 

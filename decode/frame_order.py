@@ -36,6 +36,7 @@ if TYPE_CHECKING:
 MAX_BACKWARD = 0.12
 MAX_JUMPS = 0.06
 MAX_VIOLATIONS = 0.15
+QUIETLY_IRREGULAR = 0.01  # above this, see whether a flipped bit explains the irregularity
 MAX_OUTSIDE = 0.2  # decoded values beyond the projector: a flipped high bit moves them there
 STRIDE = 6  # pixels between the two values of a step: several projector pixels, beyond noise
 STEP_LIMIT = 64  # larger jumps are depth edges, not steps along a surface
@@ -180,6 +181,11 @@ def check_gray_order(
         report.backward[axis] = backward
         report.jumps[axis] = jumps
         regular = backward <= MAX_BACKWARD and jumps <= MAX_JUMPS and outside <= MAX_OUTSIDE
+        if regular and backward + jumps > QUIETLY_IRREGULAR:
+            # A flipped coarse bit mirrors whole blocks: every block runs the same (wrong) way
+            # and only the block boundaries jump, a few % as at depth edges. The difference:
+            # flipping that bit back makes the map regular, which no flip does for depth edges.
+            regular = min(_flip_scores(planes, bits, score)) > 0.3 * (backward + jumps)
         if regular or report.problem is not None:
             continue
         report.problem, report.suspects = _locate(
@@ -188,17 +194,33 @@ def check_gray_order(
     return report
 
 
+def _flip_scores(planes, bits, score) -> list[float]:
+    """backward + jumps + outside after flipping each bit plane in turn."""
+    out = []
+    for b in range(bits):
+        trial = planes.copy()
+        trial[b] ^= 1
+        out.append(sum(score(trial)))
+    return out
+
+
 def _locate(planes, bits, axis, pair_frames, names, score) -> tuple[str, list[int]]:
     """The flips or swaps of bit planes that restore a regular map, and the frames they name
     (several when the view cannot tell them apart); ``pair_frames``: the capture's numbers
     of the planes' frames (pattern, inverse, most significant first)."""
     back, jumps, outside = score(planes)
-    said = (
-        f"{axis}: the decoded values run backwards in {back:.0%} of the steps along the image "
-        f"and jump in {jumps:.0%} (a correct capture: a few %)"
-        if outside <= MAX_OUTSIDE
-        else f"{axis}: {outside:.0%} of the decoded values lie beyond the projector"
-    )
+    if outside > MAX_OUTSIDE:
+        said = f"{axis}: {outside:.0%} of the decoded values lie beyond the projector"
+    elif back <= MAX_BACKWARD and jumps <= MAX_JUMPS:
+        said = (
+            f"{axis}: the decoded values jump in {jumps:.1%} of the steps along the image, as "
+            "at the boundaries of mirrored blocks"
+        )
+    else:
+        said = (
+            f"{axis}: the decoded values run backwards in {back:.0%} of the steps along the "
+            f"image and jump in {jumps:.0%} (a correct capture: a few %)"
+        )
     trials: list[tuple[float, list[int]]] = []
     for b in range(bits):
         trial = planes.copy()

@@ -17,7 +17,7 @@ from ..errors import SlscanError
 from ..triangulate.board import Board
 from ..triangulate.bundle import BundleResult, BundleView
 from ..triangulate.bundle import refine as bundle_refine
-from ..triangulate.lens import project
+from ..triangulate.lens import pixels_to_normalized, project
 from ..triangulate.rig import Rig
 from .scene import Scene
 
@@ -127,18 +127,64 @@ def _pose_set_score(std: dict[str, np.ndarray]) -> float:
     return float(cam[2] ** 2 + cam[3] ** 2 + (proj[2] ** 2 + proj[3] ** 2) / 4)
 
 
+def frustum_overlap(rig: Rig, distance: float, grid: int = 33) -> float:
+    """Share of the camera image whose surface at ``distance`` mm (on planes facing the
+    camera) lies inside the projector image: where the two frustums overlap."""
+    cam = rig.camera
+    xs = np.linspace(0, cam.width - 1, grid)
+    ys = np.linspace(0, cam.height - 1, grid)
+    pixels = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+    xy = pixels_to_normalized(pixels, cam)
+    points = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) * distance
+    px = project(points @ rig.R.T + rig.t, rig.projector)
+    inside = np.all(np.isfinite(px), axis=1)
+    inside &= np.all((px >= 0) & (px <= np.array(rig.projector.size) - 1), axis=1)
+    return float(inside.mean())
+
+
+def working_distances(rig: Rig, near: float = 50.0, far: float = 20000.0) -> list[float]:
+    """Distances (mm) at which to calibrate ``rig``, best first: where the camera and
+    projector frustums overlap best (within 5 % of the best overlap), the middle of that range
+    first (geometric middle: the range is in depth), then outwards; then, for boards too large
+    for that range, the distances where at least half as much overlaps, most overlap first.
+    Placing the board there, not at a fixed distance, fits rigs aimed nearer or farther than
+    the default's 500 mm.
+
+    Raises:
+        SlscanError: the two images never overlap.
+    """
+    z = np.geomspace(near, far, 400)
+    overlap = np.array([frustum_overlap(rig, d, grid=17) for d in z])
+    best = overlap.max()
+    if best <= 0:
+        raise SlscanError(
+            "the camera and projector images never overlap between "
+            f"{near:.0f} and {far:.0f} mm: check the rig's R and T"
+        )
+    good = overlap >= 0.95 * best
+    middle = float(np.sqrt(z[good].min() * z[good].max()))
+    first = sorted(z[good], key=lambda d: abs(np.log(d / middle)))
+    fair = np.flatnonzero(~good & (overlap >= 0.5 * best))
+    then = z[fair[np.argsort(-overlap[fair], kind="stable")]]
+    return [float(d) for d in (*first, *then)]
+
+
 def board_poses(
     board: Board,
     rig: Rig,
     count: int,
     seed: int = 0,
-    distance: float = 500.0,
+    distance: float | None = None,
     partial: bool = False,
     candidates: int = 12,
 ) -> list[np.ndarray]:
     """``count`` board poses for calibrating ``rig``: of ``candidates`` random sets (see
     :func:`draw_board_poses`), the one whose calibration would pin the principal points down
-    best (:func:`predicted_uncertainty`), as one plans the views of a real calibration."""
+    best (:func:`predicted_uncertainty`), as one plans the views of a real calibration.
+    ``distance`` (mm, about which the poses vary): default, the first of
+    :func:`working_distances` at which the board fits both images."""
+    if distance is None:
+        distance = _fitting_distance(board, rig, partial)
     rng = np.random.default_rng(seed)
     best, best_score = None, np.inf
     for _ in range(max(candidates, 1)):
@@ -150,6 +196,28 @@ def board_poses(
             best, best_score = poses, score
     assert best is not None
     return best
+
+
+def _fitting_distance(board: Board, rig: Rig, partial: bool) -> float:
+    """The first of the working distances (about 24 of them, best first) at which one pose
+    of the board can be drawn.
+
+    Raises:
+        SlscanError: at none of them.
+    """
+    candidates = working_distances(rig)
+    tried = candidates[:: max(1, len(candidates) // 24)]
+    for d in tried:
+        try:
+            draw_board_poses(board, rig, 1, np.random.default_rng(0), d, partial)
+            return d
+        except SlscanError:
+            continue
+    raise SlscanError(
+        f"cannot place the {board} board inside both the camera and the projector image at "
+        f"any distance where they overlap ({min(tried):.0f}-{max(tried):.0f} mm): use a "
+        "smaller board (fewer or smaller squares)"
+    )
 
 
 def draw_board_poses(

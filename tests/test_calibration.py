@@ -133,7 +133,9 @@ def test_calibration_pictures(calibrated):
 
 def test_sphere_through_the_calibrated_rig(calibrated):
     """Phase shift on the 25 mm sphere, rendered through the true rig, triangulated with the
-    calibrated one (its estimated distortion included): radius within 0.05 mm."""
+    calibrated one (its estimated distortion included): measured radius +0.0001 mm (+0.0009
+    with the board poses of an earlier placement), form RMS 0.0166 mm; asserted within
+    0.005 and 0.02 mm."""
     result, _, _ = calibrated
     true_rig = roi_rig(300, 300)
     cam = result.rig.camera
@@ -147,7 +149,33 @@ def test_sphere_through_the_calibrated_rig(calibrated):
     assert sel.sum() > 40000
     _, radius, residuals = fit_sphere(rm.points[sel])
     print(f"radius error {radius - 25:+.4f} mm, RMS {np.sqrt(np.mean(residuals**2)):.4f} mm")
-    assert abs(radius - 25.0) <= 0.05
+    assert abs(radius - 25.0) <= 0.005
+    assert np.sqrt(np.mean(residuals**2)) <= 0.02
+
+
+def test_boards_are_placed_where_the_frustums_overlap():
+    """`simulate --board` places the board where the camera and projector images overlap
+    best, not at a fixed 500 mm: a 200 mm board (7×5 inner corners of 25 mm) that no pose at
+    500 mm holds in the default rig's images is placed farther out (measured: about 600 mm),
+    a small board on a rig whose axes cross at 300 mm near 300 mm, and a board too large for
+    any distance gets one line."""
+    from slscan.errors import SlscanError
+    from slscan.simulate.boards import board_poses, draw_board_poses, working_distances
+    from slscan.triangulate.rig import Rig, toed_in_extrinsics
+
+    rig = default_rig()
+    assert 420 < working_distances(rig)[0] < 520  # measured 468 mm
+    large = Board.parse("chess:7x5:25")
+    with pytest.raises(SlscanError, match="cannot place"):
+        draw_board_poses(large, rig, 8, np.random.default_rng(0), 500.0)
+    poses = board_poses(large, rig, 8, seed=0, candidates=1)
+    assert 550 < np.mean([p[2, 3] for p in poses]) < 700
+    near = Rig(rig.camera, rig.projector, *toed_in_extrinsics(rig.projector, 150.0, 300.0))
+    assert 250 < working_distances(near)[0] < 330  # measured 277 mm
+    poses = board_poses(Board.parse("chess:9x7:10"), near, 8, seed=0, candidates=1)
+    assert 250 < np.mean([p[2, 3] for p in poses]) < 350
+    with pytest.raises(SlscanError, match="at any distance where they overlap"):
+        board_poses(Board.parse("chess:9x7:40"), near, 8, seed=0, candidates=1)
 
 
 def test_evaluate_on_views_not_used(board_views, tmp_path):

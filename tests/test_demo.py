@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 
+import cv2
+import numpy as np
 import pymeshlab
+import pytest
 from slscan.pipeline.cli import main
 
 
@@ -35,6 +38,20 @@ def test_single_view_demo_writes_scan_pictures_and_summary(tmp_path, capsys):
     ms = pymeshlab.MeshSet()
     ms.load_new_mesh(str(out / "scan_mesh.ply"))
     assert ms.current_mesh().face_number() > 10000
+    # The summary tells the truth about the files it sits beside: the depth error worked out
+    # here from scan.ply (read by pymeshlab), the camera matrix (read by OpenCV) and the
+    # ground truth (read by NumPy), without slscan's code.
+    ms.load_new_mesh(str(out / "scan.ply"))
+    points = ms.current_mesh().vertex_matrix()
+    rig = cv2.FileStorage(str(out / "capture" / "rig.yml"), cv2.FILE_STORAGE_READ)
+    K = rig.getNode("camera_matrix").mat()
+    truth = np.load(out / "capture" / "ground_truth.npz")
+    x = np.rint(K[0, 0] * points[:, 0] / points[:, 2] + K[0, 2]).astype(int)
+    y = np.rint(K[1, 1] * points[:, 1] / points[:, 2] + K[1, 2]).astype(int)
+    error = points[:, 2] - truth["depth"][y, x]
+    error = error[np.isfinite(error)]
+    assert len(points) == summary["points"]
+    assert np.median(np.abs(error)) == pytest.approx(summary["depth_mm"]["median_abs"], rel=0.01)
 
 
 def test_demo_with_calibration(tmp_path, capsys):

@@ -21,14 +21,22 @@ def test_robust_gray_and_xor_beat_plain_gray_in_a_v_groove():
     )
     gt = vr.ground_truth()
 
-    def gross(codec):
-        return score_correspondence(codec.decode(vr.capture(codec.patterns())), gt).gross
+    def score(codec):
+        return score_correspondence(codec.decode(vr.capture(codec.patterns())), gt)
 
-    plain = gross(GrayCode(*rig.projector.size, robust=False))
-    robust = gross(GrayCode(*rig.projector.size))
-    xor04 = gross(GrayCode(*rig.projector.size, code="xor04"))
+    plain = score(GrayCode(*rig.projector.size, robust=False))
+    robust = score(GrayCode(*rig.projector.size))
+    xor04 = score(GrayCode(*rig.projector.size, code="xor04"))
+    for name, s in (("plain", plain), ("robust", robust), ("xor04", xor04)):
+        print(f"{name}: gross {s.gross:.4%}, coverage {s.coverage:.2%}")
     # Light from the opposite face flips the wide stripes of the plain decoder on a quarter of
     # the pixels; the robust rule rejects most of those, XOR-04 has no wide stripes at all.
-    assert plain > 0.1
-    assert robust < plain / 20
-    assert xor04 < robust and xor04 < 0.002
+    assert plain.gross > 0.1
+    assert robust.gross < plain.gross / 20
+    assert xor04.gross < robust.gross and xor04.gross < 0.002
+    # ... and they still decode (a decoder that decodes nothing has no gross errors either):
+    # measured coverage 49.8 % and 29.4 % (the rest rejected where interreflected light
+    # leaves a bit ambiguous); margins 3 points.
+    assert plain.coverage > 0.99
+    assert robust.coverage > 0.47
+    assert xor04.coverage > 0.26

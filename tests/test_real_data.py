@@ -1,6 +1,13 @@
-"""Decoding real captures (kamino410/procam-calibration) against OpenCV's structured_light."""
+"""Decoding real captures (kamino410/procam-calibration) against OpenCV's structured_light.
+
+The tests marked by the crop run from the repository alone (``tests/data``: a 320×256 window
+of the first pose, MIT licence); the whole captures and the calibration need ``../shared/data``
+and skip without it."""
 
 from __future__ import annotations
+
+import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -10,7 +17,8 @@ from slscan.acquisition.capture_folder import CaptureError, read_frame_folder
 from slscan.decode import GrayCode
 
 CAPTURE = SHARED_DATA / "procam-calibration-kamino410" / "sample_data" / "capture_0"
-pytestmark = pytest.mark.skipif(not CAPTURE.is_dir(), reason="shared data not present")
+CROP = Path(__file__).parent / "data" / "kamino410_capture0_crop"
+shared = pytest.mark.skipif(not CAPTURE.is_dir(), reason="shared data not present")
 
 
 def _opencv_decode(frames: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -31,6 +39,55 @@ def _opencv_decode(frames: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np
     return lit, ok, proj
 
 
+def test_gray_decoder_matches_opencv_on_the_cropped_real_capture():
+    """The repository's crop: slscan decodes more of the lit pixels than OpenCV, each to the
+    pixel OpenCV finds (measured: 60 397 lit, OpenCV 44 441, slscan 48 719, 42 403 by both,
+    all of them agreeing)."""
+    capture = read_frame_folder(CROP, "opencv-graycode", (1024, 768))
+    frames = capture.frames
+    assert len(frames) == 42 and frames[0].shape == (256, 320)
+    lit, cv_ok, cv_proj = _opencv_decode(frames)
+    corr = GrayCode(1024, 768, subpixel=False).decode(frames)
+    ours = corr.mask & lit
+    both = ours & cv_ok
+    agree = (corr.u[both] == cv_proj[both][:, 0]) & (corr.v[both] == cv_proj[both][:, 1])
+    print(
+        f"\nlit {lit.sum()}, OpenCV decodes {cv_ok.sum()}, slscan {ours.sum()}, "
+        f"both {both.sum()}, agree {agree.mean():.4%}"
+    )
+    assert ours.sum() >= cv_ok.sum()
+    assert agree.mean() >= 0.9999
+    sub = GrayCode(1024, 768).decode(frames)
+    assert np.mean(np.abs(sub.u[both] - corr.u[both]) <= 1) >= 0.99
+
+
+def test_real_crop_frame_order_check(tmp_path, capsys):
+    """On real frames (real blur, noise and response) the frame-order check passes the capture
+    as it is and refuses it, naming the files, with a pattern and its inverse swapped (a
+    coarse bit: in this window it only mirrors blocks of 128 columns, which run the right way
+    but jump at their boundaries)."""
+    from slscan.pipeline.cli import main
+
+    folder = tmp_path / "crop"
+    shutil.copytree(CROP, folder)
+    out = tmp_path / "c.npz"
+    argv = ["decode", str(folder), "--layout", "opencv-graycode", "--projector", "1024x768"]
+    assert main([*argv, "--out", str(out)]) == 0
+    # OpenCV's order: graycode_06/07 are column bit 7's pattern and inverse.
+    a, b = folder / "graycode_06.png", folder / "graycode_07.png"
+    a.rename(tmp_path / "t.png")
+    b.rename(a)
+    (tmp_path / "t.png").rename(b)
+    out.unlink()
+    capsys.readouterr()
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    print(err)
+    assert err.startswith("slscan: error: ") and "out of order" in err and not out.exists()
+    assert "graycode_06.png" in err and "graycode_07.png" in err
+
+
+@shared
 def test_gray_decoder_matches_opencv_on_real_capture():
     capture = read_frame_folder(CAPTURE, "opencv-graycode", (1024, 768))
     frames = capture.frames
@@ -54,6 +111,7 @@ def test_gray_decoder_matches_opencv_on_real_capture():
     assert same.mean() >= 0.99
 
 
+@shared
 def test_layout_errors(tmp_path):
     with pytest.raises(
         CaptureError, match="needs 42 patterns \\+ white \\+ black = 44 images, found 42"
@@ -63,6 +121,7 @@ def test_layout_errors(tmp_path):
         read_frame_folder(CAPTURE, "zebra", (1024, 768))
 
 
+@shared
 def test_calibration_of_the_real_rig(capsys, tmp_path):
     """Calibrate kamino410's rig from its three poses through the command line: stereo RMS
     within the author's 0.857 px (from five poses), and our parameters printed beside the

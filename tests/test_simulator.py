@@ -84,6 +84,44 @@ def test_camera_model_reprojects_to_pixel_centres():
     assert np.abs(gt_err[hit]).max() < 1e-9
 
 
+def test_a_plane_seen_by_hand():
+    """An independent yardstick for the renderer and its ground truth: a fronto-parallel
+    plane at 500 mm, every pixel's point, depth and projector coordinates worked out here
+    from the rig's numbers (pinhole: pixel centres at integers, X_proj = R X_cam + t), not
+    with slscan's projection code. Mitsuba's own hit points and the ground truth agree with it."""
+    rig = small_rig(0.25)
+    cam, proj = rig.camera, rig.projector
+    assert not np.any(cam.dist) and not np.any(proj.dist)
+    vr = VirtualRig(plane_scene(500.0), rig, RenderSettings(samples_per_axis=1))
+    gt = vr.ground_truth()
+    y, x = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+    K = cam.K
+    X = np.stack([(x - K[0, 2]) / K[0, 0] * 500.0, (y - K[1, 2]) / K[1, 1] * 500.0], axis=-1)
+    X = np.concatenate([X, np.full((*x.shape, 1), 500.0)], axis=-1)
+    assert gt.hit_mask.all()
+    # The truth's depth comes from Mitsuba's float32 hit distance: 1.2e-4 mm at most.
+    np.testing.assert_allclose(gt.points, X, atol=2e-4)
+    np.testing.assert_allclose(gt.depth, 500.0, atol=2e-4)
+    raw = vr.mitsuba_hit_points().astype(np.float64)
+    assert np.abs(raw - X).max() < 2e-3  # float32 ray tracing at 500 mm
+    P = X @ rig.R.T + rig.t.reshape(1, 1, 3)
+    Kp = proj.K
+    u = Kp[0, 0] * P[..., 0] / P[..., 2] + Kp[0, 2]
+    v = Kp[1, 1] * P[..., 1] / P[..., 2] + Kp[1, 2]
+    lit = gt.lit_mask
+    inside = (u > -0.5) & (u < proj.width - 0.5) & (v > -0.5) & (v < proj.height - 0.5)
+    # Lit = inside the projector's image (out to its pixels' outer edges). Measured: 15 of the
+    # 81 920 pixels differ, all lit although up to 0.43 px beyond the image's top edge (Mitsuba's
+    # projector frustum, float32): every difference must lie within half a pixel of an edge.
+    beyond = np.maximum.reduce(
+        [-0.5 - u, u - (proj.width - 0.5), -0.5 - v, v - (proj.height - 0.5)]
+    )
+    differ = lit != inside
+    assert differ.sum() <= 20 and np.all(beyond[differ] < 0.5)
+    np.testing.assert_allclose(gt.u[lit], u[lit], atol=1e-3)
+    np.testing.assert_allclose(gt.v[lit], v[lit], atol=1e-3)
+
+
 def test_ground_truth_depth_normals_and_shadow():
     rig = small_rig(0.25)
     scene = Scene.from_dict(

@@ -221,7 +221,11 @@ def test_optimal_triangulation_weighs_by_the_decoders_sigma():
     )
     assert rms_opt <= rms_mid and full_opt < 0.7 * full_mid
     ratio = rms_opt / np.sqrt(np.mean(sigma**2))
-    assert 0.9 < ratio < 1.1  # the predicted σ is calibrated
+    print(f"actual / predicted depth RMS {ratio:.4f} over {sigma.size} points")
+    # The predicted σ is calibrated: measured 0.9941 over 81 920 points, whose sampling error is
+    # 1/√(2N) ≈ 0.3 %; asserted within 1 %, with the error's mean (a bias) apart.
+    assert abs(ratio - 1) < 0.01
+    assert abs(np.mean(err_opt)) < 0.05 * rms_opt
 
 
 def test_flying_pixels_and_isolated_points_are_rejected():

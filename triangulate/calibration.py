@@ -78,7 +78,8 @@ class ViewError:
     """Reprojection errors of one view, pixels (RMS of the 2-D error), and its residuals.
 
     ``held_out_rms`` is the view's stereo RMS under a calibration made without it (when
-    there were enough views to leave it out); ``flag`` says why a view looks bad.
+    there were enough views to leave it out; without the worst view too, where that one
+    spoiled the judgement); ``flag`` says why a view looks bad.
     """
 
     name: str
@@ -253,8 +254,11 @@ def _flag_bad_views(
     A bad view pulls the joint solution towards itself and spreads its error over the other
     views, so each view is judged against a calibration made *without* it (leave one out):
     its held-out stereo RMS against that calibration's own RMS. Without a bad view the two
-    are close; a bad view's held-out error is many times the clean calibration's.
+    are close; a bad view's held-out error is many times the clean calibration's. A bad view
+    also spoils the calibrations that judge the others, so when several are flagged, each but
+    the worst is judged again with the worst left out too, and cleared if it then agrees.
     """
+    ratios = {}
     for i, e in enumerate(errors):
         if len(views) > MIN_VIEWS:
             rig, reference = calibrate_without(i)
@@ -269,8 +273,19 @@ def _flag_bad_views(
                 f"{what} {held:.3f} px is over {factor:g}x the {reference:.3f} px of the "
                 "other views"
             )
+            ratios[i] = held / max(reference, 1e-9)
         elif e.projector_corners < 0.5 * e.corners:
             e.flag = f"only {e.projector_corners} of {e.corners} corners found in the projector"
+    if len(ratios) > 1 and len(views) - 2 >= MIN_VIEWS:
+        worst = max(ratios, key=ratios.get)
+        for i in ratios:
+            if i == worst:
+                continue
+            rig, reference = calibrate_without(i, worst)
+            held = evaluate(rig, [views[i]])[0].stereo_rms
+            if held <= max(factor * reference, reference + 0.25):
+                errors[i].flag = ""
+                errors[i].held_out_rms = held
 
 
 def calibrate(
@@ -325,8 +340,8 @@ def calibrate(
         raise CalibrationError(f"OpenCV calibration failed: {exc.err}") from None
     rig, cam_rms, proj_rms, stereo_rms, errors, std = result
 
-    def calibrate_without(i: int) -> tuple[Rig, float]:
-        rest = usable[:i] + usable[i + 1 :]
+    def calibrate_without(*skip: int) -> tuple[Rig, float]:
+        rest = [o for k, o in enumerate(usable) if k not in skip]
         out = _calibrate_once(rest, camera_size, projector_size, distortion, refine)
         return out[0], out[3]
 
