@@ -7,18 +7,11 @@ codec modules are imported when first used (see :mod:`slscan._lazy`).
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from .._lazy import lazy_exports
 from ..errors import SlscanError
-
-if TYPE_CHECKING:
-    from .debruijn import DeBruijn
-    from .gray import GrayCode
-    from .phase_shift import PhaseShift
-    from .triangular import Triangular
-
-    Codec = GrayCode | PhaseShift | Triangular | DeBruijn
+from .codec import Codec
 
 # Codec name → (module, class). xor02 / xor04 are Gray codecs with code="xor02" / "xor04"
 # (their names on the command line).
@@ -63,5 +56,5 @@ _EXPORTS = {
     "PhaseShift": "phase_shift",
     "Triangular": "triangular",
 }
-__all__ = ["CODECS", "CodecError", "codec_class", "make_codec", *_EXPORTS]
+__all__ = ["CODECS", "Codec", "CodecError", "codec_class", "make_codec", *_EXPORTS]
 __getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -90,3 +90,25 @@ def confidence_from_sigma(sigma_u: np.ndarray, sigma_v: np.ndarray | None = None
     sigma = sigma_u if sigma_v is None else np.fmax(sigma_u, sigma_v)
     conf = SIGMA_REF / (SIGMA_REF + sigma)
     return np.nan_to_num(conf, nan=0.0).astype(np.float32)
+
+
+def assemble(
+    mask: np.ndarray,
+    u: np.ndarray | None,
+    v: np.ndarray | None,
+    sigma_u: np.ndarray | None,
+    sigma_v: np.ndarray | None,
+    white: np.ndarray | None = None,
+    black: np.ndarray | None = None,
+) -> Correspondence:
+    """The end of every decode: ``H×W`` coordinates and σ (None for an axis the codec does
+    not encode) made NaN outside ``mask`` (in place: the decoder's own float32 arrays), and
+    the confidence from the σ of the axes there are (:func:`confidence_from_sigma`)."""
+    out = []
+    for a in (u, v, sigma_u, sigma_v):
+        a = np.full(mask.shape, np.nan, np.float32) if a is None else np.asarray(a, np.float32)
+        a[~mask] = np.nan
+        out.append(a)
+    u, v, su, sv = out
+    conf = confidence_from_sigma(np.where(np.isnan(su), sv, su), np.where(np.isnan(sv), su, sv))
+    return Correspondence(u, v, mask, conf, white=white, black=black, sigma_u=su, sigma_v=sv)

@@ -26,8 +26,9 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from ..errors import SlscanError
-from .correspondence import Correspondence, confidence_from_sigma
+from .correspondence import Correspondence, assemble
 from .frames import FrameError, full_scale
+from .parameters import DEBRUIJN, default
 
 # RMS error (camera px) of the three-point parabola through the colour gradient at a blurred
 # step, over the step's sub-pixel phase, without noise: the peak of a sampled, blurred step is
@@ -89,15 +90,16 @@ class DeBruijn:
 
     width: int
     height: int
-    k: int = 7
-    n: int = 3
-    channels: int = 3
-    symbols: int = 0
-    stripe: int = 0
-    min_edge: float = 0.015
-    window: int = 81
+    k: int = default("debruijn", "k")
+    n: int = default("debruijn", "n")
+    channels: int = default("debruijn", "channels")
+    symbols: int = default("debruijn", "symbols")
+    stripe: int = default("debruijn", "stripe")
+    min_edge: float = default("debruijn", "min_edge")
+    window: int = default("debruijn", "window")
 
     name = "debruijn"
+    parameters = DEBRUIJN
 
     @classmethod
     def nir(cls, width: int, height: int) -> DeBruijn:
@@ -221,13 +223,8 @@ class DeBruijn:
             up[1:] = np.abs(u[1:] - u[:-1]) <= tol
             down[:-1] = np.abs(u[:-1] - u[1:]) <= tol
         u[~(up | down)] = np.nan
-        sigma[~np.isfinite(u)] = np.nan
         mask = np.isfinite(u)
-        v = np.full((H, W), np.nan, np.float32)
-        conf = confidence_from_sigma(sigma)
-        return Correspondence(
-            u, v, mask, conf, white=rgb.max(axis=2), sigma_u=sigma, sigma_v=v.copy()
-        )
+        return assemble(mask, u, None, sigma, None, white=rgb.max(axis=2))
 
     def _edges(self, rgb: np.ndarray, local_range: np.ndarray) -> tuple[np.ndarray, ...]:
         """Per row: sub-pixel edge positions, unit change vectors, the standard deviation of

@@ -157,7 +157,10 @@ def check_gray_order(
         # up to ~0.5 of the contrast; two frames of different bits that agree there sum to
         # twice white or twice black, a whole contrast off.
         off = np.abs(pattern + inverse - white - black) > 0.7 * contrast
-        per_pair = [float(off[b][lit].mean()) for b in range(bits)]
+        # Where white saturates, a half-lit edge pixel can too: the sum says nothing there.
+        judged = lit & (white < 0.98)
+        judged = judged if judged.sum() >= 100 else np.zeros_like(judged)
+        per_pair = [float(off[b][judged].mean()) if judged.any() else 0.0 for b in range(bits)]
         worst = int(np.argmax(per_pair))
         report.violations[axis] = per_pair[worst]
         if per_pair[worst] > MAX_VIOLATIONS and report.problem is None:

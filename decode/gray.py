@@ -24,10 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SlscanError
-from .correspondence import Correspondence, confidence_from_sigma
+from .correspondence import Correspondence, assemble
 from .frames import to_float_stack
 from .layout import lit_pixels
 from .noise import noise_from_pairs
+from .parameters import GRAY, default
 from .subpixel import refine_from_edges
 
 AXES = ("both", "columns", "rows")
@@ -85,14 +86,15 @@ class GrayCode:
 
     width: int
     height: int
-    axes: str = "both"
-    min_contrast: float = 0.02
-    edge_margin: float = 0.3
-    subpixel: bool = True
+    axes: str = default("gray", "axes")
+    min_contrast: float = default("gray", "min_contrast")
+    edge_margin: float = default("gray", "edge_margin")
+    subpixel: bool = default("gray", "subpixel")
     code: str = "gray"
     robust: bool = True
 
     name = "gray"
+    parameters = GRAY
 
     def __post_init__(self) -> None:
         if self.width < 2 or self.height < 2:
@@ -246,11 +248,12 @@ class GrayCode:
             )
             mask &= (edge_ok if self.robust else True) & (value < size)
             decoded.append((value, diffs, bits))
-        results, sigmas = [], []
+        results: list[np.ndarray | None] = []
+        sigmas: list[np.ndarray | None] = []
         for axis, item in enumerate(decoded):
             if item is None:
-                results.append(np.full(contrast.shape, np.nan, np.float32))
-                sigmas.append(np.full(contrast.shape, np.nan, np.float32))
+                results.append(None)
+                sigmas.append(None)
                 continue
             value, diffs, bits = item
             if self.subpixel:
@@ -262,20 +265,4 @@ class GrayCode:
                 sigma = np.full(contrast.shape, np.sqrt(1 / 12), np.float32)
             results.append(refined)
             sigmas.append(sigma)
-        u, v = results
-        su, sv = sigmas
-        for arr in (u, v, su, sv):
-            arr[~mask] = np.nan
-        confidence = confidence_from_sigma(
-            np.where(np.isnan(su), sv, su), np.where(np.isnan(sv), su, sv)
-        )
-        return Correspondence(
-            u=u,
-            v=v,
-            mask=mask,
-            confidence=confidence,
-            white=white,
-            black=black,
-            sigma_u=su,
-            sigma_v=sv,
-        )
+        return assemble(mask, *results, *sigmas, white=white, black=black)

@@ -30,10 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SlscanError
-from .correspondence import Correspondence, confidence_from_sigma
+from .correspondence import Correspondence, assemble
 from .frames import FrameError, to_float_stack
 from .layout import AxisPatterns
 from .noise import NoiseModel, fit_noise_model, noise_from_pairs
+from .parameters import PHASE, default
 from .response import precompensate, response_lut
 from .temporal import PeriodCode
 
@@ -114,16 +115,17 @@ class PhaseShift(AxisPatterns):
 
     width: int
     height: int
-    steps: int = 8
-    period: float = 16.0
-    unwrapping: str = "gray"
-    axes: str = "both"
-    gamma: float = 1.0
-    min_modulation: float = 0.01
-    max_sigma: float = 0.25
+    steps: int = default("phase", "steps")
+    period: float = default("phase", "period")
+    unwrapping: str = default("phase", "unwrapping")
+    axes: str = default("phase", "axes")
+    gamma: float = default("phase", "gamma")
+    min_modulation: float = default("phase", "min_modulation")
+    max_sigma: float = default("phase", "max_sigma")
     response: tuple[float, ...] | None = None
 
     name = "phase"
+    parameters = PHASE
 
     def __post_init__(self) -> None:
         if self.width < 2 or self.height < 2:
@@ -226,15 +228,9 @@ class PhaseShift(AxisPatterns):
                 f"no pixel has fringe modulation above {self.min_modulation:.0%} of full scale "
                 "(or all are saturated): the capture is black, saturated, or not of this codec"
             )
-        nan = np.full(shape, np.nan, np.float32)
-        u = results["col"] if results["col"] is not None else nan.copy()
-        v = results["row"] if results["row"] is not None else nan.copy()
-        su = sigmas["col"] if sigmas["col"] is not None else nan.copy()
-        sv = sigmas["row"] if sigmas["row"] is not None else nan.copy()
-        for a in (u, v, su, sv):
-            a[~mask] = np.nan
-        conf = confidence_from_sigma(np.where(np.isnan(su), sv, su), np.where(np.isnan(sv), su, sv))
-        return Correspondence(u, v, mask, conf, white=white, black=black, sigma_u=su, sigma_v=sv)
+        return assemble(
+            mask, results["col"], results["row"], sigmas["col"], sigmas["row"], white, black
+        )
 
     def _unwrap_heterodyne(
         self, fits: list[WrappedPhase], size: int

@@ -22,6 +22,7 @@ import numpy as np
 
 from ..errors import SlscanError
 from .frames import FrameError, to_float_stack
+from .parameters import RAMP, default
 
 LEVELS = 256
 
@@ -33,9 +34,10 @@ class ResponseRamp:
 
     width: int
     height: int
-    levels: int = 33
+    levels: int = default("ramp", "levels")
 
     name = "ramp"
+    parameters = RAMP
 
     def __post_init__(self) -> None:
         if not 5 <= self.levels <= 256:

@@ -34,10 +34,11 @@ from functools import lru_cache
 import numpy as np
 
 from ..errors import SlscanError
-from .correspondence import Correspondence, confidence_from_sigma
+from .correspondence import Correspondence, assemble
 from .frames import to_float_stack
 from .layout import AxisPatterns, lit_pixels
 from .noise import noise_from_pairs
+from .parameters import TRIANGULAR, default
 from .response import precompensate, response_lut
 from .temporal import PeriodCode
 
@@ -88,16 +89,17 @@ class Triangular(AxisPatterns):
 
     width: int
     height: int
-    steps: int = 6
-    pitch: float = 16.0
-    axes: str = "both"
-    gamma: float = 1.0
-    min_contrast: float = 0.02
-    max_misfit: float = 0.08
-    max_sigma: float = 0.25
+    steps: int = default("triangular", "steps")
+    pitch: float = default("triangular", "pitch")
+    axes: str = default("triangular", "axes")
+    gamma: float = default("triangular", "gamma")
+    min_contrast: float = default("triangular", "min_contrast")
+    max_misfit: float = default("triangular", "max_misfit")
+    max_sigma: float = default("triangular", "max_sigma")
     response: tuple[float, ...] | None = None
 
     name = "triangular"
+    parameters = TRIANGULAR
 
     def __post_init__(self) -> None:
         if self.width < 2 or self.height < 2:
@@ -181,13 +183,9 @@ class Triangular(AxisPatterns):
             ok = consistent & (misfit <= allowed) & ~np.any(tri >= 0.999, axis=0)
             mask &= ok & (x > -0.5) & (x < size - 0.5) & (sigma <= self.max_sigma)
             out[axis] = (x.astype(np.float32), sigma.astype(np.float32))
-        nan = np.full(white.shape, np.nan, np.float32)
-        u, su = out["col"] if out["col"] is not None else (nan.copy(), nan.copy())
-        v, sv = out["row"] if out["row"] is not None else (nan.copy(), nan.copy())
-        for a in (u, v, su, sv):
-            a[~mask] = np.nan
-        conf = confidence_from_sigma(np.where(np.isnan(su), sv, su), np.where(np.isnan(sv), su, sv))
-        return Correspondence(u, v, mask, conf, white=white, black=black, sigma_u=su, sigma_v=sv)
+        u, su = out["col"] or (None, None)
+        v, sv = out["row"] or (None, None)
+        return assemble(mask, u, v, su, sv, white, black)
 
     def emitted(self, size: int) -> np.ndarray:
         """``steps×size`` light each triangular pattern's pixels emit along an axis of

@@ -44,139 +44,75 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _codec_options(p: argparse.ArgumentParser, families: Sequence[str]) -> None:
-    """Options of the named codec families (they do not clash, so simulate takes them all)."""
-    p.add_argument(
-        "--axes",
-        choices=["both", "columns", "rows"],
-        default="both",
-        help="which projector axes to encode (default both)",
-    )
-    if {"gray", "xor02", "xor04"} & set(families):
-        g = p.add_argument_group("gray / xor options")
-        g.add_argument(
-            "--min-contrast",
-            type=float,
-            default=0.02,
-            help="minimum white-black contrast, fraction of full scale (default 0.02)",
-        )
-        g.add_argument(
-            "--edge-margin",
-            type=float,
-            default=0.3,
-            help="pattern/inverse margin, as a fraction of the pixel's contrast, "
-            "below which a bit counts as a stripe edge (at most one per axis; "
-            "default 0.3)",
-        )
-        g.add_argument(
-            "--integer",
-            action="store_true",
-            help="integer projector pixels instead of sub-pixel stripe-edge interpolation",
-        )
-    if "ramp" in families:
-        g = p.add_argument_group("ramp options")
-        g.add_argument(
-            "--levels",
-            type=int,
-            default=33,
-            help="uniform grey levels of the response ramp, 0 to 255 (default 33)",
-        )
-    if "phase" in families or "triangular" in families:
-        g = p.add_argument_group("phase and triangular options")
-        g.add_argument(
-            "--steps",
-            type=int,
-            default=None,
-            help="phase steps: N >= 3 for phase (default 8); 2, 3, 4 or 6 for "
-            "triangular (default 6)",
-        )
-        g.add_argument(
-            "--precompensate-gamma",
-            type=float,
-            default=None,
-            metavar="GAMMA",
-            help="projector gamma the patterns are pre-compensated for (default: the "
-            "projector's known gamma where the codec needs it — triangular, and phase with "
-            "fewer than 6 steps — i.e. the virtual projector's in simulate and the rig's "
-            "calibrated projector_gamma in capture; otherwise 1, none)",
-        )
-        g.add_argument(
-            "--response-from",
-            metavar="RIG",
-            help="pre-compensate the patterns with the projector response measured by "
-            "`slscan calibrate-response` and stored in this rig file",
-        )
-    if "phase" in families:
-        g = p.add_argument_group("phase options")
-        g.add_argument(
-            "--period",
-            type=float,
-            default=16.0,
-            help="fringe period in projector pixels (default 16; P1 for heterodyne)",
-        )
-        g.add_argument(
-            "--unwrapping",
-            choices=["gray", "heterodyne"],
-            default="gray",
-            help="temporal unwrapping: complementary Gray code or three-frequency "
-            "heterodyne (default gray)",
-        )
-        g.add_argument(
-            "--min-modulation",
-            type=float,
-            default=0.01,
-            help="minimum fringe amplitude, fraction of full scale (default 0.01)",
-        )
-    if "debruijn" in families:
-        g = p.add_argument_group("debruijn options")
-        g.add_argument(
-            "--k",
-            type=int,
-            default=7,
-            help="transition symbols (2..7 RGB, 2..3 two-colour; default 7)",
-        )
-        g.add_argument(
-            "--n",
-            type=int,
-            default=3,
-            help="window: every n consecutive transitions unique (default 3)",
-        )
-        g.add_argument(
-            "--channels",
-            type=int,
-            choices=[2, 3],
-            default=3,
-            help="3: RGB stripes; 2: two colours (red, green)",
-        )
-        g.add_argument(
-            "--symbols", type=int, default=0, help="transitions used (default 0: all k^n)"
-        )
-        g.add_argument(
-            "--stripe",
-            type=int,
-            default=0,
-            help="stripe width in projector px (default 0: narrowest that covers)",
-        )
-        g.add_argument(
-            "--nir",
-            action="store_true",
-            help="the two-colour near-infrared set: n=8, q=2, 150 symbols",
-        )
-    if "triangular" in families:
-        g = p.add_argument_group("triangular options")
-        g.add_argument(
-            "--pitch",
-            type=float,
-            default=16.0,
-            help="triangle pitch in projector pixels (default 16)",
-        )
-        g.add_argument(
-            "--max-misfit",
-            type=float,
-            default=0.08,
-            help="largest RMS misfit to the triangle model, fraction of the "
-            "contrast (default 0.08)",
-        )
+# CLI-only help added to a codec parameter's: what the command line does when it is not given.
+_GAMMA_DEFAULT = (
+    "default: the projector's known gamma where the codec needs it (triangular, and phase "
+    "with fewer than 6 steps): the virtual projector's in simulate, the rig's calibrated "
+    "projector_gamma in capture; otherwise 1, none"
+)
+
+
+def _codec_options(
+    p: argparse.ArgumentParser, families: Sequence[str], patterns_only: bool = False
+) -> None:
+    """Options of the named codec families, built from their parameter table
+    (:mod:`slscan.decode.parameters`); ``patterns_only``: only those that change the
+    patterns. An option several families share (``--steps``, ``--axes``) appears once, with
+    each family's default. Values are stored as ``codec_<name>`` (None where not given, so the
+    codec's own default applies)."""
+    from ..decode.parameters import PARAMETERS, PRESETS
+
+    uses: dict[str, list[tuple[str, object]]] = {}
+    groups: dict[str, list[str]] = {}  # group label → options first seen in it
+    for table in dict.fromkeys(PARAMETERS[f] for f in families):  # in order, once each
+        label = " / ".join(f for f in families if PARAMETERS[f] is table)
+        for prm in table:
+            if patterns_only and not prm.patterns:
+                continue
+            if prm.option not in uses:
+                groups.setdefault(label, []).append(prm.option)
+            uses.setdefault(prm.option, []).append((label, prm))
+    for label, options in groups.items():
+        g = p.add_argument_group(f"{label} options")
+        for option in options:
+            found = uses[option]
+            prm = found[0][1]
+            defaults = dict.fromkeys(str(q.default) for _, q in found)
+            if prm.name == "gamma":
+                told = _GAMMA_DEFAULT
+            elif prm.negate:
+                told = ""
+            elif len(defaults) == 1:
+                told = f"default {next(iter(defaults))}"
+            else:
+                told = "default " + ", ".join(f"{lab} {q.default}" for lab, q in found)
+            text = prm.help + (f" ({told})" if told else "")
+            dest = f"codec_{prm.name}"
+            if prm.negate:
+                g.add_argument(option, dest=dest, action="store_const", const=False, help=text)
+                continue
+            choices = prm.choices if all(q.choices == prm.choices for _, q in found) else None
+            g.add_argument(
+                option,
+                dest=dest,
+                type=prm.type,
+                choices=choices,
+                default=None,
+                metavar=None if choices else (prm.metavar or prm.name.upper()),
+                help=text,
+            )
+        if label in ("phase", "triangular") and "--response-from" not in p._option_string_actions:
+            g.add_argument(
+                "--response-from",
+                metavar="RIG",
+                help="pre-compensate the patterns with the projector response measured by "
+                "`slscan calibrate-response` and stored in this rig file",
+            )
+        for family in label.split(" / "):
+            for preset, (_, text) in PRESETS.get(family, {}).items():
+                g.add_argument(
+                    f"--{preset}", dest=f"preset_{preset}", action="store_true", help=text
+                )
 
 
 def _measured_response(args: argparse.Namespace) -> list[float] | None:
@@ -198,61 +134,40 @@ def _gamma(family: str, args: argparse.Namespace, known: float | None) -> float:
     known gamma where the codec's decoding assumes a linear projector (the intensity ratio of
     triangular patterns; phase shifting with under 6 steps, whose gamma harmonics alias into
     the phase), else none."""
-    if args.precompensate_gamma is not None:
-        return args.precompensate_gamma
-    needs = family == "triangular" or (family == "phase" and (args.steps or 8) < 6)
+    from ..decode.parameters import default
+
+    if args.codec_gamma is not None:
+        return args.codec_gamma
+    steps = args.codec_steps if args.codec_steps is not None else default(family, "steps")
+    needs = family == "triangular" or (family == "phase" and steps < 6)
     return known if needs and known else 1.0
 
 
 def _make_codec(
     family: str, args: argparse.Namespace, size: tuple[int, int], known_gamma: float | None = None
 ) -> Codec:
-    """The codec ``family`` from the command-line options; ``known_gamma`` is the
-    projector's gamma where known (see :func:`_gamma`)."""
+    """The codec ``family`` from the command-line options (those given; the codec's defaults
+    otherwise); ``known_gamma`` is the projector's gamma where known (see :func:`_gamma`)."""
     from ..decode import make_codec
+    from ..decode.parameters import PARAMETERS, PRESETS
 
+    params = {
+        prm.name: getattr(args, f"codec_{prm.name}")
+        for prm in PARAMETERS[family]
+        if getattr(args, f"codec_{prm.name}", None) is not None
+    }
+    for preset, (values, _) in PRESETS.get(family, {}).items():
+        if getattr(args, f"preset_{preset}", False):
+            params.update(values)
     if family == "ramp":
         from ..decode.response import ResponseRamp
 
-        return ResponseRamp(size[0], size[1], args.levels)  # type: ignore[return-value]
+        return ResponseRamp(size[0], size[1], **params)  # type: ignore[return-value]
     if family in ("gray", "xor02", "xor04"):
-        params = {
-            "code": family,
-            "axes": args.axes,
-            "min_contrast": args.min_contrast,
-            "edge_margin": args.edge_margin,
-            "subpixel": not args.integer,
-        }
-    elif family == "phase":
-        params = {
-            "axes": args.axes,
-            "steps": args.steps or 8,
-            "period": args.period,
-            "unwrapping": args.unwrapping,
-            "gamma": _gamma(family, args, known_gamma),
-            "min_modulation": args.min_modulation,
-            "response": _measured_response(args),
-        }
-    elif family == "debruijn":
-        if args.nir:
-            params = {"k": 2, "n": 8, "channels": 2, "symbols": 150, "stripe": args.stripe}
-        else:
-            params = {
-                "k": args.k,
-                "n": args.n,
-                "channels": args.channels,
-                "symbols": args.symbols,
-                "stripe": args.stripe,
-            }
-    else:
-        params = {
-            "axes": args.axes,
-            "steps": args.steps or 6,
-            "pitch": args.pitch,
-            "gamma": _gamma(family, args, known_gamma),
-            "max_misfit": args.max_misfit,
-            "response": _measured_response(args),
-        }
+        params["code"] = family
+    if family in ("phase", "triangular"):
+        params["gamma"] = _gamma(family, args, known_gamma)
+        params["response"] = _measured_response(args)
     return make_codec(family, width=size[0], height=size[1], **params)
 
 
@@ -619,7 +534,7 @@ def _output_file(path: str) -> Path:
 
 
 def cmd_decode(args: argparse.Namespace) -> None:
-    from .jobs import decode_capture
+    from .jobs import decode_capture, decode_diagnosis
     from .pictures import save_map
 
     _output_file(args.out)
@@ -630,6 +545,9 @@ def cmd_decode(args: argparse.Namespace) -> None:
         f"decoded {int(corr.mask.sum())} of {corr.mask.size} pixels "
         f"({corr.mask.mean():.1%}); wrote {args.out}"
     )
+    diagnosis = decode_diagnosis(capture, corr)
+    if diagnosis:
+        print(diagnosis)
     if args.pictures:
         stem = Path(args.out).with_suffix("")
         for axis in ("u", "v"):
@@ -647,7 +565,14 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
         raise SlscanError(f"--out {out}: write a .ply (point cloud or mesh) or an .npz (range map)")
     if out.suffix.lower() == ".npz" and args.mesh:
         raise SlscanError("--mesh writes a PLY mesh: give --out SCAN.ply")
-    rangemap, _, _ = reconstruct(_read(args), args.rig, args.method, not args.keep_outliers)
+    from .jobs import decode_diagnosis
+
+    rangemap, corr, capture = reconstruct(
+        _read(args), args.rig, args.method, not args.keep_outliers
+    )
+    diagnosis = decode_diagnosis(capture, corr)
+    if diagnosis:
+        print(diagnosis)
     if out.suffix.lower() == ".npz":
         rangemap.save_npz(out)
         kind = "range map"
@@ -1124,7 +1049,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
             help="projector resolution WIDTHxHEIGHT (default 1280x800)",
         )
         p.add_argument("--out", required=True, help="output folder")
-        _codec_options(p, [family])
+        _codec_options(p, [family], patterns_only=True)
         p.set_defaults(func=cmd_patterns)
 
     p = sub.add_parser("simulate", help="render a capture folder through the virtual rig")

@@ -121,7 +121,7 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
         check_frame_order(capture, codec, rig)  # frames out of order say so first
         raise CaptureError(
             f"capture {capture.folder}: not one pixel decoded ({capture.codec_name}): "
-            f"{_likely_cause(capture.frames)}"
+            f"{likely_cause(capture)}"
         )
     check_frame_order(capture, codec, rig)
     return corr
@@ -160,25 +160,91 @@ def check_frame_order(capture: Capture, codec: Codec, rig: Rig | None = None) ->
         )
 
 
-def _likely_cause(frames: list[np.ndarray]) -> str:
-    """One line on why nothing decoded, from the frames' levels."""
+POOR_DECODE = 0.5  # decoded share of the lit pixels under which a decode is called poor
+
+
+def _levels(capture: Capture) -> tuple[np.ndarray, np.ndarray] | None:
+    """The white and black frames (fraction of full scale, the brightest channel), where the
+    capture has them."""
     from ..decode.frames import full_scale
 
+    if len(capture.frames) < 2 or capture.pattern_names[:2] != ["white", "black"]:
+        return None
+    scale = float(full_scale(capture.frames[0].dtype))
+    white = np.asarray(capture.frames[0], np.float32) / scale
+    black = np.asarray(capture.frames[1], np.float32) / scale
+    if white.ndim == 3:
+        white, black = white.max(axis=2), black.max(axis=2)
+    return white, black
+
+
+def likely_cause(capture: Capture) -> str:
+    """The likely cause of a poor decode, from the frames' levels and the codec: a black
+    capture, saturation, ambient light, low contrast, or a linear projector assumed of one
+    with a gamma."""
+    from ..decode.frames import full_scale
+
+    frames = capture.frames
     scale = full_scale(frames[0].dtype)
     brightest = max(float(np.percentile(f, 99)) for f in frames) / scale
-    saturated = max(float(np.mean(f >= 0.98 * scale)) for f in frames)
-    stack = np.stack([np.asarray(f, np.float32).reshape(-1)[::97] for f in frames]) / scale
-    contrast = float(np.percentile(stack.max(axis=0) - stack.min(axis=0), 99))
     if brightest < 0.05:
         return f"the frames are nearly black (99th percentile {brightest:.1%} of full scale)"
-    if saturated > 0.5:
-        return f"{saturated:.0%} of the pixels are saturated: lower the exposure"
-    if contrast < 0.05:
+    levels = _levels(capture)
+    if levels is not None:
+        white, black = levels
+        lit = white - black >= 0.02
+        seen = lit if lit.sum() >= 100 else np.ones_like(lit)
+        saturated = float(np.mean(white[seen] >= 0.98))
+        ambient = float(np.median(black[seen] / np.maximum(white[seen], 1e-6)))
+        contrast = float(np.median(white[seen] - black[seen]))
+    else:  # one-shot: from the frames alone
+        saturated = max(float(np.mean(f >= 0.98 * scale)) for f in frames)
+        stack = np.stack([np.asarray(f, np.float32).reshape(-1)[::97] for f in frames]) / scale
+        ambient = 0.0
+        contrast = float(np.percentile(stack.max(axis=0) - stack.min(axis=0), 99))
+    if saturated > 0.1:
+        return f"{saturated:.0%} of the pixels are saturated in the white frame: lower the exposure"
+    if ambient > 0.5:
         return (
-            f"the patterns barely change the image (contrast {contrast:.1%} of full scale): "
-            "is the projector on, in focus and aimed at the scene?"
+            f"the black frame is {ambient:.0%} as bright as the white one: ambient light "
+            "(darken the room, or shorten the exposure)"
+        )
+    if contrast < 0.1:
+        return (
+            f"low contrast: the patterns change the image by {contrast:.1%} of full scale (is "
+            "the projector on, in focus and aimed at the scene? raise the exposure)"
+        )
+    params = capture.codec_params
+    linear = capture.codec_name == "triangular" or (
+        capture.codec_name == "phase" and params.get("steps", 8) < 6
+    )
+    if linear and params.get("gamma", 1.0) == 1.0 and params.get("response") is None:
+        return (
+            f"the {capture.codec_name} codec assumes a linear projector and its patterns were "
+            "not pre-compensated (--precompensate-gamma, or slscan calibrate-response and "
+            "--response-from)"
         )
     return "check the frame order, the codec parameters and the projector size"
+
+
+def decode_diagnosis(capture: Capture, corr: Correspondence) -> str | None:
+    """A one-line warning for a poor decode (under ``POOR_DECODE`` of the pixels the
+    projector lights, or of all pixels where it seems to light none), with its likely cause;
+    None otherwise."""
+    levels = _levels(capture)
+    if levels is None:
+        return None
+    white, black = levels
+    lit = white - black >= 0.02
+    if lit.sum() < 100:
+        lit = np.ones_like(lit)
+    share = float((corr.mask & lit).sum() / lit.sum())
+    if share >= POOR_DECODE:
+        return None
+    return (
+        f"warning: decoded only {share:.1%} of the {int(lit.sum())} pixels the projector "
+        f"lights: {likely_cause(capture)}"
+    )
 
 
 def load_rig(capture: Capture, rig_path: str | Path | None = None) -> Rig:
