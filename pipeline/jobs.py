@@ -119,12 +119,35 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
         raise CaptureError(f"capture {capture.folder}: {exc}") from None
     if not corr.mask.any():
         check_frame_order(capture, codec, rig)  # frames out of order say so first
+        _check_channel_order(capture, codec, corr)
         raise CaptureError(
             f"capture {capture.folder}: not one pixel decoded ({capture.codec_name}): "
             f"{likely_cause(capture)}"
         )
     check_frame_order(capture, codec, rig)
+    _check_channel_order(capture, codec, corr)
     return corr
+
+
+def _check_channel_order(capture: Capture, codec: Codec, corr: Correspondence) -> None:
+    """A one-shot colour frame stored with its channels swapped (OpenCV's BGR read as RGB)
+    decodes a few pixels, all wrong. Where a colour frame decodes poorly (under 30 % of the
+    image), decoding it as BGR tells: refused if that decodes twice as many pixels."""
+    from ..decode.debruijn import DeBruijn
+
+    frame = capture.frames[0]
+    if not isinstance(codec, DeBruijn) or frame.ndim != 3 or corr.mask.mean() >= 0.3:
+        return
+    try:
+        swapped = codec.decode([np.ascontiguousarray(frame[..., ::-1])])
+    except FrameError:
+        return
+    if swapped.mask.sum() > 2 * corr.mask.sum():
+        raise CaptureError(
+            f"capture {capture.folder}: the colour channels look swapped: read as BGR, the "
+            f"frame decodes {int(swapped.mask.sum())} pixels instead of {int(corr.mask.sum())}"
+            " (store frames as RGB, or convert with cv2.cvtColor before saving)"
+        )
 
 
 def check_frame_order(capture: Capture, codec: Codec, rig: Rig | None = None) -> None:
@@ -197,11 +220,11 @@ def likely_cause(capture: Capture) -> str:
         saturated = float(np.mean(white[seen] >= 0.98))
         ambient = float(np.median(black[seen] / np.maximum(white[seen], 1e-6)))
         contrast = float(np.median(white[seen] - black[seen]))
-    else:  # one-shot: from the frames alone
+    else:  # one shot: from the frame alone, the pattern's swing across the image
         saturated = max(float(np.mean(f >= 0.98 * scale)) for f in frames)
-        stack = np.stack([np.asarray(f, np.float32).reshape(-1)[::97] for f in frames]) / scale
+        sample = np.asarray(frames[0], np.float32).reshape(-1)[::97] / scale
         ambient = 0.0
-        contrast = float(np.percentile(stack.max(axis=0) - stack.min(axis=0), 99))
+        contrast = float(np.percentile(sample, 99) - np.percentile(sample, 1))
     if saturated > 0.1:
         return f"{saturated:.0%} of the pixels are saturated in the white frame: lower the exposure"
     if ambient > 0.5:

@@ -60,3 +60,20 @@ def test_triangular_without_gamma_compensation_names_the_cause(setup, capsys):
     assert len(err) == 1 and err[0].startswith("slscan: error: ")
     assert "assumes a linear projector" in err[0] and "--precompensate-gamma" in err[0]
     assert not (setup / "t.ply").exists()
+
+
+def test_a_colour_frame_with_swapped_channels_is_refused(setup, capsys):
+    """A De Bruijn frame saved with red and blue swapped (an RGB array written by OpenCV as
+    if BGR) decodes a few pixels, all wrong (4 % of the accuracy table's sphere view, none of
+    this plane's); it is refused with the reason, and the frame as captured decodes."""
+    import cv2
+
+    out = _simulate(setup, "debruijn", "--codec", "debruijn")
+    assert main(["decode", str(out), "--out", str(setup / "d.npz")]) == 0
+    frame = out / "frame_000.png"
+    cv2.imwrite(str(frame), cv2.imread(str(frame), cv2.IMREAD_UNCHANGED)[..., ::-1])
+    capsys.readouterr()
+    assert main(["decode", str(out), "--out", str(setup / "swapped.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "colour channels look swapped" in err[0], err
+    assert not (setup / "swapped.npz").exists()

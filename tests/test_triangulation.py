@@ -275,6 +275,11 @@ def test_range_map_rejection_and_sigma_in_ply(tmp_path):
     m = ms.current_mesh()
     np.testing.assert_allclose(m.vertex_matrix(), rm.points[rm.mask], atol=1e-4)
     np.testing.assert_allclose(m.vertex_scalar_array(), rm.confidence[rm.mask], rtol=1e-6)
+    # pymeshlab skips the other float properties: the file read here by its header alone,
+    # as any PLY reader does, holds sigma value for value.
+    vertex = _read_binary_ply_vertices(tmp_path / "s.ply")
+    np.testing.assert_allclose(vertex["sigma"], rm.sigma[rm.mask], rtol=1e-6)
+    np.testing.assert_allclose(vertex["z"], rm.points[rm.mask][:, 2], rtol=1e-6)
     plane = RangeMap.from_correspondence(rig, corr, method="ray-plane")
     assert 0.5 < np.nanmedian(plane.sigma) / np.nanmedian(rm.sigma) < 3
     with pytest.raises(ValueError, match="unknown triangulation method"):
@@ -300,3 +305,22 @@ def test_optimal_triangulation_is_no_worse_than_midpoint_on_a_render():
     e_mid = np.std((midpoint[..., 2] - gt.depth)[sel])
     print(f"depth scatter: optimal {e_opt:.4f} mm, midpoint {e_mid:.4f} mm")
     assert e_opt <= 1.05 * e_mid
+
+
+def _read_binary_ply_vertices(path) -> np.ndarray:
+    """The vertex element of a binary little-endian PLY, by its header (independent of
+    slscan's reader): a structured array with one field per property."""
+    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4", "uint": "<u4"}
+    data = path.read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    assert header[1] == "format binary_little_endian 1.0"
+    fields, count, in_vertex = [], 0, False
+    for line in header:
+        words = line.split()
+        if words[0] == "element":
+            in_vertex = words[1] == "vertex"
+            count = int(words[2]) if in_vertex else count
+        elif words[0] == "property" and in_vertex:
+            fields.append((words[2], types[words[1]]))
+    return np.frombuffer(data, dtype=np.dtype(fields), count=count, offset=end)
