@@ -39,13 +39,9 @@ def _opencv_decode(frames: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np
     return lit, ok, proj
 
 
-def test_gray_decoder_matches_opencv_on_the_cropped_real_capture():
-    """The repository's crop: slscan decodes more of the lit pixels than OpenCV, each to the
-    pixel OpenCV finds (measured: 60 397 lit, OpenCV 44 441, slscan 48 719, 42 403 by both,
-    all of them agreeing)."""
-    capture = read_frame_folder(CROP, "opencv-graycode", (1024, 768))
-    frames = capture.frames
-    assert len(frames) == 42 and frames[0].shape == (256, 320)
+def _compare_with_opencv(frames):
+    """(OpenCV's decoded mask, slscan's lit decoded mask, both, agreement where both decode,
+    slscan's integer correspondence)."""
     lit, cv_ok, cv_proj = _opencv_decode(frames)
     corr = GrayCode(1024, 768, subpixel=False).decode(frames)
     ours = corr.mask & lit
@@ -55,6 +51,16 @@ def test_gray_decoder_matches_opencv_on_the_cropped_real_capture():
         f"\nlit {lit.sum()}, OpenCV decodes {cv_ok.sum()}, slscan {ours.sum()}, "
         f"both {both.sum()}, agree {agree.mean():.4%}"
     )
+    return cv_ok, ours, both, agree, corr
+
+
+def test_gray_decoder_matches_opencv_on_the_cropped_real_capture():
+    """The repository's crop: slscan decodes more of the lit pixels than OpenCV, each to the
+    pixel OpenCV finds (measured: 60 397 lit, OpenCV 44 441, slscan 48 719, 42 403 by both,
+    all of them agreeing)."""
+    frames = read_frame_folder(CROP, "opencv-graycode", (1024, 768)).frames
+    assert len(frames) == 42 and frames[0].shape == (256, 320)
+    cv_ok, ours, both, agree, corr = _compare_with_opencv(frames)
     assert ours.sum() >= cv_ok.sum()
     assert agree.mean() >= 0.9999
     sub = GrayCode(1024, 768).decode(frames)
@@ -73,7 +79,7 @@ def test_real_crop_frame_order_check(tmp_path, capsys):
     out = tmp_path / "c.npz"
     argv = ["decode", str(folder), "--layout", "opencv-graycode", "--projector", "1024x768"]
     assert main([*argv, "--out", str(out)]) == 0
-    # OpenCV's order: graycode_06/07 are column bit 7's pattern and inverse.
+    # OpenCV's order: graycode_06/07 are column bit 6's pattern and inverse.
     a, b = folder / "graycode_06.png", folder / "graycode_07.png"
     a.rename(tmp_path / "t.png")
     b.rename(a)
@@ -89,22 +95,14 @@ def test_real_crop_frame_order_check(tmp_path, capsys):
 
 @shared
 def test_gray_decoder_matches_opencv_on_real_capture():
-    capture = read_frame_folder(CAPTURE, "opencv-graycode", (1024, 768))
-    frames = capture.frames
+    frames = read_frame_folder(CAPTURE, "opencv-graycode", (1024, 768)).frames
     assert len(frames) == 42 and frames[0].shape == (1024, 1280)
-    lit, cv_ok, cv_proj = _opencv_decode(frames)
-    corr = GrayCode(1024, 768, subpixel=False).decode(frames)
-    ours = corr.mask & lit
+    cv_ok, ours, both, agree, corr = _compare_with_opencv(frames)
     # At least as many lit pixels decoded as OpenCV at its defaults ...
     assert ours.sum() >= cv_ok.sum()
-    both = ours & cv_ok
-    agree = (corr.u[both] == cv_proj[both][:, 0]) & (corr.v[both] == cv_proj[both][:, 1])
-    print(
-        f"\nlit {lit.sum()}, OpenCV decodes {cv_ok.sum()}, slscan {ours.sum()}, "
-        f"both {both.sum()}, agree {agree.mean():.4%}"
-    )
-    # ... and the same projector pixel on >= 99.5 % of those both decode.
-    assert agree.mean() >= 0.995
+    # ... and the same projector pixel on all of those both decode (measured 100.0000 % of
+    # 700 304; asserted 99.99 %).
+    assert agree.mean() >= 0.9999
     # Sub-pixel decoding rounds to the same pixel almost everywhere.
     sub = GrayCode(1024, 768).decode(frames)
     same = np.abs(sub.u[both] - corr.u[both]) <= 1
