@@ -72,6 +72,7 @@ def _codec_options(
             if prm.option not in uses:
                 groups.setdefault(label, []).append(prm.option)
             uses.setdefault(prm.option, []).append((label, prm))
+    response_added = False
     for label, options in groups.items():
         g = p.add_argument_group(f"{label} options")
         for option in options:
@@ -101,7 +102,8 @@ def _codec_options(
                 metavar=None if choices else (prm.metavar or prm.name.upper()),
                 help=text,
             )
-        if label in ("phase", "triangular") and "--response-from" not in p._option_string_actions:
+        if label in ("phase", "triangular") and not response_added:
+            response_added = True
             g.add_argument(
                 "--response-from",
                 metavar="RIG",
