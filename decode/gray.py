@@ -212,10 +212,12 @@ class GrayCode:
         popcount = np.array([bin(i).count("1") for i in range(top)], dtype=np.int8)
         levels = 0.5 * (white + black)
         decoded = []
+        weak: list[np.ndarray | None] = []  # per axis: pixels on an XOR base-plane edge
         k = 2
         for bits, size in ((self.column_bits, self.width), (self.row_bits, self.height)):
             if bits == 0:
                 decoded.append(None)
+                weak.append(None)
                 continue
             # Bits most significant first: shift in each bit's sign and whether it is partial.
             code = np.zeros(contrast.shape, dtype=np.int32)
@@ -234,8 +236,7 @@ class GrayCode:
                 # At a base-plane edge every XORed plane flips with it: one partial Gray bit
                 # (the base). Right on that edge all planes are grey and carry no information,
                 # so the base plane must keep a margin of XOR_BASE_MARGIN.
-                base_margin = np.abs(diffs[bits - 1 - base]) * inv_contrast
-                mask &= base_margin >= XOR_BASE_MARGIN
+                on_edge = np.abs(diffs[bits - 1 - base]) * inv_contrast < XOR_BASE_MARGIN
                 base_weak = ((partial_bit >> base) & 1) == 1
                 partial_bit = np.where(base_weak, 1 << base, partial_bit)
                 partial = np.where(base_weak, 1, partial).astype(np.int8)
@@ -246,8 +247,39 @@ class GrayCode:
             edge_ok = (partial == 0) | (
                 (partial == 1) & ((partial_bit == to_next) | (partial_bit == to_prev))
             )
-            mask &= (edge_ok if self.robust else True) & (value < size)
+            valid = (edge_ok if self.robust else True) & (value < size)
+            if base is None:
+                mask &= valid
+                weak.append(None)
+            elif self.subpixel:  # on-edge pixels wait for their neighbours (below)
+                mask &= valid | on_edge
+                weak.append(on_edge)
+            else:
+                mask &= valid & ~on_edge
+                weak.append(None)
             decoded.append((value, diffs, bits))
+        # A pixel on an XOR base-plane edge has no code of its own, but the edge is where the
+        # base plane's pattern − inverse crosses zero: such a pixel between two decoded
+        # neighbours one column (row) apart across that edge takes the value of the side its
+        # base-plane sign agrees with, so the edge is located and both sides refine; it stays
+        # decoded only where its own refinement succeeds.
+        usable = []
+        for axis, item in enumerate(decoded):
+            if item is None or weak[axis] is None:
+                usable.append(mask)
+                continue
+            value, diffs, bits = item
+            filled, ok = _bridge_base_edges(
+                value,
+                diffs[bits - 1 - self._base_bit(bits)],
+                mask & ~weak[axis],
+                weak[axis],
+                self._base_bit(bits),
+                along=1 - axis,
+            )
+            decoded[axis] = (filled, diffs, bits)
+            usable.append(mask & (~weak[axis] | ok))
+        refine_mask = usable[0] & usable[1]
         results: list[np.ndarray | None] = []
         sigmas: list[np.ndarray | None] = []
         for axis, item in enumerate(decoded):
@@ -257,12 +289,42 @@ class GrayCode:
                 continue
             value, diffs, bits = item
             if self.subpixel:
-                refined, _, sigma = refine_from_edges(
-                    value, mask, diffs, bits, axis=1 - axis, noise=noise, levels=levels
+                refined, done, sigma = refine_from_edges(
+                    value, refine_mask, diffs, bits, axis=1 - axis, noise=noise, levels=levels
                 )
+                if weak[axis] is not None:
+                    refine_mask &= ~weak[axis] | done  # bridged pixels only where refined
             else:
                 refined = value.astype(np.float32)
                 sigma = np.full(contrast.shape, np.sqrt(1 / 12), np.float32)
             results.append(refined)
             sigmas.append(sigma)
-        return assemble(mask, *results, *sigmas, white=white, black=black)
+        return assemble(refine_mask, *results, *sigmas, white=white, black=black)
+
+
+def _bridge_base_edges(
+    value: np.ndarray,
+    base_diff: np.ndarray,
+    valid: np.ndarray,
+    weak: np.ndarray,
+    base: int,
+    along: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Values for pixels on an XOR base-plane edge (``weak``) from their two neighbours along
+    image axis ``along``: where both are ``valid``, one projector pixel apart across a flip of
+    the base plane (Gray code flips bit ``base`` between c and c + 1 when c + 1 is an odd
+    multiple of 2^base), the pixel takes the value of the neighbour whose base-plane sign it
+    shares. Returns the values and which weak pixels were bridged."""
+    if along == 0:
+        out, ok = _bridge_base_edges(value.T, base_diff.T, valid.T, weak.T, base, 1)
+        return out.T, ok.T
+    left, right = value[:, :-2], value[:, 2:]
+    hi = np.maximum(left, right)
+    across = valid[:, :-2] & valid[:, 2:] & weak[:, 1:-1] & (np.abs(left - right) == 1)
+    across &= (hi & ((2 << base) - 1)) == (1 << base)
+    with_left = np.sign(base_diff[:, 1:-1]) == np.sign(base_diff[:, :-2])
+    out = value.copy()
+    out[:, 1:-1] = np.where(across, np.where(with_left, left, right), value[:, 1:-1])
+    ok = np.zeros_like(weak)
+    ok[:, 1:-1] = across
+    return out, ok

@@ -17,8 +17,8 @@ from slscan.pipeline.jobs import decode_capture, load_ground_truth
 # benchmarks/RESULTS.md, "sphere r=25 mm" rows (300×300 window, lens blur): coverage, RMS u.
 TABLE = {
     "gray": (0.9931, 0.0889),  # sub-pixel
-    "xor04": (0.8364, 0.1453),
-    "xor02": (0.6863, 0.1817),
+    "xor04": (0.9573, 0.1073),
+    "xor02": (0.9134, 0.1153),
     "phase": (0.9946, 0.0341),  # N = 8, Gray unwrapping
     "triangular": (0.9898, 0.0722),  # N = 6, gamma compensated
     "debruijn": (0.8329, 0.0552),  # k = 7, n = 3, RGB camera
@@ -64,5 +64,5 @@ def test_default_options_meet_the_sphere_row(setup, codec):
     )
     assert score.coverage >= coverage - 0.002
     assert score.rms_u <= 1.02 * rms
-    # The predicted σ is honest within ±25 % (measured 0.90 … 1.18 on this sphere).
+    # The predicted σ is honest within ±25 % (measured 0.95 … 1.18 on this sphere).
     assert 0.75 <= score.sigma_ratio_u <= 1.25
