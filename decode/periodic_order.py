@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 SAMPLE = 5000  # lit pixels whose shifted samples are checked
 BETTER = 2.0  # a transposition that fits this many times better than the capture's order
 MAX_CONTRADICTED = 0.2  # share of pixels whose position contradicts the unwrapping code
-LINE_STEP = 4  # lines between those decoded for the direction check
+LINE_STEP = 8  # lines between those decoded for the direction check
 MIN_CONTRAST = 0.1  # white − black (fraction of full scale) of a sampled pixel
 
 
@@ -227,7 +227,9 @@ def _check_direction(codec, frames, own, names, directions, report: OrderReport)
             except FrameError:
                 return 1.0, 0.0
             values = corr.u if along == 1 else corr.v
-            back = _irregularity(values, corr.mask, corr.mask, along, direction)[0]
+            # Steps of STRIDE pixels only: sub-pixel noise (large where a projector's gamma
+            # was not compensated) reverses single-pixel steps of a correct decode.
+            back = _irregularity(values, corr.mask, np.zeros_like(corr.mask), along, direction)[0]
             return round(back, 2), -float(corr.mask.mean())
 
         identity = list(range(len(frames)))
