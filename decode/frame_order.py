@@ -225,10 +225,8 @@ def _locate(planes, bits, axis, pair_frames, names, score) -> tuple[str, list[in
             f"image and jump in {jumps:.0%} (a correct capture: a few %)"
         )
     trials: list[tuple[float, list[int]]] = []
-    for b in range(bits):
-        trial = planes.copy()
-        trial[b] ^= 1
-        trials.append((sum(score(trial)), pair_frames[2 * b : 2 * b + 2]))
+    for b, total in enumerate(_flip_scores(planes, bits, score)):
+        trials.append((total, pair_frames[2 * b : 2 * b + 2]))
     for a in range(bits):
         for b in range(a + 1, bits):
             trial = planes.copy()

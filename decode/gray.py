@@ -269,13 +269,9 @@ class GrayCode:
                 usable.append(mask)
                 continue
             value, diffs, bits = item
+            base = self._base_bit(bits)
             filled, ok = _bridge_base_edges(
-                value,
-                diffs[bits - 1 - self._base_bit(bits)],
-                mask & ~weak[axis],
-                weak[axis],
-                self._base_bit(bits),
-                along=1 - axis,
+                value, diffs[bits - 1 - base], mask & ~weak[axis], weak[axis], base, 1 - axis
             )
             decoded[axis] = (filled, diffs, bits)
             usable.append(mask & (~weak[axis] | ok))

@@ -161,6 +161,18 @@ PRESETS: dict[str, dict[str, tuple[dict[str, Any], str]]] = {
 }
 
 
+def assumes_linear_projector(family: str, steps: int | None = None) -> bool:
+    """Whether the codec's decoding assumes a linear projector, so its patterns need gamma
+    pre-compensation: the intensity ratio of triangular patterns, and phase shifting with
+    fewer than 6 steps (whose gamma harmonics alias into the phase). ``steps`` None: the
+    family's default."""
+    if family == "triangular":
+        return True
+    if family != "phase":
+        return False
+    return (default(family, "steps") if steps is None else steps) < 6
+
+
 def default(family: str, name: str) -> Any:
     """The default of parameter ``name`` of ``family`` (for the codecs' dataclass fields)."""
     for p in PARAMETERS[family]:

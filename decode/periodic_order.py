@@ -25,11 +25,10 @@ import numpy as np
 
 from .frame_order import MAX_BACKWARD, OrderReport, _irregularity, check_gray_order
 from .frames import full_scale, to_float_stack
-from .phase_shift import wrapped_phase
+from .phase_shift import PhaseShift, wrapped_phase
 from .temporal import PeriodCode
 
 if TYPE_CHECKING:
-    from .phase_shift import PhaseShift
     from .triangular import Triangular
 
 SAMPLE = 5000  # lit pixels whose shifted samples are checked
@@ -72,7 +71,7 @@ def check_periodic_order(
     names = names or own
     if len(frames) != len(own):
         to_float_stack(frames, len(own))  # raises, saying what is wrong
-    period = float(getattr(codec, "period", None) or codec.pitch)
+    period = _period(codec)
     gray = {p: [i for i, n in enumerate(own) if n.startswith(f"{p}_gray")] for p in ("col", "row")}
     if gray["col"] or gray["row"]:
         view = _HalfPeriodCode(
@@ -95,6 +94,11 @@ def check_periodic_order(
     return report
 
 
+def _period(codec: PhaseShift | Triangular) -> float:
+    """The fringe period (phase shift) or triangle pitch, projector px."""
+    return float(codec.period if isinstance(codec, PhaseShift) else codec.pitch)
+
+
 def _check_shifted(codec, frames, own: list[str], names: list[str], report: OrderReport) -> None:
     """The shifted frames of each axis: against their waveform, and against the unwrapping
     Gray code (sets ``report.problem`` and ``suspects``)."""
@@ -111,7 +115,6 @@ def _check_shifted(codec, frames, own: list[str], names: list[str], report: Orde
         y = np.stack([np.asarray(frames[i]).reshape(-1)[pick] for i in indices])
         return (y.astype(np.float32) - b) / (w - b)
 
-    period = float(getattr(codec, "period", None) or codec.pitch)
     for prefix, axis, size in (("col", "columns", codec.width), ("row", "rows", codec.height)):
         ours = [(i, n) for i, n in enumerate(own) if n.startswith(prefix + "_")]
         shifted = [i for i, n in ours if "_gray" not in n]
@@ -123,9 +126,9 @@ def _check_shifted(codec, frames, own: list[str], names: list[str], report: Orde
         problem = _misordered_steps(codec, y, groups, axis, shifted, names)
         gray = [i for i, name in ours if "_gray" in name]
         if problem is None and gray:
-            diffs = sampled(gray[0::2]) - sampled(gray[1::2])
-            half = PeriodCode(size, period).decode(diffs[:, None, :])[0]
-            problem = _contradicting_steps(codec, y, groups[0], half, size, axis, shifted, names)
+            code = PeriodCode(size, _period(codec))
+            half = code.decode((sampled(gray[0::2]) - sampled(gray[1::2]))[:, None, :])[0]
+            problem = _contradicting_steps(codec, y, groups[0], half, code, axis, shifted, names)
         if problem is not None:
             report.problem, report.suspects = problem
             return
@@ -158,15 +161,12 @@ def _misordered_steps(codec, y, groups, axis, shifted, names):
     )
 
 
-def _contradicting_steps(codec, y, group, half, size, axis, shifted, names):
+def _contradicting_steps(codec, y, group, half, code, axis, shifted, names):
     """(problem, suspects) when the position within the period, from the first set of shifted
     frames, contradicts the unwrapping code's half period at more than ``MAX_CONTRADICTED``
     of the pixels (the decoder rejects those: a reversed or permuted set of 3 steps fits its
     waveform, but runs the wrong way); None otherwise. Names the transposition that
     resolves it, where one does."""
-    from .phase_shift import PhaseShift
-
-    code = PeriodCode(size, float(getattr(codec, "period", None) or codec.pitch))
 
     def contradicted(order: np.ndarray) -> float:
         samples = y[order][:, None, :]
@@ -261,8 +261,6 @@ def _misfit_function(codec):
     """Per pixel RMS misfit of ``N × P`` normalised samples to the codec's waveform, or None
     where N samples fit any order (N ≤ 3 phase steps, N = 2 triangles). Phase steps are fitted
     with their second harmonic too from N = 6 (a projector's gamma puts it there)."""
-    from .phase_shift import PhaseShift
-
     n = codec.steps
     if isinstance(codec, PhaseShift):
         if n < 4:

@@ -133,15 +133,13 @@ def _measured_response(args: argparse.Namespace) -> list[float] | None:
 
 def _gamma(family: str, args: argparse.Namespace, known: float | None) -> float:
     """The gamma to pre-compensate patterns for: the one asked for, else the projector's
-    known gamma where the codec's decoding assumes a linear projector (the intensity ratio of
-    triangular patterns; phase shifting with under 6 steps, whose gamma harmonics alias into
-    the phase), else none."""
-    from ..decode.parameters import default
+    known gamma where the codec's decoding assumes a linear projector
+    (:func:`~slscan.decode.parameters.assumes_linear_projector`), else none."""
+    from ..decode.parameters import assumes_linear_projector
 
     if args.codec_gamma is not None:
         return args.codec_gamma
-    steps = args.codec_steps if args.codec_steps is not None else default(family, "steps")
-    needs = family == "triangular" or (family == "phase" and steps < 6)
+    needs = assumes_linear_projector(family, args.codec_steps)
     return known if needs and known else 1.0
 
 

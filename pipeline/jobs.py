@@ -237,10 +237,10 @@ def likely_cause(capture: Capture) -> str:
             f"low contrast: the patterns change the image by {contrast:.1%} of full scale (is "
             "the projector on, in focus and aimed at the scene? raise the exposure)"
         )
+    from ..decode.parameters import assumes_linear_projector
+
     params = capture.codec_params
-    linear = capture.codec_name == "triangular" or (
-        capture.codec_name == "phase" and params.get("steps", 8) < 6
-    )
+    linear = assumes_linear_projector(capture.codec_name, params.get("steps"))
     if linear and params.get("gamma", 1.0) == 1.0 and params.get("response") is None:
         return (
             f"the {capture.codec_name} codec assumes a linear projector and its patterns were "

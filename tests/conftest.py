@@ -20,6 +20,19 @@ from slscan.triangulate import Rig, default_rig
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
+def swap_files(a: Path, b: Path) -> None:
+    """Exchange two files' contents by renaming (a user's frame mix-up)."""
+    tmp = a.with_name(a.name + ".swap")
+    a.rename(tmp)
+    b.rename(a)
+    tmp.rename(b)
+
+
+def swap_frames(folder: Path, i: int, j: int) -> None:
+    """Exchange frames ``i`` and ``j`` of a capture folder."""
+    swap_files(folder / f"frame_{i:03d}.png", folder / f"frame_{j:03d}.png")
+
+
 def small_rig(scale: float = 0.25) -> Rig:
     """The default rig with the camera resolution scaled by ``scale`` (same field of view)."""
     rig = default_rig()

@@ -9,7 +9,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-from conftest import roi_rig, small_rig
+from conftest import roi_rig, small_rig, swap_frames
 from slscan.acquisition import CaptureError, CaptureWriter, read_capture
 from slscan.decode import Correspondence, GrayCode
 from slscan.pipeline import jobs
@@ -447,15 +447,6 @@ def test_one_error_type_for_bad_input_and_bugs_keep_their_traceback(monkeypatch,
         cli.main(["rig", "default"])
 
 
-def _swap(folder, pairs):
-    for i, j in pairs:
-        a, b = folder / f"frame_{i:03d}.png", folder / f"frame_{j:03d}.png"
-        tmp = folder / "swap.tmp"
-        a.rename(tmp)
-        b.rename(a)
-        tmp.rename(b)
-
-
 @pytest.mark.parametrize("code", ["gray", "xor04"])
 @pytest.mark.parametrize(
     ("fault", "pairs", "named"),
@@ -476,7 +467,8 @@ def test_frames_out_of_order_are_refused_naming_them(
     decodes: test_decode_and_reconstruct_from_the_command_line)."""
     folder = _copy(cli_capture if code == "gray" else xor_capture, tmp_path)
     assert main(["decode", str(folder), "--out", str(tmp_path / "ok.npz")]) == 0
-    _swap(folder, pairs)
+    for i, j in pairs:
+        swap_frames(folder, i, j)
     out = tmp_path / "corr.npz"
     assert main(["decode", str(folder), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

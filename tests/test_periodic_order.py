@@ -17,7 +17,7 @@ import re
 import shutil
 
 import pytest
-from conftest import roi_rig
+from conftest import roi_rig, swap_frames
 from slscan.decode import PhaseShift, Triangular
 from slscan.pipeline.cli import main
 
@@ -45,16 +45,6 @@ def captures(tmp_path_factory):
 def _names(folder) -> list[str]:
     manifest = json.loads((folder / "capture.json").read_text())
     return [frame["pattern"] for frame in manifest["frames"]]
-
-
-def _swap(folder, names: list[str], a: str, b: str) -> tuple[int, int]:
-    i, j = names.index(a), names.index(b)
-    fa, fb = folder / f"frame_{i:03d}.png", folder / f"frame_{j:03d}.png"
-    tmp = folder / "swap.tmp"
-    fa.rename(tmp)
-    fb.rename(fa)
-    tmp.rename(fb)
-    return i, j
 
 
 CASES = [
@@ -88,7 +78,9 @@ def test_swapped_frames_are_refused_naming_them(captures, tmp_path, capsys, capt
     out = tmp_path / "corr.npz"
     assert main(["decode", str(folder), "--out", str(out)]) == 0  # in order: decodes
     names = _names(folder)
-    swapped = [k for a, b in swaps for k in _swap(folder, names, a, b)]
+    swapped = [k for a, b in swaps for k in (names.index(a), names.index(b))]
+    for a, b in swaps:
+        swap_frames(folder, names.index(a), names.index(b))
     out.unlink()
     assert main(["decode", str(folder), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

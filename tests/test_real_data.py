@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
+from conftest import SHARED_DATA, swap_files
 from slscan.acquisition.capture_folder import CaptureError, read_frame_folder
 from slscan.decode import GrayCode
 
@@ -54,12 +54,21 @@ def _compare_with_opencv(frames):
     return cv_ok, ours, both, agree, corr
 
 
-def test_gray_decoder_matches_opencv_on_the_cropped_real_capture():
-    """The repository's crop: slscan decodes more of the lit pixels than OpenCV, each to the
-    pixel OpenCV finds (measured: 60 397 lit, OpenCV 44 441, slscan 48 719, 42 403 by both,
-    all of them agreeing)."""
-    frames = read_frame_folder(CROP, "opencv-graycode", (1024, 768)).frames
-    assert len(frames) == 42 and frames[0].shape == (256, 320)
+@pytest.mark.parametrize(
+    ("folder", "shape"),
+    [
+        pytest.param(CROP, (256, 320), id="crop"),
+        pytest.param(CAPTURE, (1024, 1280), id="whole", marks=shared),
+    ],
+)
+def test_gray_decoder_matches_opencv_on_real_capture(folder, shape):
+    """slscan decodes at least as many of the lit pixels as OpenCV at its defaults, each to
+    the pixel OpenCV finds (measured: the repository's crop 60 397 lit, OpenCV 44 441, slscan
+    48 719, 42 403 by both; the whole capture 931 994 lit, 735 662, 803 812, 700 304; all of
+    them agreeing; asserted 99.99 %), and sub-pixel decoding rounds to the same pixel almost
+    everywhere."""
+    frames = read_frame_folder(folder, "opencv-graycode", (1024, 768)).frames
+    assert len(frames) == 42 and frames[0].shape == shape
     cv_ok, ours, both, agree, corr = _compare_with_opencv(frames)
     assert ours.sum() >= cv_ok.sum()
     assert agree.mean() >= 0.9999
@@ -80,10 +89,7 @@ def test_real_crop_frame_order_check(tmp_path, capsys):
     argv = ["decode", str(folder), "--layout", "opencv-graycode", "--projector", "1024x768"]
     assert main([*argv, "--out", str(out)]) == 0
     # OpenCV's order: graycode_06/07 are column bit 6's pattern and inverse.
-    a, b = folder / "graycode_06.png", folder / "graycode_07.png"
-    a.rename(tmp_path / "t.png")
-    b.rename(a)
-    (tmp_path / "t.png").rename(b)
+    swap_files(folder / "graycode_06.png", folder / "graycode_07.png")
     out.unlink()
     capsys.readouterr()
     assert main([*argv, "--out", str(out)]) == 2
@@ -91,22 +97,6 @@ def test_real_crop_frame_order_check(tmp_path, capsys):
     print(err)
     assert err.startswith("slscan: error: ") and "out of order" in err and not out.exists()
     assert "graycode_06.png" in err and "graycode_07.png" in err
-
-
-@shared
-def test_gray_decoder_matches_opencv_on_real_capture():
-    frames = read_frame_folder(CAPTURE, "opencv-graycode", (1024, 768)).frames
-    assert len(frames) == 42 and frames[0].shape == (1024, 1280)
-    cv_ok, ours, both, agree, corr = _compare_with_opencv(frames)
-    # At least as many lit pixels decoded as OpenCV at its defaults ...
-    assert ours.sum() >= cv_ok.sum()
-    # ... and the same projector pixel on all of those both decode (measured 100.0000 % of
-    # 700 304; asserted 99.99 %).
-    assert agree.mean() >= 0.9999
-    # Sub-pixel decoding rounds to the same pixel almost everywhere.
-    sub = GrayCode(1024, 768).decode(frames)
-    same = np.abs(sub.u[both] - corr.u[both]) <= 1
-    assert same.mean() >= 0.99
 
 
 @shared
