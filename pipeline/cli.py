@@ -997,7 +997,12 @@ def _capture_parsers(sub) -> None:
 class _Parser(argparse.ArgumentParser):
     """argparse with the one-line error of every other bad input (not usage + error)."""
 
+    command: str | None = None  # set on the root parser: where its errors point for help
+
     def error(self, message: str):
+        if self.prog == "slscan":  # the root parser: unknown commands, unrecognized arguments
+            where = f"slscan {self.command}" if self.command else "slscan"
+            self.exit(2, f"slscan: error: {message} (see {where} --help)\n")
         self.exit(
             2,
             f"slscan: error: {self.prog.removeprefix('slscan ')}: {message} "
@@ -1456,6 +1461,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         help="per local worker; Dask restarts a worker above it (default 4GiB)",
     )
     p.set_defaults(func=cmd_dataset)
+    parser.command = command if command in sub.choices else None
     return parser
 
 

@@ -106,3 +106,4 @@ def test_an_option_of_another_family_is_refused(capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("slscan: error:") and "--integer" in err[0]
+    assert "slscan: error: slscan" not in err[0] and "(see slscan patterns --help)" in err[0]
