@@ -7,3 +7,9 @@ The stages are sub-packages: :mod:`slscan.decode` (pattern codecs), :mod:`slscan
 """
 
 __version__ = "0.1.0"
+
+import os as _os
+
+# Numba's compiled kernels run on OpenMP threads where available (thread-safe; Numba would
+# otherwise first try the TBB that Mitsuba loads, warn that it is too old, and fall back).
+_os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")

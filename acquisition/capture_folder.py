@@ -409,11 +409,14 @@ def read_capture(folder: str | Path) -> Capture:
     frames: list[np.ndarray] = []
     for i, entry in enumerate(entries):
         path = folder / entry["file"]
-        label = f"frame {i} ({entry.get('pattern', '?')})"
         if not path.is_file():
+            label = f"frame {i} ({entry.get('pattern', '?')})"
             hint = "" if manifest.get("complete") else " (the capture is incomplete: resume it)"
             raise CaptureError(f"capture {folder}: {label} is missing: {path.name}{hint}")
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    images = read_images([folder / entry["file"] for entry in entries])
+    for i, (entry, img) in enumerate(zip(entries, images, strict=True)):
+        path = folder / entry["file"]
+        label = f"frame {i} ({entry.get('pattern', '?')})"
         if img is None:
             raise CaptureError(f"capture {folder}: {label} cannot be read as an image: {path.name}")
         if img.ndim == 3:
@@ -431,6 +434,20 @@ def read_capture(folder: str | Path) -> Capture:
         else None
     )
     return Capture(folder, manifest, expand_bit_depth(frames, bits))
+
+
+def read_images(paths: list[Path]) -> list[np.ndarray | None]:
+    """The images at ``paths`` as OpenCV reads them (BGR, own bit depth; None where a file
+    cannot be read), read in parallel: PNG decoding releases the GIL, and a 44-frame capture
+    spends most of a decode command there."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def read(path: Path) -> np.ndarray | None:
+        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+
+    workers = max(1, min(8, os.cpu_count() or 1, len(paths)))
+    with ThreadPoolExecutor(workers, thread_name_prefix="slscan-read") as pool:
+        return list(pool.map(read, paths))
 
 
 def expand_bit_depth(frames: list[np.ndarray], bits: object = None) -> list[np.ndarray]:
@@ -503,8 +520,7 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
         )
     order = [files[i] for i in indices]
     frames = []
-    for path in order:
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    for path, img in zip(order, read_images(order), strict=True):
         if img is None:
             raise CaptureError(f"{folder}: cannot read {path.name} as an image")
         if img.ndim == 3:

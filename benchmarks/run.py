@@ -24,12 +24,14 @@ import bench_decode  # noqa: E402
 import bench_merge  # noqa: E402
 import bench_registration  # noqa: E402
 import bench_render  # noqa: E402
+import bench_speed  # noqa: E402
 import bench_triangulate  # noqa: E402
 from harness import fill_ratios, markdown  # noqa: E402
 
 # Timing benchmarks return rows of a shared table; accuracy benchmarks return Markdown lines.
 BENCHMARKS = {
     "render": bench_render,
+    "speed": bench_speed,
     "decode": bench_decode,
     "triangulate": bench_triangulate,
     "accuracy": bench_accuracy,

@@ -32,11 +32,27 @@ def to_float_stack(frames: Sequence[np.ndarray] | np.ndarray, expected: int) -> 
     Raises:
         FrameError: wrong number of frames, mixed sizes or types, or an unsupported type.
     """
+    n, shape, dtype = _check_frames(frames, expected)
+    return _checked_float_stack(frames, n, shape, dtype)
+
+
+def _check_frames(frames: Sequence[np.ndarray] | np.ndarray, expected: int) -> tuple:
+    """Count, sizes and types of a capture's frames; returns (n, (H, W), dtype).
+
+    Raises:
+        FrameError: wrong number of frames, mixed sizes or types, or an unsupported type.
+    """
     n = len(frames)
     if n != expected:
         raise FrameError(f"expected {expected} frames for this codec, got {n}")
     if n == 0:
         raise FrameError("no frames")
+    if isinstance(frames, np.ndarray):  # a stack: one shape and type for all
+        first = frames[0]
+        if first.ndim not in (2, 3) or (first.ndim == 3 and first.shape[2] not in (1, 3)):
+            raise FrameError(f"frame 0 has shape {first.shape}; expected H×W or H×W×3")
+        full_scale(frames.dtype)
+        return n, first.shape[:2], frames.dtype
     first = np.asarray(frames[0])
     shape, dtype = first.shape[:2], first.dtype
     for i, f in enumerate(frames):
@@ -50,6 +66,36 @@ def to_float_stack(frames: Sequence[np.ndarray] | np.ndarray, expected: int) -> 
             )
         if f.dtype != dtype:
             raise FrameError(f"frame {i} is {f.dtype} but frame 0 is {dtype}")
+    full_scale(dtype)
+    return n, shape, dtype
+
+
+def frame_stack(
+    frames: Sequence[np.ndarray] | np.ndarray, expected: int
+) -> tuple[np.ndarray, np.float32]:
+    """Validate ``expected`` frames and return them as one C-contiguous ``N×H×W`` stack in
+    their own type (uint8 and uint16 are not widened: compiled decoders read them directly),
+    with the factor that maps its values to [0, 1]. A stack passed in is used as it is; colour
+    frames become their float32 channel mean (factor 1).
+
+    Raises:
+        FrameError: as :func:`to_float_stack`.
+    """
+    n, shape, dtype = _check_frames(frames, expected)
+    if np.asarray(frames[0]).ndim == 3:
+        return to_float_stack(frames, expected), np.float32(1.0)
+    if np.issubdtype(dtype, np.floating) and dtype != np.float32:
+        return to_float_stack(frames, expected), np.float32(1.0)
+    scale = np.float32(1.0 / full_scale(dtype))
+    if isinstance(frames, np.ndarray):
+        return np.ascontiguousarray(frames), scale
+    out = np.empty((n, *shape), dtype=dtype)
+    for i, f in enumerate(frames):
+        out[i] = f
+    return out, scale
+
+
+def _checked_float_stack(frames, n: int, shape: tuple, dtype: np.dtype) -> np.ndarray:
     scale = np.float32(1.0 / full_scale(dtype))
     out = np.empty((n, *shape), dtype=np.float32)
     for i, f in enumerate(frames):

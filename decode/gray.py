@@ -18,6 +18,7 @@ is rejected instead of decoding to a value that belongs to neither surface.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -25,11 +26,16 @@ import numpy as np
 
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
-from .frames import to_float_stack
+from .frames import frame_stack, to_float_stack
 from .layout import lit_pixels
 from .noise import noise_from_pairs
 from .parameters import GRAY, default
 from .subpixel import refine_from_edges
+
+try:  # compiled kernels (the same results, several times faster); NumPy otherwise
+    from . import gray_kernel as _kernels
+except ImportError:  # pragma: no cover - depends on the environment
+    _kernels = None
 
 AXES = ("both", "columns", "rows")
 CODES = ("gray", "xor02", "xor04")
@@ -201,15 +207,16 @@ class GrayCode:
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with projector contrast.
         """
-        stack = to_float_stack(frames, self.frame_count)
-        white, black = stack[0], stack[1]
-        lit, inv_contrast = lit_pixels(white, black, self.min_contrast)
-        contrast = white - black
+        compiled = _compiled()
+        if compiled:
+            stack, scale = frame_stack(frames, self.frame_count)
+        else:
+            stack, scale = to_float_stack(frames, self.frame_count), np.float32(1.0)
+        white = np.multiply(stack[0], scale, dtype=np.float32)
+        black = np.multiply(stack[1], scale, dtype=np.float32)
+        lit, _ = lit_pixels(white, black, self.min_contrast)
         mask = lit.copy()
-        noise = noise_from_pairs(stack[2:], white, black) if self.subpixel else None
-        threshold = self.edge_margin * contrast
-        top = 1 << max(self.column_bits, self.row_bits)
-        popcount = np.array([bin(i).count("1") for i in range(top)], dtype=np.int8)
+        noise = noise_from_pairs(stack[2:], white, black, scale) if self.subpixel else None
         levels = 0.5 * (white + black)
         decoded = []
         weak: list[np.ndarray | None] = []  # per axis: pixels on an XOR base-plane edge
@@ -219,35 +226,9 @@ class GrayCode:
                 decoded.append(None)
                 weak.append(None)
                 continue
-            # Bits most significant first: shift in each bit's sign and whether it is partial.
-            code = np.zeros(contrast.shape, dtype=np.int32)
-            partial_bit = np.zeros(contrast.shape, dtype=np.int32)  # the partial bits' mask
-            diffs = stack[k : k + 2 * bits : 2] - stack[k + 1 : k + 2 * bits : 2]
-            k += 2 * bits
-            for diff in diffs:
-                code <<= 1
-                code |= diff > 0
-                partial_bit <<= 1
-                partial_bit |= np.abs(diff) < threshold
-            partial = popcount[partial_bit]
-            code = self.undo_xor(code, bits)
+            axis_codes = self._axis_codes_compiled if compiled else self._axis_codes_numpy
+            value, valid, on_edge = axis_codes(stack, scale, k, bits, size, white, black)
             base = self._base_bit(bits)
-            if base is not None:
-                # At a base-plane edge every XORed plane flips with it: one partial Gray bit
-                # (the base). Right on that edge all planes are grey and carry no information,
-                # so the base plane must keep a margin of XOR_BASE_MARGIN.
-                on_edge = np.abs(diffs[bits - 1 - base]) * inv_contrast < XOR_BASE_MARGIN
-                base_weak = ((partial_bit >> base) & 1) == 1
-                partial_bit = np.where(base_weak, 1 << base, partial_bit)
-                partial = np.where(base_weak, 1, partial).astype(np.int8)
-            value = gray_decode(code, bits)
-            # The partial bit must be the one Gray code flips between value and value ± 1.
-            to_next = gray_encode(value + 1) ^ code
-            to_prev = np.where(value > 0, gray_encode(np.maximum(value - 1, 0)) ^ code, 0)
-            edge_ok = (partial == 0) | (
-                (partial == 1) & ((partial_bit == to_next) | (partial_bit == to_prev))
-            )
-            valid = (edge_ok if self.robust else True) & (value < size)
             if base is None:
                 mask &= valid
                 weak.append(None)
@@ -257,7 +238,8 @@ class GrayCode:
             else:
                 mask &= valid & ~on_edge
                 weak.append(None)
-            decoded.append((value, diffs, bits))
+            decoded.append((value, k, bits))
+            k += 2 * bits
         # A pixel on an XOR base-plane edge has no code of its own, but the edge is where the
         # base plane's pattern − inverse crosses zero: such a pixel between two decoded
         # neighbours one column (row) apart across that edge takes the value of the side its
@@ -268,12 +250,17 @@ class GrayCode:
             if item is None or weak[axis] is None:
                 usable.append(mask)
                 continue
-            value, diffs, bits = item
+            value, first, bits = item
             base = self._base_bit(bits)
             filled, ok = _bridge_base_edges(
-                value, diffs[bits - 1 - base], mask & ~weak[axis], weak[axis], base, 1 - axis
+                value,
+                _bit_diff(stack, scale, first + 2 * (bits - 1 - base)),
+                mask & ~weak[axis],
+                weak[axis],
+                base,
+                1 - axis,
             )
-            decoded[axis] = (filled, diffs, bits)
+            decoded[axis] = (filled, first, bits)
             usable.append(mask & (~weak[axis] | ok))
         refine_mask = usable[0] & usable[1]
         results: list[np.ndarray | None] = []
@@ -283,19 +270,89 @@ class GrayCode:
                 results.append(None)
                 sigmas.append(None)
                 continue
-            value, diffs, bits = item
+            value, first, bits = item
             if self.subpixel:
-                refined, done, sigma = refine_from_edges(
-                    value, refine_mask, diffs, bits, axis=1 - axis, noise=noise, levels=levels
-                )
+                if compiled:
+                    refined, done, sigma = _kernels.refine_lines(
+                        value, refine_mask, stack, scale, first, bits,
+                        noise.a, noise.b, 12.0, axis == 0,
+                    )  # fmt: skip
+                else:
+                    diffs = np.stack([_bit_diff(stack, scale, first + 2 * i) for i in range(bits)])
+                    refined, done, sigma = refine_from_edges(
+                        value, refine_mask, diffs, bits, 1 - axis, noise, levels
+                    )
                 if weak[axis] is not None:
                     refine_mask &= ~weak[axis] | done  # bridged pixels only where refined
             else:
                 refined = value.astype(np.float32)
-                sigma = np.full(contrast.shape, np.sqrt(1 / 12), np.float32)
+                sigma = np.full(white.shape, np.sqrt(1 / 12), np.float32)
             results.append(refined)
             sigmas.append(sigma)
         return assemble(refine_mask, *results, *sigmas, white=white, black=black)
+
+    def _axis_codes_compiled(
+        self, stack, scale, first, bits, size, white, black
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Decoded value, validity and XOR on-edge flag of one axis, by the compiled kernel."""
+        base = self._base_bit(bits)
+        value, flags = _kernels.axis_codes(
+            stack, scale, first, bits, size,
+            np.float32(self.min_contrast), np.float32(self.edge_margin),
+            -1 if base is None else base, np.float32(XOR_BASE_MARGIN), self.robust,
+        )  # fmt: skip
+        return value, (flags & _kernels.VALID) != 0, (flags & _kernels.ON_EDGE) != 0
+
+    def _axis_codes_numpy(
+        self, stack, scale, first, bits, size, white, black
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The same as :meth:`_axis_codes_compiled` in NumPy (the reference the tests hold the
+        kernel to)."""
+        contrast = white - black
+        lit, inv_contrast = lit_pixels(white, black, self.min_contrast)
+        threshold = self.edge_margin * contrast
+        popcount = np.array([bin(i).count("1") for i in range(1 << bits)], dtype=np.int8)
+        # Bits most significant first: shift in each bit's sign and whether it is partial.
+        code = np.zeros(contrast.shape, dtype=np.int32)
+        partial_bit = np.zeros(contrast.shape, dtype=np.int32)  # the partial bits' mask
+        diffs = [_bit_diff(stack, scale, first + 2 * i) for i in range(bits)]
+        for diff in diffs:
+            code <<= 1
+            code |= diff > 0
+            partial_bit <<= 1
+            partial_bit |= np.abs(diff) < threshold
+        partial = popcount[partial_bit]
+        code = self.undo_xor(code, bits)
+        base = self._base_bit(bits)
+        on_edge = np.zeros(contrast.shape, bool)
+        if base is not None:
+            # At a base-plane edge every XORed plane flips with it: one partial Gray bit
+            # (the base). Right on that edge all planes are grey and carry no information,
+            # so the base plane must keep a margin of XOR_BASE_MARGIN.
+            on_edge = np.abs(diffs[bits - 1 - base]) * inv_contrast < XOR_BASE_MARGIN
+            base_weak = ((partial_bit >> base) & 1) == 1
+            partial_bit = np.where(base_weak, 1 << base, partial_bit)
+            partial = np.where(base_weak, 1, partial).astype(np.int8)
+        value = gray_decode(code, bits)
+        # The partial bit must be the one Gray code flips between value and value ± 1.
+        to_next = gray_encode(value + 1) ^ code
+        to_prev = np.where(value > 0, gray_encode(np.maximum(value - 1, 0)) ^ code, 0)
+        edge_ok = (partial == 0) | (
+            (partial == 1) & ((partial_bit == to_next) | (partial_bit == to_prev))
+        )
+        valid = lit & (edge_ok if self.robust else True) & (value < size)
+        return value, valid, on_edge
+
+
+def _bit_diff(stack: np.ndarray, scale: np.float32, plane: int) -> np.ndarray:
+    """Pattern − inverse of the bit plane at frame ``plane`` (float32, fraction of full scale)."""
+    p = np.multiply(stack[plane], scale, dtype=np.float32)
+    return p - np.multiply(stack[plane + 1], scale, dtype=np.float32)
+
+
+def _compiled() -> bool:
+    """Whether the compiled kernels run (Numba installed and SLSCAN_NO_NUMBA unset)."""
+    return _kernels is not None and not os.environ.get("SLSCAN_NO_NUMBA")
 
 
 def _bridge_base_edges(

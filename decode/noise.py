@@ -30,13 +30,28 @@ class NoiseModel:
         return np.sqrt(self.variance(intensity))
 
 
+def _chi2_cdf_at_quantile(dof: int, keep: float) -> float:
+    """``P(χ²(dof + 2) ≤ q)`` at ``q`` the ``keep`` quantile of χ²(dof). For one degree of
+    freedom (every caller) in closed form: q = z² with z the normal quantile of
+    (1 + keep) / 2, and P(χ²₃ ≤ q) = erf(z/√2) − z·√(2/π)·e^(−z²/2) (SciPy's special
+    functions, the general case, take 0.3 s to import)."""
+    if dof == 1:
+        import math
+        from statistics import NormalDist
+
+        z = NormalDist().inv_cdf((1 + keep) / 2)
+        return math.erf(z / math.sqrt(2)) - z * math.sqrt(2 / math.pi) * math.exp(-z * z / 2)
+    from scipy.special import chdtr, chdtri
+
+    return float(chdtr(dof + 2, chdtri(dof, 1 - keep)))
+
+
 def fit_noise_model(
     intensity: np.ndarray,
     residual_sq: np.ndarray,
     dof: int,
     scale: float = 1.0,
     max_samples: int = 200_000,
-    seed: int = 0,
 ) -> NoiseModel:
     """Fit ``σ² = a + b·I`` to per-pixel squared residuals.
 
@@ -57,11 +72,7 @@ def fit_noise_model(
     x, y = x[ok], y[ok]
     # Mean of the lowest 99 % of a χ²(dof) sample, relative to σ²: x·f_k(x) = k·f_{k+2}(x).
     keep = 0.99
-    # (chdtr / chdtri are what scipy.stats.chi2's cdf / ppf call; scipy.stats itself takes
-    # 0.6 s to import.)
-    from scipy.special import chdtr, chdtri
-
-    trim_factor = scale * dof * float(chdtr(dof + 2, chdtri(dof, 1 - keep))) / keep
+    trim_factor = scale * dof * _chi2_cdf_at_quantile(dof, keep) / keep
 
     def level(values: np.ndarray) -> float:
         cut = np.quantile(values, keep)
@@ -69,17 +80,21 @@ def fit_noise_model(
 
     if x.size < 100:
         return NoiseModel(level(y) if x.size else 1e-6, 0.0)
-    if x.size > max_samples:
-        idx = np.random.default_rng(seed).choice(x.size, max_samples, replace=False)
+    if x.size > max_samples:  # an evenly spaced sample (a random one cost 10 ms per decode)
+        idx = np.linspace(0, x.size - 1, max_samples).astype(np.int64)
         x, y = x[idx], y[idx]
+    # Sorted by intensity once, each bin is a slice (np.quantile of 21 levels of unsorted
+    # data took 24 ms, and 20 boolean selections another 9).
+    order = np.argsort(x, kind="stable")
+    x, y = x[order], y[order]
     edges = np.quantile(x, np.linspace(0, 1, 21))
     bins = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, 19)
+    starts = np.searchsorted(bins, np.arange(21))
     xm, ym = [], []
     for k in range(20):
-        sel = bins == k
-        if sel.sum() >= 20:
-            xm.append(np.median(x[sel]))
-            ym.append(level(y[sel]))
+        if starts[k + 1] - starts[k] >= 20:
+            xm.append(np.median(x[starts[k] : starts[k + 1]]))
+            ym.append(level(y[starts[k] : starts[k + 1]]))
     constant = NoiseModel(max(level(y), 1e-12), 0.0)
     if len(xm) < 2 or np.ptp(xm) < 0.1:
         return constant
@@ -93,6 +108,7 @@ def noise_from_pairs(
     pairs: np.ndarray,
     white: np.ndarray,
     black: np.ndarray,
+    scale: float = 1.0,
     max_pairs: int = 3,
     stride: int = 4,
 ) -> NoiseModel:
@@ -100,9 +116,10 @@ def noise_from_pairs(
     white and black frames: where a pair is clearly on or off, its bright frame differs from
     ``white`` and its dark frame from ``black`` by noise alone (variance 2σ² at the white and
     at the black level), which pins both ends of ``σ²(I)``. Every ``stride``-th pixel along
-    each axis is enough for the fit."""
+    each axis is enough for the fit. ``pairs`` may be in the camera's own type, with ``scale``
+    mapping its values to [0, 1]."""
     sub = (slice(None, None, stride), slice(None, None, stride))
-    pairs = pairs[: 2 * max_pairs][(slice(None), *sub)]
+    pairs = np.multiply(pairs[: 2 * max_pairs][(slice(None), *sub)], scale, dtype=np.float32)
     white, black = white[sub], black[sub]
     contrast = white - black
     levels, residuals = [], []

@@ -24,6 +24,7 @@ bits (pattern, inverse; most significant first) followed by the N phase frames; 
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -31,12 +32,23 @@ import numpy as np
 
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
-from .frames import FrameError, to_float_stack
+from .frames import FrameError, frame_stack, to_float_stack
 from .layout import AxisPatterns
 from .noise import NoiseModel, fit_noise_model, noise_from_pairs
 from .parameters import PHASE, default
 from .response import precompensate, response_lut
-from .temporal import PeriodCode
+from .temporal import UNWRAP_TOLERANCE, PeriodCode
+
+try:  # the compiled kernel for Gray unwrapping (the same results, faster); NumPy otherwise
+    from .phase_kernel import MODULATED, VALID
+    from .phase_kernel import gray_unwrapped_axis as _kernel
+except ImportError:  # pragma: no cover - depends on the environment
+    _kernel = None
+
+
+def _compiled() -> bool:
+    return _kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA")
+
 
 UNWRAPPINGS = ("gray", "heterodyne")
 AXES = ("both", "columns", "rows")
@@ -188,6 +200,8 @@ class PhaseShift(AxisPatterns):
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with fringe modulation.
         """
+        if self.unwrapping == "gray" and _compiled():
+            return self._decode_compiled(frames)
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
         shape = white.shape
@@ -223,6 +237,38 @@ class PhaseShift(AxisPatterns):
             mask &= ok & (sigma <= self.max_sigma)
             results[axis] = x.astype(np.float32)
             sigmas[axis] = sigma.astype(np.float32)
+        if not any_modulated:
+            raise FrameError(
+                f"no pixel has fringe modulation above {self.min_modulation:.0%} of full scale "
+                "(or all are saturated): the capture is black, saturated, or not of this codec"
+            )
+        return assemble(
+            mask, results["col"], results["row"], sigmas["col"], sigmas["row"], white, black
+        )
+
+    def _decode_compiled(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+        """:meth:`decode` with Gray unwrapping by the compiled kernel, one pass per axis over
+        the frames in their own type (the NumPy path above is its reference)."""
+        stack, scale = frame_stack(frames, self.frame_count)
+        white = np.multiply(stack[0], scale, dtype=np.float32)
+        black = np.multiply(stack[1], scale, dtype=np.float32)
+        mask = np.ones(white.shape, bool)
+        results = {"col": None, "row": None}
+        sigmas = {"col": None, "row": None}
+        k = 2
+        any_modulated = False
+        for axis, size in self._axes():
+            code = PeriodCode(size, self.period)
+            noise = noise_from_pairs(stack[k : k + 2 * code.bits], white, black, scale)
+            x, sigma, flags = _kernel(
+                stack, scale, k, code.bits, self.steps, float(self.period), size,
+                0.25 + UNWRAP_TOLERANCE, np.float32(self.min_modulation),
+                float(self.max_sigma), noise.a, noise.b,
+            )  # fmt: skip
+            k += 2 * code.bits + self.steps
+            any_modulated |= bool(np.any(flags & MODULATED))
+            mask &= (flags & VALID) != 0
+            results[axis], sigmas[axis] = x, sigma
         if not any_modulated:
             raise FrameError(
                 f"no pixel has fringe modulation above {self.min_modulation:.0%} of full scale "

@@ -10,14 +10,12 @@ row (for columns) or column (for rows).
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
 from .noise import NoiseModel
 
-try:  # the compiled kernel (same results, 4× faster); NumPy otherwise
-    from .edge_kernel import refine_rows as _kernel
+try:  # its compiled version, which the Gray decoder runs where Numba is installed
+    from .gray_kernel import refine_lines as _kernel
 except ImportError:  # pragma: no cover - depends on the environment
     _kernel = None
 
@@ -41,16 +39,11 @@ def refine_from_edges(
     levels: np.ndarray,
     max_span: float = 12.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sub-pixel coordinates along one projector axis (see :func:`refine_from_edges_numpy`
-    for the arguments): the compiled kernel where Numba is installed, else NumPy."""
-    if _kernel is None or os.environ.get("SLSCAN_NO_NUMBA"):
-        return refine_from_edges_numpy(value, mask, diffs, bits, axis, noise, levels, max_span)
-    var_d = (2.0 * noise.variance(levels)).astype(np.float32)
-    val = value.astype(np.int32)
-    if axis == 0:
-        out = _kernel(val.T, mask.T, diffs.transpose(0, 2, 1), bits, var_d.T, max_span)
-        return tuple(np.ascontiguousarray(a.T) for a in out)  # type: ignore[return-value]
-    return _kernel(val, mask, diffs, bits, var_d, max_span)
+    """Sub-pixel coordinates along one projector axis, in NumPy (see
+    :func:`refine_from_edges_numpy`): the reference of the compiled
+    :func:`slscan.decode.gray_kernel.refine_lines`, which reads the differences from the
+    frame stack itself."""
+    return refine_from_edges_numpy(value, mask, diffs, bits, axis, noise, levels, max_span)
 
 
 def refine_from_edges_numpy(

@@ -16,6 +16,8 @@ import numpy as np
 
 from .gray import gray_decode, gray_encode, n_bits
 
+UNWRAP_TOLERANCE = 0.125  # periods: see PeriodCode.unwrap
+
 
 @dataclass(frozen=True)
 class PeriodCode:
@@ -42,7 +44,7 @@ class PeriodCode:
         return gray_decode(code, self.bits)
 
     def unwrap(
-        self, frac: np.ndarray, half_index: np.ndarray, tolerance: float = 0.125
+        self, frac: np.ndarray, half_index: np.ndarray, tolerance: float = UNWRAP_TOLERANCE
     ) -> tuple[np.ndarray, np.ndarray]:
         """Absolute coordinate from the wrapped fraction of a period and the half-period index.
 

@@ -27,6 +27,7 @@ inverse; most significant first) followed by the N triangular patterns.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -35,12 +36,22 @@ import numpy as np
 
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
-from .frames import to_float_stack
+from .frames import frame_stack, to_float_stack
 from .layout import AxisPatterns, lit_pixels
 from .noise import noise_from_pairs
 from .parameters import TRIANGULAR, default
 from .response import precompensate, response_lut
-from .temporal import PeriodCode
+from .temporal import UNWRAP_TOLERANCE, PeriodCode
+
+try:  # the compiled kernel (the same results, many times faster); NumPy otherwise
+    from .triangular_kernel import ratio_axis as _kernel
+except ImportError:  # pragma: no cover - depends on the environment
+    _kernel = None
+
+
+def _compiled() -> bool:
+    return _kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA")
+
 
 STEPS = (2, 3, 4, 6)
 AXES = ("both", "columns", "rows")
@@ -150,6 +161,8 @@ class Triangular(AxisPatterns):
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with projector contrast.
         """
+        if _compiled():
+            return self._decode_compiled(frames)
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
         lit, inv_c = lit_pixels(white, black, self.min_contrast)
@@ -175,9 +188,8 @@ class Triangular(AxisPatterns):
             var_y = sum(noise.variance(t) for t in tri) * inv_c**2 + noise.variance(black) * (
                 self.steps * inv_c**2
             )
-            scale = 4.0 * self.steps**2 if self.steps > 2 else 16.0
             floor = pattern_floor(self, size)
-            sigma = np.sqrt(self.pitch**2 * var_y / scale + floor**2)
+            sigma = np.sqrt(self.pitch**2 * var_y / self._sigma_scale + floor**2)
             # Misfit beyond noise: the model error allowed plus 3σ of the per-sample noise.
             allowed = self.max_misfit + 3.0 * np.sqrt(var_y / self.steps)
             ok = consistent & (misfit <= allowed) & ~np.any(tri >= 0.999, axis=0)
@@ -185,6 +197,37 @@ class Triangular(AxisPatterns):
             out[axis] = (x.astype(np.float32), sigma.astype(np.float32))
         u, su = out["col"] or (None, None)
         v, sv = out["row"] or (None, None)
+        return assemble(mask, u, v, su, sv, white, black)
+
+    @property
+    def _sigma_scale(self) -> float:
+        """σ of the position (px) = pitch · σ_y / √(this): the ratio's sensitivity."""
+        return 4.0 * self.steps**2 if self.steps > 2 else 16.0
+
+    def _decode_compiled(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+        """:meth:`decode` by the compiled kernel, one pass per axis over the frames in their
+        own type (the NumPy path is its reference)."""
+        stack, scale = frame_stack(frames, self.frame_count)
+        white = np.multiply(stack[0], scale, dtype=np.float32)
+        black = np.multiply(stack[1], scale, dtype=np.float32)
+        lit_pixels(white, black, self.min_contrast)  # raises where nothing is lit
+        noise = noise_from_pairs(stack[2:], white, black, scale)
+        a, b = region_models(self.steps)
+        mask = np.ones(white.shape, bool)
+        out = {"col": (None, None), "row": (None, None)}
+        k = 2
+        for axis, size in self._axes():
+            code = PeriodCode(size, self.pitch)
+            x, sigma, flags = _kernel(
+                stack, scale, k, code.bits, self.steps, a, b, float(self.pitch), size,
+                0.25 + UNWRAP_TOLERANCE, self._sigma_scale, pattern_floor(self, size),
+                self.max_misfit, self.max_sigma, noise.a, noise.b,
+                np.float32(self.min_contrast),
+            )  # fmt: skip
+            k += 2 * code.bits + self.steps
+            mask &= flags != 0
+            out[axis] = (x, sigma)
+        (u, su), (v, sv) = out["col"], out["row"]
         return assemble(mask, u, v, su, sv, white, black)
 
     def emitted(self, size: int) -> np.ndarray:

@@ -9,18 +9,25 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..acquisition.capture_folder import Capture, CaptureError, read_capture
-from ..acquisition.simulated import simulate_capture
 from ..decode import CodecError, Correspondence, make_codec
 from ..decode.frames import FrameError
 from ..simulate.ground_truth import GroundTruth
-from ..simulate.renderer import RenderSettings
-from ..simulate.scene import Scene
 from ..triangulate.rangemap import RangeMap
 from ..triangulate.rig import Rig, RigFileError
 from .progress import progress_bar
 
 if TYPE_CHECKING:
     from ..decode import Codec
+    from ..simulate.renderer import RenderSettings
+    from ..simulate.scene import Scene
+
+
+def simulate_capture(*args, **kwargs) -> Path:
+    """:func:`slscan.acquisition.simulated.simulate_capture`, imported when first used (it
+    brings Mitsuba, SciPy and the renderer, which decoding and triangulating do not need)."""
+    from ..acquisition.simulated import simulate_capture as simulate
+
+    return simulate(*args, **kwargs)
 
 
 def simulate_views(

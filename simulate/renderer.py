@@ -16,6 +16,7 @@ Frames then pass through the projector response and the camera sensor model.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -30,6 +31,11 @@ from .mitsuba_scene import PROJECTOR_ID, pad_pattern, scene_dict, sensor_dict
 from .radiometry import ProjectorResponse, SensorModel
 from .scene import Scene, SceneError
 from .variant import mitsuba
+
+try:  # the compiled transport assembly (the same matrix, 20× faster); NumPy otherwise
+    from .transport_kernel import transport_csr as _transport_kernel
+except ImportError:  # pragma: no cover - depends on the environment
+    _transport_kernel = None
 
 Progress = Callable[[int, int], None]
 
@@ -177,12 +183,28 @@ class VirtualRig:
         centre = len(offsets) // 2
         z_min = np.full((H, W), np.inf)
         z_max = np.full((H, W), -np.inf)
+        compiled = _transport_kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA")
+        color = self.settings.sensor.color
+        if compiled:  # what the kernel needs of each pass: hit points and white radiance
+            positions = np.empty((len(offsets), H, W, 3), np.float32)
+            values = np.empty((len(offsets), H, W, 4 if color else 1), np.float32)
         for k, offset in enumerate(offsets):
             out = self._render(sensor_dict(self.mi, cam, offset), integrator)
             z = np.where(np.any(out[..., 3:6] != 0, axis=-1), out[..., 5], np.inf)
             np.minimum(z_min, z, out=z_min)
             np.maximum(z_max, z, out=z_max)
             weight = out[..., 0:3].mean(axis=-1).ravel()
+            if k == centre:
+                self._mitsuba_points = out[..., 3:6].copy()
+                self._ground_truth = self._make_ground_truth(out, weight > 0)
+            if compiled:
+                positions[k] = out[..., 3:6]
+                values[k, ..., 0] = weight.reshape(H, W)
+                if color:
+                    values[k, ..., 1:] = out[..., 0:3]
+                if progress is not None:
+                    progress(k + 1, len(offsets))
+                continue
             lit = np.flatnonzero(weight > 0)
             points = self._on_exact_rays(out[..., 3:6].reshape(-1, 3)[lit], lit, offset)
             uvw = points @ KR.T + Kt
@@ -194,9 +216,6 @@ class VirtualRig:
                 vals.append(weight[lit[pix]] * w / len(offsets))
                 if self.settings.sensor.color:
                     rgb_vals.append(rgb[lit[pix]] * (w / len(offsets))[:, None])
-            if k == centre:
-                self._mitsuba_points = out[..., 3:6].copy()
-                self._ground_truth = self._make_ground_truth(out, weight > 0)
             if progress is not None:
                 progress(k + 1, len(offsets))
         # Footprints whose samples lie more than MIXED_DEPTH_MM apart in depth (or partly miss)
@@ -205,6 +224,21 @@ class VirtualRig:
             spread = z_max - z_min
         self._ground_truth.mixed_mask = self._ground_truth.hit_mask & (spread > MIXED_DEPTH_MM)
         shape = (n_pix, Wp * Hp)
+        if compiled:
+            K = cam.K
+            indptr, indices, data = _transport_kernel(
+                positions, values, np.asarray(offsets, np.float64),
+                np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]), KR, Kt, Wp, Hp,
+                self.settings.projector_filter == "bilinear",
+            )  # fmt: skip
+            del positions, values
+            matrices = [
+                sp.csr_matrix((data[:, ch], indices, indptr), shape=shape)
+                for ch in range(data.shape[1])
+            ]
+            self._transport = matrices[0]
+            self._transport_rgb = matrices[1:] or None
+            return
         r, c = np.concatenate(rows), np.concatenate(cols)
         self._transport = sp.csr_matrix(
             (np.concatenate(vals), (r, c)), shape=shape, dtype=np.float32

@@ -90,3 +90,20 @@ def camera_rays(device: Device) -> np.ndarray:
     xy = pixels_to_normalized(pixel_grid(*device.size), device)
     d = np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+_RAY_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def cached_camera_rays(device: Device) -> np.ndarray:
+    """:func:`camera_rays`, kept for the last few devices (the iterative undistortion of a
+    lens costs far more than the triangulation itself). Read-only."""
+    key = (device.size, device.K.tobytes(), np.asarray(device.dist, np.float64).tobytes())
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        rays = camera_rays(device)
+        rays.setflags(write=False)
+        if len(_RAY_CACHE) >= 4:
+            _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
+        _RAY_CACHE[key] = rays
+    return rays

@@ -11,9 +11,19 @@ the continuity graph smaller than ``min_component`` pixels.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
+
+try:  # compiled grid kernels (the same results, one pass each); NumPy and SciPy otherwise
+    from . import grid_kernel as _kernels
+except ImportError:  # pragma: no cover - depends on the environment
+    _kernels = None
+
+
+def compiled() -> bool:
+    """Whether the compiled grid kernels run (Numba installed, SLSCAN_NO_NUMBA unset)."""
+    return _kernels is not None and not os.environ.get("SLSCAN_NO_NUMBA")
 
 
 def neighbours_close(
@@ -34,6 +44,9 @@ def continuity(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which horizontal (``H×(W-1)``) and vertical (``(H-1)×W``) neighbour pairs are both
     valid and within ``max_edge_ratio`` pixel footprints of each other."""
+    if compiled():
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        return _kernels.continuity(pts, np.ascontiguousarray(mask), float(fx), max_edge_ratio)
     right = neighbours_close(
         points,
         mask,
@@ -64,6 +77,8 @@ def flying_pixels(
     discontinuous from and no neighbour they are continuous with (``edges``: the
     :func:`continuity` of ``points`` and ``mask``, when already computed)."""
     right, down = edges if edges is not None else continuity(points, mask, fx, max_edge_ratio)
+    if compiled():
+        return _kernels.flying(np.ascontiguousarray(mask), right, down)
     flying = np.zeros(mask.shape, bool)
     for axis, cont in ((1, right), (0, down)):
         valid_pair = _pairs(mask, axis)
@@ -99,6 +114,12 @@ def small_components(
     :func:`flying_pixels`)."""
     H, W = mask.shape
     right, down = edges if edges is not None else continuity(points, mask, fx, max_edge_ratio)
+    if compiled():
+        sizes = _kernels.component_sizes(np.ascontiguousarray(mask), right, down)
+        return mask & (sizes < min_component)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     idx = np.arange(H * W).reshape(H, W)
     rows = np.concatenate([idx[:, :-1][right], idx[:-1][down]])
     cols = np.concatenate([idx[:, 1:][right], idx[1:][down]])

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..decode.correspondence import Correspondence
 from ..errors import SlscanError
+from . import outliers
 from .outliers import neighbours_close, reject_outliers
 from .ply import write_ply
 from .rig import Device, Rig
@@ -272,6 +273,10 @@ def grid_normals(
 ) -> np.ndarray:
     """Per-pixel normals from the cross product of central differences along x and y (one-sided
     at borders and discontinuities), oriented towards the camera; NaN where undefined."""
+    if outliers.compiled():
+        right, down = outliers.continuity(points, mask, fx, max_edge_ratio)
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        return outliers._kernels.normals(pts, np.ascontiguousarray(mask), right, down)
     P = np.nan_to_num(points)
 
     def tangent(axis: int) -> tuple[np.ndarray, np.ndarray]:

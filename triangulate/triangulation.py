@@ -18,11 +18,18 @@ Lens distortion of both devices is honoured (pixels are undistorted exactly, see
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from ..errors import SlscanError
-from .lens import camera_rays, pixels_to_normalized, project
+from .lens import cached_camera_rays, camera_rays, pixels_to_normalized, project
 from .rig import Rig
+
+try:  # the compiled triangulation (the same points, several times faster); NumPy otherwise
+    from .triangulation_kernel import optimal_points as _kernel
+except ImportError:  # pragma: no cover - depends on the environment
+    _kernel = None
 
 
 class TriangulationError(SlscanError):
@@ -119,6 +126,8 @@ def triangulate_optimal(
         points ``H×W×3`` (camera frame, mm, NaN where invalid) and the standard deviation of
         each point along its camera ray, ``H×W`` mm (NaN where invalid).
     """
+    if _kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA"):
+        return _optimal_compiled(rig, u, v, mask, sigma_u, sigma_v, iterations, sigma_floor)
     mask, d, target = _rays(rig, u, v, mask)
     s = np.einsum("ij,ij->i", _midpoints(rig, d, target), d)
 
@@ -150,6 +159,37 @@ def triangulate_optimal(
     sig_map = np.full(mask.shape, np.nan)
     sig_map[mask] = sigma
     return _scatter(s[:, None] * d, mask), sig_map
+
+
+def _optimal_compiled(
+    rig: Rig,
+    u: np.ndarray,
+    v: np.ndarray,
+    mask: np.ndarray,
+    sigma_u: np.ndarray | None,
+    sigma_v: np.ndarray | None,
+    iterations: int,
+    sigma_floor: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`triangulate_optimal` by the compiled kernel (the NumPy code is its reference)."""
+    valid = mask & np.isfinite(u) & np.isfinite(v)
+    _check(rig, u, valid)
+    proj = rig.projector
+    has_xy = proj.has_distortion
+    xy = np.zeros((1, 1, 2))
+    if has_xy:  # the iterative undistortion, for the valid pixels only
+        xy = np.zeros((*u.shape, 2))
+        uv = np.stack([u[valid], v[valid]], axis=-1).astype(np.float64)
+        xy[valid] = pixels_to_normalized(uv, proj)
+    has_sigma = sigma_u is not None and sigma_v is not None
+    dummy = np.zeros((1, 1), np.float32)
+    return _kernel(
+        cached_camera_rays(rig.camera), u, v, np.ascontiguousarray(valid),
+        sigma_u if has_sigma else dummy, sigma_v if has_sigma else dummy, has_sigma,
+        xy, has_xy, np.linalg.inv(proj.K), np.ascontiguousarray(rig.R, dtype=np.float64),
+        np.asarray(rig.t, np.float64), np.asarray(rig.projector_center, np.float64),
+        np.array([proj.fx, proj.fy], np.float64), iterations, float(sigma_floor),
+    )  # fmt: skip
 
 
 def ray_plane_sigma(

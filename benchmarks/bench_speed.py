@@ -1,0 +1,267 @@
+"""The scanner core's speed at 1280×1024 on this machine: each compiled (Numba) kernel against
+the NumPy code it replaced (kept as the tested reference, ``SLSCAN_NO_NUMBA=1``) in the same
+run, with 1 and 2 threads; whole commands as processes against a plain NumPy script doing the
+same I/O; peak resident memory of the decode and simulate commands.
+
+Captures are simulated (the bunny scene through the default rig, 1280×800 projector).
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numba
+import numpy as np
+from bench_decode import naive_gray
+from harness import Row, median_time
+from slscan.decode import GrayCode, PhaseShift
+from slscan.decode.triangular import Triangular
+from slscan.simulate import RenderSettings, VirtualRig, default_scene
+from slscan.triangulate import RangeMap, default_rig
+from slscan.triangulate.outliers import reject_outliers
+from slscan.triangulate.rangemap import grid_normals
+
+SLSCAN = [sys.executable, "-m", "slscan.pipeline.cli"]
+
+# The plain NumPy integer Gray decoder as a user would write it: read the PNGs, decode,
+# write an .npz (the same I/O as `slscan decode`).
+PLAIN_SCRIPT = """
+import sys, json, cv2, numpy as np
+from pathlib import Path
+folder, out = Path(sys.argv[1]), sys.argv[2]
+m = json.loads((folder / "capture.json").read_text())
+f = [cv2.imread(str(folder / e["file"]), cv2.IMREAD_UNCHANGED).astype(np.float32)
+     for e in m["frames"]]
+w, h = m["codec"]["params"]["width"], m["codec"]["params"]["height"]
+mask = f[0] - f[1] > 12
+out_maps, k = [], 2
+for size in (w, h):
+    bits = int(np.ceil(np.log2(size)))
+    code = np.zeros(f[0].shape, np.int64)
+    for b in range(bits - 1, -1, -1):
+        code |= (f[k] > f[k + 1]).astype(np.int64) << b
+        k += 2
+    value = code.copy()
+    for b in range(1, bits):
+        value ^= code >> b
+    out_maps.append(value.astype(np.float32))
+np.savez(out, u=out_maps[0], v=out_maps[1], mask=mask)
+"""
+
+
+@contextmanager
+def numpy_path():
+    """The NumPy reference code instead of the compiled kernels (the code before them)."""
+    os.environ["SLSCAN_NO_NUMBA"] = "1"
+    try:
+        yield
+    finally:
+        del os.environ["SLSCAN_NO_NUMBA"]
+
+
+@contextmanager
+def threads(n: int):
+    before = numba.get_num_threads()
+    numba.set_num_threads(n)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
+
+
+def _compare(group: str, name: str, fn, reps: int, note: str = "") -> list[Row]:
+    """Rows: compiled on 2 threads (the baseline), compiled on 1 thread, the NumPy path."""
+    base = f"{name}: compiled, 2 threads"
+    t2 = median_time(fn, reps)
+    with threads(1):
+        t1 = median_time(fn, reps)
+    with numpy_path():
+        tn = median_time(fn, max(2, reps // 2))
+    return [
+        Row(group, base, t2, reps, note=note),
+        Row(group, f"{name}: compiled, 1 thread", t1, reps, baseline=base),
+        Row(group, f"{name}: NumPy (before)", tn, max(2, reps // 2), baseline=base),
+    ]
+
+
+def _process(args: list[str], reps: int) -> tuple[float, float]:
+    """Median wall time of a command as a fresh process, and its peak resident memory (GB)."""
+    times, peak = [], 0.0
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        subprocess.run(args, check=True, capture_output=True)
+        times.append(time.perf_counter() - t0)
+        peak = max(peak, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1e6)
+    return sorted(times)[len(times) // 2], peak
+
+
+def _peak_of(args: list[str]) -> float:
+    """Peak resident memory (GB) of one run of a command, measured by /usr/bin/time-like
+    accounting of a child that runs it (RUSAGE_CHILDREN keeps the largest child so far)."""
+    code = (
+        "import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, "
+        "capture_output=True); print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
+    )
+    out = subprocess.run([sys.executable, "-c", code, *args], check=True, capture_output=True)
+    return int(out.stdout) / 1e6
+
+
+def run(quick: bool = False) -> list[Row]:
+    reps = 3 if quick else 7
+    rig = default_rig()
+    W, H = rig.projector.size
+    vr = VirtualRig(default_scene(), rig, RenderSettings())
+    rows: list[Row] = []
+
+    gray = GrayCode(W, H)
+    frames = vr.capture(gray.patterns())
+    stack = np.stack(frames)
+    group = "speed: Gray decode 1280×1024, 44 frames"
+    rows += _compare(
+        group, "sub-pixel (validity, σ, confidence)", lambda: gray.decode(frames), reps
+    )
+    rows += _compare(group, "integer", lambda: GrayCode(W, H, subpixel=False).decode(frames), reps)
+    base = "sub-pixel (validity, σ, confidence): compiled, 2 threads"
+    rows.append(
+        Row(
+            group,
+            "sub-pixel, frames given as one N×H×W stack",
+            median_time(lambda: gray.decode(stack), reps),
+            reps,
+            baseline=base,
+        )
+    )
+    rows.append(
+        Row(
+            group,
+            "plain NumPy integer decoder (no validity, sub-pixel, σ)",
+            median_time(lambda: naive_gray(frames, W, H), reps),
+            reps,
+            baseline=base,
+        )
+    )
+
+    phase = PhaseShift(W, H, steps=8)
+    phase_frames = vr.capture(phase.patterns())
+    rows += _compare(
+        "speed: phase N=8 + Gray, both axes",
+        "phase",
+        lambda: phase.decode(phase_frames),
+        reps,
+        note=f"{phase.frame_count} frames",
+    )
+    tri = Triangular(W, H, steps=6)
+    tri_frames = vr.capture(tri.patterns())
+    rows += _compare(
+        "speed: triangular N=6, both axes",
+        "triangular",
+        lambda: tri.decode(tri_frames),
+        reps,
+        note=f"{tri.frame_count} frames",
+    )
+
+    corr = gray.decode(frames)
+    group = "speed: triangulate 1280×1024"
+    rows += _compare(
+        group,
+        "reprojection-optimal with σ",
+        lambda: RangeMap.from_correspondence(rig, corr, reject=False),
+        reps,
+        note=f"{int(corr.mask.sum())} correspondences; includes normals",
+    )
+    rmap = RangeMap.from_correspondence(rig, corr)
+    fx = rig.camera.fx
+
+    def products() -> None:
+        keep = reject_outliers(rmap.points, rmap.mask, fx)
+        grid_normals(rmap.points, keep, fx)
+
+    rows += _compare(
+        group, "range-map products (flying pixels, components, normals)", products, reps
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        ply = Path(tmp) / "scan.ply"
+        t_ply = median_time(lambda: rmap.save_ply(ply), reps)
+        rows.append(
+            Row(group, f"binary PLY, {rmap.count} points with normals, colour, σ", t_ply, reps)
+        )
+        t_mesh = median_time(lambda: rmap.save_ply(ply, mesh=True), max(2, reps // 2))
+        rows.append(Row(group, "binary PLY with mesh faces", t_mesh, max(2, reps // 2)))
+
+    group = "speed: decode + triangulate (one scan)"
+
+    def scan() -> None:
+        RangeMap.from_correspondence(rig, gray.decode(frames))
+
+    rows += _compare(group, "Gray sub-pixel decode + triangulate + rejection", scan, reps)
+
+    group = "speed: simulated capture 1280×1024"
+
+    def precompute() -> None:
+        VirtualRig(default_scene(), rig, RenderSettings()).precompute()
+
+    t_pre = median_time(precompute, 1, warmup=0)
+    with numpy_path():
+        t_pre_np = median_time(precompute, 1, warmup=0)
+    rows += [
+        Row(group, "precompute (9 Mitsuba passes + transport assembly): compiled", t_pre, 1),
+        Row(
+            group,
+            "precompute: NumPy + SciPy assembly (before)",
+            t_pre_np,
+            1,
+            baseline="precompute (9 Mitsuba passes + transport assembly): compiled",
+        ),
+    ]
+    t_frame = median_time(lambda: vr.frame(frames[5], 5), 10)
+    rows.append(Row(group, "one frame: transport product + sensor noise", t_frame, 10))
+
+    group = "speed: whole commands (fresh processes)"
+    with tempfile.TemporaryDirectory() as tmp:
+        capture = Path(tmp) / "cap"
+        t_sim, _ = _process([*SLSCAN, "simulate", "--out", str(capture), "--codec", "gray"], 1)
+        sim_peak = _peak_of(
+            [*SLSCAN, "simulate", "--out", str(Path(tmp) / "cap2"), "--codec", "gray"]
+        )
+        out = Path(tmp) / "corr.npz"
+        t_dec, _ = _process([*SLSCAN, "decode", str(capture), "--out", str(out)], reps)
+        dec_peak = _peak_of([*SLSCAN, "decode", str(capture), "--out", str(out)])
+        script = Path(tmp) / "plain.py"
+        script.write_text(PLAIN_SCRIPT)
+        t_plain, _ = _process([sys.executable, str(script), str(capture), str(out)], reps)
+        plain_peak = _peak_of([sys.executable, str(script), str(capture), str(out)])
+    frames_gb = stack.nbytes / 1e9
+    base = "slscan decode (44-frame capture folder → .npz)"
+    rows += [
+        Row(
+            group,
+            "slscan simulate --codec gray (44 frames, direct light)",
+            t_sim,
+            1,
+            note=f"peak memory {sim_peak:.2f} GB",
+        ),
+        Row(
+            group,
+            base,
+            t_dec,
+            reps,
+            note=f"peak memory {dec_peak:.2f} GB = {dec_peak / frames_gb:.1f}× the frames "
+            f"({frames_gb * 1000:.0f} MB as uint8); includes the frame-order check",
+        ),
+        Row(
+            group,
+            "plain NumPy integer Gray script, same PNGs and .npz",
+            t_plain,
+            reps,
+            baseline=base,
+            note=f"peak memory {plain_peak:.2f} GB",
+        ),
+    ]
+    return rows

@@ -1,0 +1,33 @@
+"""Compiled (Numba) end of a decode (:func:`slscan.decode.correspondence.assemble`): NaN
+outside the mask and the confidence from σ in one parallel pass instead of six full-size
+temporaries. Import fails cleanly where Numba is missing; the NumPy version is then used."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def finish(mask, u, v, sigma_u, sigma_v, sigma_ref):  # pragma: no cover - compiled
+    """In place: ``u``, ``v``, ``sigma_u``, ``sigma_v`` (H×W float32) NaN where ``mask`` is
+    off; returns the confidence ``sigma_ref / (sigma_ref + σ)`` with σ the larger finite σ
+    of the two axes (0 where neither is finite)."""
+    H, W = mask.shape
+    conf = np.empty((H, W), np.float32)
+    nan = np.float32(np.nan)
+    ref = np.float32(sigma_ref)
+    for y in prange(H):
+        for x in range(W):
+            if not mask[y, x]:
+                u[y, x] = nan
+                v[y, x] = nan
+                sigma_u[y, x] = nan
+                sigma_v[y, x] = nan
+                conf[y, x] = 0.0
+                continue
+            su = sigma_u[y, x]
+            sv = sigma_v[y, x]
+            s = su if np.isnan(sv) else (sv if np.isnan(su) else max(su, sv))
+            conf[y, x] = 0.0 if np.isnan(s) else ref / (ref + s)
+    return conf

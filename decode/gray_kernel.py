@@ -1,0 +1,210 @@
+"""Compiled (Numba) kernels of the Gray-code decoder (:mod:`slscan.decode.gray`): the same
+arithmetic as its NumPy path, fused into one pass over the frame stack per axis, reading the
+frames in their own type (uint8/uint16/float32) instead of a float32 copy and a dozen
+full-size temporaries. Rows run in parallel. Import fails cleanly where Numba is missing;
+the NumPy path is then used (``SLSCAN_NO_NUMBA=1`` forces it; the tests hold both equal).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+VALID = np.uint8(1)
+ON_EDGE = np.uint8(2)
+
+
+@njit(inline="always")
+def _gray_decode(code, bits):  # pragma: no cover - compiled
+    value = code
+    shift = 1
+    while shift < bits:
+        value ^= value >> shift
+        shift <<= 1
+    return value
+
+
+@njit(inline="always")
+def _popcount(x):  # pragma: no cover - compiled
+    n = 0
+    while x:
+        x &= x - 1
+        n += 1
+    return n
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def axis_codes(
+    stack, scale, first, bits, size, min_contrast, edge_margin, base, base_margin, robust
+):  # pragma: no cover - compiled
+    """One encoded axis: bits ``first, first + 2, …`` (pattern, inverse; most significant
+    first) of ``stack`` (N×H×W, values × ``scale`` in [0, 1]).
+
+    Returns the decoded projector coordinate (H×W int32) and flags (uint8): VALID where the
+    pixel is lit (white − black ≥ ``min_contrast``), its code is below ``size`` and (with
+    ``robust``) at most one bit is partial, the one Gray code flips towards a neighbouring
+    value; ON_EDGE where the XOR base plane (``base`` ≥ 0) keeps less than ``base_margin`` of
+    the contrast."""
+    _, H, W = stack.shape
+    value = np.empty((H, W), np.int32)
+    flags = np.zeros((H, W), np.uint8)
+    full = (1 << bits) - 1
+    others = full & ~(1 << base) if base >= 0 else 0
+    base_plane = bits - 1 - base
+    for y in prange(H):
+        # Bit planes outer, pixels inner: the inner loops vectorise.
+        contrast = np.empty(W, np.float32)
+        threshold = np.empty(W, np.float32)
+        code = np.zeros(W, np.int32)
+        partial_bit = np.zeros(W, np.int32)
+        base_diff = np.zeros(W, np.float32)
+        for x in range(W):
+            c = np.float32(stack[0, y, x]) * scale - np.float32(stack[1, y, x]) * scale
+            contrast[x] = c
+            threshold[x] = edge_margin * c
+        for i in range(bits):
+            p = stack[first + 2 * i, y]
+            q = stack[first + 2 * i + 1, y]
+            for x in range(W):
+                d = np.float32(p[x]) * scale - np.float32(q[x]) * scale
+                code[x] = (code[x] << 1) | np.int32(d > 0)
+                partial_bit[x] = (partial_bit[x] << 1) | np.int32(abs(d) < threshold[x])
+            if i == base_plane:
+                for x in range(W):
+                    base_diff[x] = np.float32(p[x]) * scale - np.float32(q[x]) * scale
+        for x in range(W):
+            c = contrast[x]
+            lit = c >= min_contrast
+            cx = code[x]
+            pb = partial_bit[x]
+            partial = _popcount(pb)
+            flag = np.uint8(0)
+            if base >= 0:
+                cx ^= ((cx >> base) & 1) * others
+                inv = np.float32(1.0) / c if lit else np.float32(0.0)
+                if abs(base_diff[x]) * inv < base_margin:
+                    flag |= ON_EDGE
+                if (pb >> base) & 1:
+                    pb = 1 << base
+                    partial = 1
+            v = _gray_decode(cx, bits)
+            to_next = ((v + 1) ^ ((v + 1) >> 1)) ^ cx
+            to_prev = ((v - 1) ^ ((v - 1) >> 1)) ^ cx if v > 0 else 0
+            edge_ok = partial == 0 or (partial == 1 and (pb == to_next or pb == to_prev))
+            if lit and (edge_ok or not robust) and v < size:
+                flag |= VALID
+            value[y, x] = v
+            flags[y, x] = flag
+    return value, flags
+
+
+@njit(inline="always")
+def _index(line, i, along_rows):  # pragma: no cover - compiled
+    return (line, i) if along_rows else (i, line)
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def refine_lines(
+    value, mask, stack, scale, first, bits, noise_a, noise_b, max_span, along_rows
+):  # pragma: no cover - compiled
+    """Sub-pixel refinement of one axis, as :func:`slscan.decode.subpixel.refine_rows` but
+    reading each bit's pattern − inverse difference from ``stack`` (bit planes at ``first,
+    first + 2, …``) and the noise variance of a difference, 2σ²(level), from the white and
+    black frames (σ² = ``noise_a + noise_b·level``). Along camera rows (``along_rows``, for
+    projector columns) or along camera columns; lines run in parallel.
+
+    Returns refined coordinate (float32), refined mask and σ (float32 projector px)."""
+    H, W = value.shape
+    n_lines = H if along_rows else W
+    length = W if along_rows else H
+    # Camera columns go in blocks of adjacent columns, row by row inside a block, so that the
+    # reads stay along image rows in memory; results gather in per-line buffers first.
+    group = 1 if along_rows else 16
+    refined = np.empty((H, W), np.float32)
+    ok = np.empty((H, W), np.bool_)
+    sigma = np.empty((H, W), np.float32)
+    fallback = np.float32(np.sqrt(1.0 / 12.0))
+    a32 = np.float32(noise_a)
+    b32 = np.float32(noise_b)
+    half = np.float32(0.5)
+    n_blocks = (n_lines + group - 1) // group
+    for block in prange(n_blocks):
+        l0 = np.int64(block) * group  # prange's index is unsigned: mixed with i it is a float
+        g_n = min(group, n_lines - l0)
+        pos = np.empty((group, length), np.float64)
+        bound = np.empty((group, length), np.float64)
+        sig = np.empty((group, length), np.float64)
+        idx = np.empty((group, length), np.int64)
+        count = np.zeros(group, np.int64)
+        out_value = np.empty((group, length), np.float32)
+        out_sigma = np.empty((group, length), np.float32)
+        out_ok = np.zeros((group, length), np.bool_)
+        for i in range(length - 1):
+            for g in range(g_n):
+                y0, x0 = _index(l0 + g, i, along_rows)
+                y1, x1 = _index(l0 + g, i + 1, along_rows)
+                if not (mask[y0, x0] and mask[y1, x1]):
+                    continue
+                a = value[y0, x0]
+                b = value[y1, x1]
+                if abs(a - b) != 1:
+                    continue
+                hi = max(a, b)
+                t = 0
+                while ((hi >> t) & 1) == 0 and t < bits:
+                    t += 1
+                plane = first + 2 * (bits - 1 - t)
+                d0 = np.float32(stack[plane, y0, x0]) * scale - (
+                    np.float32(stack[plane + 1, y0, x0]) * scale
+                )
+                d1 = np.float32(stack[plane, y1, x1]) * scale - (
+                    np.float32(stack[plane + 1, y1, x1]) * scale
+                )
+                if d0 * d1 >= 0:
+                    continue
+                level0 = half * (
+                    np.float32(stack[0, y0, x0]) * scale + np.float32(stack[1, y0, x0]) * scale
+                )
+                level1 = half * (
+                    np.float32(stack[0, y1, x1]) * scale + np.float32(stack[1, y1, x1]) * scale
+                )
+                var0 = np.float32(2.0) * (a32 + b32 * max(level0, np.float32(0.0)))
+                var1 = np.float32(2.0) * (a32 + b32 * max(level1, np.float32(0.0)))
+                f = d0 / (d0 - d1)
+                n = count[g]
+                pos[g, n] = i + f
+                bound[g, n] = hi - 0.5
+                step = abs(d0 - d1)
+                # The edge's variance: one square root per pixel later, not one per edge too.
+                sig[g, n] = (var0 * (1 - f) ** 2 + var1 * f * f) / (step * step)
+                idx[g, n] = i
+                count[g] = n + 1
+        for g in range(g_n):
+            for i in range(length):
+                y, x = _index(l0 + g, i, along_rows)
+                out_value[g, i] = value[y, x]
+                out_sigma[g, i] = fallback
+            for k in range(count[g] - 1):
+                xl, xr = pos[g, k], pos[g, k + 1]
+                bl, br = bound[g, k], bound[g, k + 1]
+                span = xr - xl
+                if abs(br - bl) != 1 or span <= 0 or span > max_span:
+                    continue
+                low = min(bl, br) + 0.5
+                inv_span = 1.0 / span
+                for i in range(idx[g, k] + 1, idx[g, k + 1] + 1):
+                    y, x = _index(l0 + g, i, along_rows)
+                    if not mask[y, x] or value[y, x] != low:
+                        continue
+                    w = (i - xl) * inv_span
+                    out_value[g, i] = bl + w * (br - bl)
+                    var = (1 - w) * (1 - w) * sig[g, k] + w * w * sig[g, k + 1]
+                    out_sigma[g, i] = np.sqrt(var) * inv_span
+                    out_ok[g, i] = True
+        for i in range(length):
+            for g in range(g_n):
+                y, x = _index(l0 + g, i, along_rows)
+                refined[y, x] = out_value[g, i]
+                sigma[y, x] = out_sigma[g, i]
+                ok[y, x] = out_ok[g, i]
+    return refined, ok, sigma

@@ -1,0 +1,99 @@
+"""Compiled (Numba) kernel of the phase-shift decoder with Gray-code unwrapping
+(:meth:`slscan.decode.phase_shift.PhaseShift.decode`): the Gray code of half periods, the
+least-squares phase of the N shifted frames, temporal unwrapping, the predicted σ and the
+validity of one axis in one pass over the frame stack, read in its own type; rows run in
+parallel. The same arithmetic as the NumPy path (which the tests hold it equal to) up to
+float rounding. Import fails cleanly where Numba is missing; the NumPy path is then used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+MODULATED = np.uint8(1)
+VALID = np.uint8(2)
+TWO_PI = 2.0 * np.pi
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def gray_unwrapped_axis(
+    stack, scale, first, bits, steps, period, size, max_offset, min_modulation, max_sigma,
+    noise_a, noise_b,
+):  # fmt: skip
+    """One axis: Gray bits at frames ``first, first + 2, …`` (pattern, inverse), then
+    ``steps`` phase frames. Returns the projector coordinate ``x`` and its σ (H×W float32,
+    projector px) and flags: MODULATED where the fringe amplitude reaches ``min_modulation``
+    with no frame saturated, VALID where also the unwrapping is consistent (the unwrapped
+    position within ``max_offset`` periods of the middle of its half-period stripe), ``x``
+    lies on the projector and σ ≤ ``max_sigma``."""
+    _, H, W = stack.shape
+    x_out = np.empty((H, W), np.float32)
+    sigma_out = np.empty((H, W), np.float32)
+    flags = np.zeros((H, W), np.uint8)
+    delta = TWO_PI * np.arange(steps) / steps
+    sin_d = np.sin(delta).astype(np.float32)
+    cos_d = np.cos(delta).astype(np.float32)
+    sin2_d = np.sin(2 * delta).astype(np.float32)
+    cos2_d = np.cos(2 * delta).astype(np.float32)
+    inv_n = np.float32(1.0 / steps)
+    phase0 = first + 2 * bits
+    saturation = np.float32(0.999)
+    for y in prange(H):
+        code = np.zeros(W, np.int64)
+        s = np.zeros(W, np.float32)
+        c = np.zeros(W, np.float32)
+        s2 = np.zeros(W, np.float32)
+        c2 = np.zeros(W, np.float32)
+        offset = np.zeros(W, np.float32)
+        peak = np.zeros(W, np.float32)
+        for i in range(bits):  # frames outer, pixels inner: the inner loops vectorise
+            p = stack[first + 2 * i, y]
+            q = stack[first + 2 * i + 1, y]
+            for x in range(W):
+                d = np.float32(p[x]) * scale - np.float32(q[x]) * scale
+                code[x] = (code[x] << 1) | np.int64(d > 0)
+        for k in range(steps):
+            f = stack[phase0 + k, y]
+            for x in range(W):
+                value = np.float32(f[x]) * scale
+                s[x] += sin_d[k] * value
+                c[x] += cos_d[k] * value
+                s2[x] += sin2_d[k] * value
+                c2[x] += cos2_d[k] * value
+                offset[x] += inv_n * value
+                peak[x] = max(peak[x], value)
+        for x in range(W):
+            half = code[x]
+            shift = 1
+            while shift < bits:
+                half ^= half >> shift
+                shift <<= 1
+            phase = np.float32(np.arctan2(s[x], c[x]))
+            if phase < 0:
+                phase = np.float32(phase + np.float32(TWO_PI))
+            if phase >= np.float32(TWO_PI):
+                phase = np.float32(0.0)
+            modulation = np.float32((2.0 / steps) * np.hypot(s[x], c[x]))
+            weighted = 0.5 * (
+                steps * offset[x] - (np.cos(2 * phase) * c2[x] + np.sin(2 * phase) * s2[x])
+            )
+            # Temporal unwrapping with the complementary half-period rule.
+            frac = phase / np.float32(TWO_PI)
+            k1 = half >> 1
+            k2 = (half + 1) >> 1
+            k = k2 if frac < 0.25 else (k2 - 1 if frac >= 0.75 else k1)
+            pos = (k + np.float64(frac)) * period
+            centre = (half + 0.5) * period / 2
+            consistent = abs(pos - centre) <= max_offset * period
+            xp = pos - 0.5
+            acc = noise_a * steps / 2 + noise_b * max(np.float32(weighted), np.float32(0.0))
+            sigma = np.sqrt(acc) * (2.0 / steps) / modulation * (period / TWO_PI)
+            modulated = modulation >= min_modulation and peak[x] < saturation
+            flag = MODULATED if modulated else np.uint8(0)
+            if modulated and consistent and -0.5 < xp < size - 0.5 and sigma <= max_sigma:
+                flag |= VALID
+            x_out[y, x] = xp
+            sigma_out[y, x] = sigma
+            flags[y, x] = flag
+    return x_out, sigma_out, flags

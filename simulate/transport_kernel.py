@@ -1,0 +1,130 @@
+"""Compiled (Numba) assembly of the direct light-transport matrix
+(:meth:`slscan.simulate.renderer.VirtualRig._precompute`): for every camera pixel, its
+sub-sample hit points put on the exact float64 camera rays, projected into the projector,
+split over the texels of the lookup (nearest, or bilinear with weights normalised over the
+texels inside the image), duplicates summed and the row written in CSR order. Replaces the
+NumPy gathers and SciPy's COO → CSR conversion of 36 entries per pixel (20 s of a 27 s
+precompute at 1280×1024), with the same matrix up to float rounding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+MAX_ENTRIES = 64  # per camera pixel: up to 4 texels for each of up to 16 samples, unmerged
+
+
+@njit(inline="always")
+def _pixel_entries(
+    positions, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val
+):  # pragma: no cover - compiled
+    """The merged (texel, value per channel) entries of camera pixel (y, x), sorted by texel;
+    returns their count."""
+    n_samples = positions.shape[0]
+    channels = val.shape[1]
+    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+    n = 0
+    for k in range(n_samples):
+        if not values[k, y, x, 0] > 0:
+            continue
+        # The exact ray of the sub-pixel; Mitsuba's float32 hit distance along it.
+        dx = (x + offsets[k, 0] - cx) / fx
+        dy = (y + offsets[k, 1] - cy) / fy
+        norm = np.sqrt(dx * dx + dy * dy + 1.0)
+        dx, dy, dz = dx / norm, dy / norm, 1.0 / norm
+        t = (
+            np.float64(positions[k, y, x, 0]) * dx
+            + np.float64(positions[k, y, x, 1]) * dy
+            + np.float64(positions[k, y, x, 2]) * dz
+        )
+        px, py, pz = t * dx, t * dy, t * dz
+        uw = KR[0, 0] * px + KR[0, 1] * py + KR[0, 2] * pz + Kt[0]
+        vw = KR[1, 0] * px + KR[1, 1] * py + KR[1, 2] * pz + Kt[1]
+        ww = KR[2, 0] * px + KR[2, 1] * py + KR[2, 2] * pz + Kt[2]
+        u, v = uw / ww, vw / ww
+        if bilinear:
+            c0, r0 = np.floor(u), np.floor(v)
+            fu, fv = u - c0, v - r0
+            total = 0.0
+            for corner in range(4):
+                dc, dr = corner % 2, corner // 2
+                cw = (fu if dc else 1 - fu) * (fv if dr else 1 - fv)
+                if 0 <= c0 + dc < Wp and 0 <= r0 + dr < Hp:
+                    total += cw
+            for corner in range(4):
+                dc, dr = corner % 2, corner // 2
+                cw = (fu if dc else 1 - fu) * (fv if dr else 1 - fv)
+                if cw > 0 and 0 <= c0 + dc < Wp and 0 <= r0 + dr < Hp:
+                    texel = np.int64((r0 + dr) * Wp + (c0 + dc))
+                    n = _add(tex, val, n, texel, values, k, y, x, cw / total)
+        else:
+            col, row = np.floor(u + 0.5), np.floor(v + 0.5)
+            if 0 <= col < Wp and 0 <= row < Hp:
+                n = _add(tex, val, n, np.int64(row * Wp + col), values, k, y, x, 1.0)
+    # Insertion sort by texel (a handful of entries).
+    for i in range(1, n):
+        j = i
+        while j > 0 and tex[j - 1] > tex[j]:
+            tex[j - 1], tex[j] = tex[j], tex[j - 1]
+            for c in range(channels):
+                val[j - 1, c], val[j, c] = val[j, c], val[j - 1, c]
+            j -= 1
+    return n
+
+
+@njit(inline="always")
+def _add(tex, val, n, texel, values, k, y, x, share):  # pragma: no cover - compiled
+    """Add sample ``k``'s light on ``texel`` (its values × ``share`` / samples) to the
+    entries, merging with an existing entry of the same texel."""
+    scale = share / values.shape[0]
+    channels = val.shape[1]
+    for i in range(n):
+        if tex[i] == texel:
+            for c in range(channels):
+                val[i, c] += np.float64(values[k, y, x, c]) * scale
+            return n
+    if n >= tex.shape[0]:
+        return n  # never at the default settings: MAX_ENTRIES covers 16 samples × 4 texels
+    tex[n] = texel
+    for c in range(channels):
+        val[n, c] = np.float64(values[k, y, x, c]) * scale
+    return n + 1
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def transport_csr(
+    positions, values, offsets, cam, KR, Kt, Wp, Hp, bilinear
+):  # pragma: no cover - compiled
+    """CSR arrays (indptr int64, indices int32, data nnz×C float32) of the transport matrix
+    from ``positions`` (S×H×W×3 float32 Mitsuba hit points per sub-sample), ``values``
+    (S×H×W×C float32 white-light radiance: the grey weight, 0 where the sample is unlit,
+    then for a colour camera its three channels), ``offsets`` (S×2 sub-pixel offsets), the
+    camera's (fx, fy, cx, cy) and the projection ``[u·w, v·w, w] = KR·X + Kt`` into the
+    ``Wp×Hp`` projector."""
+    _, H, W, channels = values.shape
+    counts = np.zeros(H * W + 1, np.int64)
+    for y in prange(H):
+        tex = np.empty(MAX_ENTRIES, np.int64)
+        val = np.empty((MAX_ENTRIES, channels), np.float64)
+        for x in range(W):
+            counts[y * W + x + 1] = _pixel_entries(
+                positions, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val,
+            )  # fmt: skip
+    indptr = np.cumsum(counts)
+    nnz = indptr[-1]
+    indices = np.empty(nnz, np.int32)
+    data = np.empty((nnz, channels), np.float32)
+    for y in prange(H):
+        tex = np.empty(MAX_ENTRIES, np.int64)
+        val = np.empty((MAX_ENTRIES, channels), np.float64)
+        for x in range(W):
+            n = _pixel_entries(
+                positions, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val,
+            )  # fmt: skip
+            start = indptr[y * W + x]
+            for i in range(n):
+                indices[start + i] = tex[i]
+                for c in range(channels):
+                    data[start + i, c] = val[i, c]
+    return indptr, indices, data

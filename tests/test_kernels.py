@@ -1,0 +1,197 @@
+"""The compiled (Numba) kernels against the NumPy code they replace, on the same simulated
+captures: masks identical, coordinates and σ equal up to float rounding. The NumPy path runs
+with ``SLSCAN_NO_NUMBA=1`` (and where Numba is missing)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import roi_rig
+from slscan.decode import GrayCode, PhaseShift
+from slscan.decode.triangular import Triangular
+from slscan.simulate import RenderSettings, SensorModel, VirtualRig, sphere_scene
+from slscan.triangulate import triangulation
+
+pytest.importorskip("numba")
+
+
+@pytest.fixture(scope="module")
+def sphere_rig():
+    rig = roi_rig(240, 200)
+    return rig, VirtualRig(sphere_scene(), rig, RenderSettings())
+
+
+def _both(codec, frames, monkeypatch):
+    fast = codec.decode(frames)
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    slow = codec.decode(frames)
+    monkeypatch.delenv("SLSCAN_NO_NUMBA")
+    return fast, slow
+
+
+def _assert_same(fast, slow, atol: float, sigma_rtol: float = 1e-5) -> None:
+    assert np.array_equal(fast.mask, slow.mask)
+    assert fast.mask.mean() > 0.3  # a real decode, not two empty ones
+    m = fast.mask
+    for name in ("u", "v"):
+        a, b = getattr(fast, name), getattr(slow, name)
+        assert np.array_equal(np.isnan(a), np.isnan(b))
+        np.testing.assert_allclose(a[m], b[m], atol=atol)
+    for name in ("sigma_u", "sigma_v"):
+        a, b = getattr(fast, name), getattr(slow, name)
+        assert np.array_equal(np.isnan(a), np.isnan(b))
+        np.testing.assert_allclose(a[m], b[m], rtol=sigma_rtol)
+    np.testing.assert_allclose(fast.confidence, slow.confidence, atol=10 * sigma_rtol)
+    np.testing.assert_array_equal(fast.white, slow.white)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"subpixel": False},
+        {"code": "xor04"},
+        {"code": "xor02"},
+        {"axes": "rows"},
+        {"robust": False},
+    ],
+    ids=["gray", "integer", "xor04", "xor02", "rows", "plain"],
+)
+def test_gray_kernels_match_numpy(sphere_rig, options, monkeypatch):
+    rig, vr = sphere_rig
+    codec = GrayCode(*rig.projector.size, **options)
+    fast, slow = _both(codec, vr.capture(codec.patterns()), monkeypatch)
+    # The NumPy refinement keeps edge positions in float32 (1e-4 px at x ≈ 1000).
+    _assert_same(fast, slow, atol=2e-4, sigma_rtol=1e-4)
+
+
+def test_gray_kernel_reads_uint16_and_stacks(sphere_rig):
+    """16-bit frames and a ready N×H×W stack decode as the 8-bit list does (same scale)."""
+    rig, vr = sphere_rig
+    codec = GrayCode(*rig.projector.size)
+    frames = vr.capture(codec.patterns())
+    ref = codec.decode(frames)
+    stacked = codec.decode(np.stack(frames))
+    wide = codec.decode([f.astype(np.uint16) * 257 for f in frames])
+    for other in (stacked, wide):
+        assert np.array_equal(other.mask, ref.mask)
+        np.testing.assert_allclose(other.u[ref.mask], ref.u[ref.mask], atol=1e-4)
+
+
+@pytest.mark.parametrize("steps", [3, 8])
+def test_phase_kernel_matches_numpy(sphere_rig, steps, monkeypatch):
+    rig, vr = sphere_rig
+    codec = PhaseShift(*rig.projector.size, steps=steps, gamma=2.2)
+    fast, slow = _both(codec, vr.capture(codec.patterns()), monkeypatch)
+    _assert_same(fast, slow, atol=2e-4)
+
+
+@pytest.mark.parametrize("steps", [2, 3, 4, 6])
+def test_triangular_kernel_matches_numpy(sphere_rig, steps, monkeypatch):
+    rig, vr = sphere_rig
+    codec = Triangular(*rig.projector.size, steps=steps, gamma=2.2)
+    fast, slow = _both(codec, vr.capture(codec.patterns()), monkeypatch)
+    _assert_same(fast, slow, atol=1e-5)
+
+
+@pytest.mark.parametrize("distortion", [False, True], ids=["pinhole", "distorted"])
+@pytest.mark.parametrize("with_sigma", [True, False], ids=["sigma", "no-sigma"])
+def test_triangulation_kernel_matches_numpy(distortion, with_sigma, monkeypatch):
+    from dataclasses import replace
+
+    from slscan.triangulate import default_rig
+    from slscan.triangulate.lens import project
+
+    rig = default_rig()
+    if distortion:
+        dist = np.array([-0.08, 0.05, 0.001, -0.0005, 0.0])
+        rig = replace(
+            rig,
+            camera=replace(rig.camera, dist=dist),
+            projector=replace(rig.projector, dist=0.5 * dist),
+        )
+    rig = rig.with_camera(rig.camera.scaled(0.25))
+    H, W = rig.camera.height, rig.camera.width
+    rng = np.random.default_rng(1)
+    from slscan.triangulate.lens import camera_rays
+
+    truth = camera_rays(rig.camera) * rng.uniform(400, 600, (H, W, 1))
+    uv = project(truth @ rig.R.T + rig.t, rig.projector)
+    u = (uv[..., 0] + rng.normal(0, 0.05, (H, W))).astype(np.float32)
+    v = (uv[..., 1] + rng.normal(0, 0.5, (H, W))).astype(np.float32)
+    u[:5, :5] = np.nan
+    mask = rng.random((H, W)) > 0.1
+    sigmas = (np.full((H, W), 0.05, np.float32), np.full((H, W), 0.5, np.float32))
+    args = sigmas if with_sigma else (None, None)
+    fast = triangulation.triangulate_optimal(rig, u, v, mask, *args)
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    slow = triangulation.triangulate_optimal(rig, u, v, mask, *args)
+    for a, b in zip(fast, slow, strict=True):
+        assert np.array_equal(np.isnan(a), np.isnan(b))
+        np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], rtol=1e-10)
+    assert np.isfinite(fast[1]).mean() > 0.8
+    err = np.linalg.norm(fast[0] - truth, axis=-1)
+    assert np.nanmedian(err) < 0.1  # mm: the points are right, not only equal
+
+
+def test_range_map_kernels_match_numpy(monkeypatch):
+    """Continuity, flying pixels, small components and normals on a surface with a step
+    (flying pixels along it), scattered holes and isolated specks."""
+    from conftest import small_rig
+    from slscan.triangulate import outliers
+    from slscan.triangulate.lens import camera_rays
+    from slscan.triangulate.rangemap import grid_normals
+
+    rig = small_rig(0.25)
+    H, W = rig.camera.height, rig.camera.width
+    rng = np.random.default_rng(3)
+    xx = np.mgrid[:H, :W][1]
+    depth = 500 + 20 * np.sin(xx / 15.0) + np.where(xx > W // 2, 200.0, 0.0)
+    depth[:, W // 2] = 600  # a column of mixed pixels between the two levels
+    points = camera_rays(rig.camera) * depth[..., None]
+    mask = rng.random((H, W)) > 0.05
+    mask[10:13, 10:13] = True
+    mask[9, 9:14] = mask[13, 9:14] = mask[9:14, 9] = mask[9:14, 13] = False  # a 3×3 speck
+    points[~mask] = np.nan
+    fx = rig.camera.fx
+    fast = (
+        outliers.reject_outliers(points, mask, fx, 8.0, 20),
+        grid_normals(points, mask, fx, 8.0),
+    )
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    slow = (
+        outliers.reject_outliers(points, mask, fx, 8.0, 20),
+        grid_normals(points, mask, fx, 8.0),
+    )
+    assert np.array_equal(fast[0], slow[0])
+    assert not fast[0][11, 11] and not fast[0][:, W // 2].any()  # speck and step rejected
+    assert fast[0].sum() > 0.8 * mask.sum()
+    assert np.array_equal(np.isnan(fast[1]), np.isnan(slow[1]))
+    np.testing.assert_allclose(fast[1][np.isfinite(fast[1])], slow[1][np.isfinite(slow[1])])
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        RenderSettings(),
+        RenderSettings(projector_filter="nearest"),
+        RenderSettings(sensor=SensorModel(color=True)),
+    ],
+    ids=["bilinear", "nearest", "colour"],
+)
+def test_transport_kernel_matches_numpy(settings, monkeypatch):
+    """The light-transport matrix assembled by the kernel equals the NumPy/SciPy one."""
+    rig = roi_rig(160, 120)
+    fast = VirtualRig(sphere_scene(), rig, settings)
+    fast.precompute()
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    slow = VirtualRig(sphere_scene(), rig, settings)
+    slow.precompute()
+    pairs = [(fast._transport, slow._transport)]
+    if settings.sensor.color:
+        pairs += list(zip(fast._transport_rgb, slow._transport_rgb, strict=True))
+    for a, b in pairs:
+        assert a.shape == b.shape and a.nnz == b.nnz > 0
+        diff = abs(a - b).max()
+        assert diff <= 1e-6 * abs(b).max()
+    assert np.array_equal(fast.ground_truth().mixed_mask, slow.ground_truth().mixed_mask)

@@ -1,0 +1,160 @@
+"""Compiled (Numba) kernels of the range-map products on the pixel grid: neighbour
+continuity (:func:`slscan.triangulate.outliers.continuity`), flying pixels, the sizes of
+continuity components (union–find instead of a sparse graph of every pixel) and normals
+(:func:`slscan.triangulate.rangemap.grid_normals`). The same tests and arithmetic as the NumPy
+versions, which the tests hold them equal to. Import fails cleanly where Numba is missing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(inline="always")
+def _close(points, mask, y0, x0, y1, x1, fx, ratio):  # pragma: no cover - compiled
+    if not (mask[y0, x0] and mask[y1, x1]):
+        return False
+    dx = points[y0, x0, 0] - points[y1, x1, 0]
+    dy = points[y0, x0, 1] - points[y1, x1, 1]
+    dz = points[y0, x0, 2] - points[y1, x1, 2]
+    dist = np.sqrt(
+        (dx if np.isfinite(dx) else 0.0) ** 2
+        + (dy if np.isfinite(dy) else 0.0) ** 2
+        + (dz if np.isfinite(dz) else 0.0) ** 2
+    )
+    z = min(points[y0, x0, 2], points[y1, x1, 2])
+    z = z if np.isfinite(z) else 0.0
+    return dist <= ratio * z / fx
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def continuity(points, mask, fx, ratio):  # pragma: no cover - compiled
+    """Horizontal (H×(W−1)) and vertical ((H−1)×W) neighbour pairs both valid and closer
+    than ``ratio`` pixel footprints (z / fx mm)."""
+    H, W = mask.shape
+    right = np.zeros((H, W - 1), np.bool_)
+    down = np.zeros((max(H - 1, 0), W), np.bool_)
+    for y in prange(H):
+        for x in range(W - 1):
+            right[y, x] = _close(points, mask, y, x, y, x + 1, fx, ratio)
+        if y < H - 1:
+            for x in range(W):
+                down[y, x] = _close(points, mask, y, x, y + 1, x, fx, ratio)
+    return right, down
+
+
+@njit(parallel=True, cache=True)
+def flying(mask, right, down):  # pragma: no cover - compiled
+    """Valid pixels that along x or along y have a valid neighbour they are discontinuous
+    from and no neighbour they are continuous with."""
+    H, W = mask.shape
+    out = np.zeros((H, W), np.bool_)
+    for y in prange(H):
+        for x in range(W):
+            if not mask[y, x]:
+                continue
+            for axis in range(2):
+                n_cont = 0
+                n_disc = 0
+                if axis == 1:
+                    if x > 0 and mask[y, x - 1]:
+                        n_cont += right[y, x - 1]
+                        n_disc += not right[y, x - 1]
+                    if x < W - 1 and mask[y, x + 1]:
+                        n_cont += right[y, x]
+                        n_disc += not right[y, x]
+                else:
+                    if y > 0 and mask[y - 1, x]:
+                        n_cont += down[y - 1, x]
+                        n_disc += not down[y - 1, x]
+                    if y < H - 1 and mask[y + 1, x]:
+                        n_cont += down[y, x]
+                        n_disc += not down[y, x]
+                if n_cont == 0 and n_disc > 0:
+                    out[y, x] = True
+    return out
+
+
+@njit(inline="always")
+def _root(parent, i):  # pragma: no cover - compiled
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]  # path halving
+        i = parent[i]
+    return i
+
+
+@njit(cache=True)
+def component_sizes(mask, right, down):  # pragma: no cover - compiled
+    """Per pixel, the size of its 4-connected component through the continuous pairs
+    (``right``, ``down``) among ``mask`` pixels (0 outside the mask)."""
+    H, W = mask.shape
+    parent = np.arange(H * W)
+    for y in range(H):
+        for x in range(W):
+            i = y * W + x
+            if x < W - 1 and right[y, x]:
+                a, b = _root(parent, i), _root(parent, i + 1)
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+            if y < H - 1 and down[y, x]:
+                a, b = _root(parent, i), _root(parent, i + W)
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+    size = np.zeros(H * W, np.int64)
+    for i in range(H * W):
+        if mask[i // W, i % W]:
+            size[_root(parent, i)] += 1
+    out = np.zeros((H, W), np.int64)
+    for i in range(H * W):
+        if mask[i // W, i % W]:
+            out[i // W, i % W] = size[_root(parent, i)]
+    return out
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def normals(points, mask, right, down):  # pragma: no cover - compiled
+    """Normals from central differences along x and y (one-sided at borders and
+    discontinuities: ``right``/``down`` say which neighbour pairs are continuous), oriented
+    towards the camera; NaN where undefined."""
+    H, W = mask.shape
+    out = np.empty((H, W, 3), np.float64)
+    for y in prange(H):
+        for x in range(W):
+            tx = np.zeros(3)
+            ty = np.zeros(3)
+            okx = False
+            oky = False
+            if x < W - 1 and right[y, x]:
+                for c in range(3):
+                    tx[c] += points[y, x + 1, c] - points[y, x, c]
+                okx = True
+            if x > 0 and right[y, x - 1]:
+                for c in range(3):
+                    tx[c] += points[y, x, c] - points[y, x - 1, c]
+                okx = True
+            if y < H - 1 and down[y, x]:
+                for c in range(3):
+                    ty[c] += points[y + 1, x, c] - points[y, x, c]
+                oky = True
+            if y > 0 and down[y - 1, x]:
+                for c in range(3):
+                    ty[c] += points[y, x, c] - points[y - 1, x, c]
+                oky = True
+            # (down × right) points towards the camera for a facing surface.
+            n0 = ty[1] * tx[2] - ty[2] * tx[1]
+            n1 = ty[2] * tx[0] - ty[0] * tx[2]
+            n2 = ty[0] * tx[1] - ty[1] * tx[0]
+            norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            if not (mask[y, x] and okx and oky and norm > 0):
+                out[y, x, 0] = np.nan
+                out[y, x, 1] = np.nan
+                out[y, x, 2] = np.nan
+                continue
+            n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
+            if n0 * points[y, x, 0] + n1 * points[y, x, 1] + n2 * points[y, x, 2] > 0:
+                n0, n1, n2 = -n0, -n1, -n2
+            out[y, x, 0] = n0
+            out[y, x, 1] = n1
+            out[y, x, 2] = n2
+    return out
