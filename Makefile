@@ -7,9 +7,10 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.slscan-installed
 # libllvm19: Mitsuba's fast LLVM variant; Xorg's dummy driver, xrandr, xwd and openbox: the
-# projector-window tests (a real X server with two monitors, started by the test itself).
+# projector-window tests (a real X server with two monitors, started by the test itself);
+# libgomp1: OpenMP threads for the compiled kernels (thread-safe, unlike Numba's fallback).
 APT_PACKAGES := libllvm19 xserver-xorg-core xserver-xorg-video-dummy x11-xserver-utils \
-	x11-apps x11-utils openbox
+	x11-apps x11-utils openbox libgomp1
 BENCH_APT_PACKAGES := libusb-1.0-0
 
 .PHONY: demo test bench lint format system-deps apt-install clean

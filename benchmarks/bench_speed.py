@@ -220,7 +220,8 @@ def run(quick: bool = False) -> list[Row]:
             baseline="precompute (9 Mitsuba passes + transport assembly): compiled",
         ),
     ]
-    t_frame = median_time(lambda: vr.frame(frames[5], 5), 10)
+    pattern = gray.patterns()[5]
+    t_frame = median_time(lambda: vr.frame(pattern, 5), 10)
     rows.append(Row(group, "one frame: transport product + sensor noise", t_frame, 10))
 
     group = "speed: whole commands (fresh processes)"
