@@ -15,13 +15,28 @@ ON_EDGE = np.uint8(2)
 
 
 @njit(inline="always")
-def _gray_decode(code, bits):  # pragma: no cover - compiled
+def gray_decode(code, bits):  # pragma: no cover - compiled
     value = code
     shift = 1
     while shift < bits:
         value ^= value >> shift
         shift <<= 1
     return value
+
+
+@njit(inline="always")
+def gray_bits_row(stack, scale, first, bits, y, code):  # pragma: no cover - compiled
+    """Shift the signs of row ``y``'s pattern − inverse differences of the bit planes at
+    frames ``first, first + 2, …`` (most significant first) into ``code`` (W int64, zeros
+    on entry); pixels inner, so the loop vectorises. :func:`gray_decode` of each entry gives
+    its value."""
+    W = code.shape[0]
+    for i in range(bits):
+        p = stack[first + 2 * i, y]
+        q = stack[first + 2 * i + 1, y]
+        for x in range(W):
+            d = np.float32(p[x]) * scale - np.float32(q[x]) * scale
+            code[x] = (code[x] << 1) | np.int64(d > 0)
 
 
 @njit(inline="always")
@@ -87,7 +102,7 @@ def axis_codes(
                 if (pb >> base) & 1:
                     pb = 1 << base
                     partial = 1
-            v = _gray_decode(cx, bits)
+            v = gray_decode(cx, bits)
             to_next = ((v + 1) ^ ((v + 1) >> 1)) ^ cx
             to_prev = ((v - 1) ^ ((v - 1) >> 1)) ^ cx if v > 0 else 0
             edge_ok = partial == 0 or (partial == 1 and (pb == to_next or pb == to_prev))

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from .gray_kernel import gray_bits_row, gray_decode
+
 MODULATED = np.uint8(1)
 VALID = np.uint8(2)
 TWO_PI = 2.0 * np.pi
@@ -47,12 +49,7 @@ def gray_unwrapped_axis(
         c2 = np.zeros(W, np.float32)
         offset = np.zeros(W, np.float32)
         peak = np.zeros(W, np.float32)
-        for i in range(bits):  # frames outer, pixels inner: the inner loops vectorise
-            p = stack[first + 2 * i, y]
-            q = stack[first + 2 * i + 1, y]
-            for x in range(W):
-                d = np.float32(p[x]) * scale - np.float32(q[x]) * scale
-                code[x] = (code[x] << 1) | np.int64(d > 0)
+        gray_bits_row(stack, scale, first, bits, y, code)
         for k in range(steps):
             f = stack[phase0 + k, y]
             for x in range(W):
@@ -64,11 +61,7 @@ def gray_unwrapped_axis(
                 offset[x] += inv_n * value
                 peak[x] = max(peak[x], value)
         for x in range(W):
-            half = code[x]
-            shift = 1
-            while shift < bits:
-                half ^= half >> shift
-                shift <<= 1
+            half = gray_decode(code[x], bits)
             phase = np.float32(np.arctan2(s[x], c[x]))
             if phase < 0:
                 phase = np.float32(phase + np.float32(TWO_PI))

@@ -238,10 +238,7 @@ class PhaseShift(AxisPatterns):
             results[axis] = x.astype(np.float32)
             sigmas[axis] = sigma.astype(np.float32)
         if not any_modulated:
-            raise FrameError(
-                f"no pixel has fringe modulation above {self.min_modulation:.0%} of full scale "
-                "(or all are saturated): the capture is black, saturated, or not of this codec"
-            )
+            raise self._unmodulated()
         return assemble(
             mask, results["col"], results["row"], sigmas["col"], sigmas["row"], white, black
         )
@@ -270,12 +267,15 @@ class PhaseShift(AxisPatterns):
             mask &= (flags & VALID) != 0
             results[axis], sigmas[axis] = x, sigma
         if not any_modulated:
-            raise FrameError(
-                f"no pixel has fringe modulation above {self.min_modulation:.0%} of full scale "
-                "(or all are saturated): the capture is black, saturated, or not of this codec"
-            )
+            raise self._unmodulated()
         return assemble(
             mask, results["col"], results["row"], sigmas["col"], sigmas["row"], white, black
+        )
+
+    def _unmodulated(self) -> FrameError:
+        return FrameError(
+            f"no pixel has fringe modulation above {self.min_modulation:.0%} of full scale "
+            "(or all are saturated): the capture is black, saturated, or not of this codec"
         )
 
     def _unwrap_heterodyne(

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from .gray_kernel import gray_bits_row, gray_decode
+
 VALID = np.uint8(1)
 
 
@@ -48,12 +50,7 @@ def ratio_axis(
         pos_s = np.empty(W, np.float64)
         resid = np.empty(W, np.float64)
         # Frames (and regions) outer, pixels inner: the inner loops vectorise.
-        for i in range(bits):
-            p = stack[first + 2 * i, y]
-            q = stack[first + 2 * i + 1, y]
-            for x in range(W):
-                d = np.float32(p[x]) * scale - np.float32(q[x]) * scale
-                code[x] = (code[x] << 1) | np.int64(d > 0)
+        gray_bits_row(stack, scale, first, bits, y, code)
         for x in range(W):
             contrast = np.float32(stack[0, y, x]) * scale - np.float32(stack[1, y, x]) * scale
             inv_c[x] = np.float32(1.0) / contrast if contrast >= min_contrast else 0.0
@@ -91,11 +88,7 @@ def ratio_axis(
             white = np.float32(stack[0, y, x]) * scale
             black = np.float32(stack[1, y, x]) * scale
             lit = white - black >= min_contrast
-            half = code[x]
-            shift = 1
-            while shift < bits:
-                half ^= half >> shift
-                shift <<= 1
+            half = gray_decode(code[x], bits)
             if steps == 2:
                 # Regions from the Gray code's half periods: continuous, no unwrap jumps.
                 ratio = min(max(0.5 * (samples[0, x] - samples[1, x] + 1.0), 0.0), 1.0)
