@@ -7,6 +7,7 @@ the bunny scene through the default rig.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -237,12 +238,11 @@ def _debruijn_rows(rig, reps: int) -> list[Row]:
     frames = VirtualRig(default_scene(), rig, settings).capture(codec.patterns())
     codec.decode(frames)  # compile (or load the cached kernel)
     t_kernel = median_time(lambda: codec.decode(frames), reps)
-    reference = DeBruijn._align
-    DeBruijn._align = lambda self, *a: reference(self, *a, numpy=True)
+    os.environ["SLSCAN_NO_NUMBA"] = "1"
     try:
         t_numpy = median_time(lambda: codec.decode(frames), reps)
     finally:
-        DeBruijn._align = reference
+        del os.environ["SLSCAN_NO_NUMBA"]
     base = "slscan debruijn, one shot (compiled alignment)"
     return [
         Row(group, base, t_kernel, reps, note="1 frame, simulated bunny; target ≤ 100 ms"),

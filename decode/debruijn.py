@@ -19,6 +19,7 @@ linearly. One frame; columns only.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -192,7 +193,7 @@ class DeBruijn:
         if img.ndim != 3 or img.shape[2] != 3:
             raise FrameError(f"De Bruijn colour stripes need an RGB frame, got shape {img.shape}")
         rgb = img.astype(np.float32) / np.float32(full_scale(img.dtype))
-        H, W = rgb.shape[:2]
+        W = rgb.shape[1]
         # Each channel's local range along the row: the surface colour, used by the edge
         # detector and by the stripe-colour check.
         low = minimum_filter1d(rgb, self.window, axis=1)
@@ -206,12 +207,7 @@ class DeBruijn:
         expected = self.edge_vectors().astype(np.float32)
         norm = np.linalg.norm(expected, axis=1, keepdims=True)
         expected /= np.where(norm > 0, norm, 1)
-        match = np.full(xs.shape, -1, np.int64)
-        for chunk in range(0, H, 64):
-            sl = slice(chunk, min(chunk + 64, H))
-            first = self._align(vecs[sl], counts[sl], expected, np.full(xs[sl].shape, -1))
-            match[sl] = self._align(vecs[sl], counts[sl], expected, first)  # second pass
-        match = self._keep_runs(match, counts)
+        match = self._keep_runs(self._match(vecs, counts, expected), counts)
         u, sigma = self._interpolate(xs, match, edge_sigma, W, rgb, low, high)
         # Rows are matched independently; a run matched at a wrong offset disagrees with the
         # rows above and below, which a correct one agrees with (surfaces are continuous
@@ -271,18 +267,10 @@ class DeBruijn:
         vecs[rows, slot] = w / np.linalg.norm(w, axis=1, keepdims=True)
         return xs, vecs, edge_sigma, counts
 
-    def _align(
-        self,
-        vecs: np.ndarray,
-        counts: np.ndarray,
-        expected: np.ndarray,
-        taken: np.ndarray,
-        numpy: bool = False,
-    ) -> np.ndarray:
-        """Monotone DP alignment of each row's observed edges to projected edges, for the edges
-        not ``taken`` yet (``taken[r, i] >= 0``: already matched; kept). Returns updated
-        matches (projected index per observed edge, −1 unmatched). The compiled kernel
-        runs it unless ``numpy`` (the NumPy version, kept as the kernel's reference)."""
+    def _match(self, vecs: np.ndarray, counts: np.ndarray, expected: np.ndarray) -> np.ndarray:
+        """Projected edge index per observed edge (−1: unmatched), ``R×m`` int64: the
+        alignment of :meth:`_align` run twice (the second pass matches what the first left),
+        by the compiled kernel on all rows at once, or by NumPy in blocks of 64 rows."""
         # Cosine threshold halfway between a perfect match and the closest other symbol.
         distinct = np.unique(np.round(expected, 6), axis=0)
         cos = distinct @ distinct.T
@@ -291,15 +279,37 @@ class DeBruijn:
         # A match that continues the previous one (i−1 ↔ j−1) earns a bonus, so contiguous
         # runs win over fragmented alignments with as many matches (small alphabets have many).
         bonus = np.float32(0.5)
-        if _align_rows is not None and not numpy:
+        untaken = np.full(vecs.shape[:2], -1, np.int64)
+        if _align_rows is not None and not os.environ.get("SLSCAN_NO_NUMBA"):
             return _align_rows(
                 np.ascontiguousarray(vecs, np.float32),
                 np.ascontiguousarray(counts, np.int64),
                 np.ascontiguousarray(expected, np.float32),
-                np.ascontiguousarray(taken, np.int64),
-                threshold,
-                bonus,
-            )
+                untaken, threshold, bonus, 2,
+            )  # fmt: skip
+        match = untaken
+        for chunk in range(0, len(vecs), 64):
+            rows = slice(chunk, chunk + 64)
+            for _ in range(2):
+                match[rows] = self._align(
+                    vecs[rows], counts[rows], expected, match[rows], threshold, bonus
+                )
+        return match
+
+    def _align(
+        self,
+        vecs: np.ndarray,
+        counts: np.ndarray,
+        expected: np.ndarray,
+        taken: np.ndarray,
+        threshold: np.float32,
+        bonus: np.float32,
+    ) -> np.ndarray:
+        """Monotone DP alignment of each row's observed edges to projected edges, for the edges
+        not ``taken`` yet (``taken[r, i] >= 0``: already matched; kept). Returns updated
+        matches (projected index per observed edge, −1 unmatched); a similarity above
+        ``threshold`` matches, a match continuing the previous one earns ``bonus``. The NumPy
+        reference of the compiled kernel."""
         R, m = vecs.shape[:2]
         N = expected.shape[0]
         free = taken < 0

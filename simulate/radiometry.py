@@ -6,11 +6,18 @@ reference distance under a full-white pattern (see :mod:`slscan.simulate.scene`)
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from ..errors import SlscanError
+
+try:  # the compiled sensor (the same counts in one pass); NumPy otherwise
+    from .sensor_kernel import noisy_counts as _noisy_counts
+except ImportError:  # pragma: no cover - depends on the environment
+    _noisy_counts = None
 
 
 @dataclass(frozen=True)
@@ -35,15 +42,25 @@ class ProjectorResponse:
     def emitted(self, pattern: np.ndarray) -> np.ndarray:
         """Pattern image (uint8, uint16, or float in [0, 1]) → float32 emitted values."""
         p = np.asarray(pattern)
-        if p.dtype == np.uint8:
-            x = p.astype(np.float32) / 255.0
-        elif p.dtype == np.uint16:
-            x = p.astype(np.float32) / 65535.0
-        else:
-            x = np.clip(p.astype(np.float32), 0.0, 1.0)
+        if p.dtype in (np.uint8, np.uint16):  # a table of every level: one gather per pixel
+            return _emitted_table(self.gamma, self.black_level, p.dtype.str)[p]
+        return self._emitted_float(np.clip(p.astype(np.float32), 0.0, 1.0))
+
+    def _emitted_float(self, x: np.ndarray) -> np.ndarray:
         if self.gamma != 1.0:
             x = x**self.gamma
         return (self.black_level + (1.0 - self.black_level) * x).astype(np.float32)
+
+
+@lru_cache(maxsize=8)
+def _emitted_table(gamma: float, black_level: float, dtype: str) -> np.ndarray:
+    """Emitted value of every level of an integer pattern type (the same float32 arithmetic
+    as for a pattern pixel of that level)."""
+    levels = np.arange(np.iinfo(dtype).max + 1, dtype=dtype)
+    x = levels.astype(np.float32) / np.float32(np.iinfo(dtype).max)
+    table = ProjectorResponse(gamma, black_level)._emitted_float(x)
+    table.flags.writeable = False
+    return table
 
 
 # Rows: camera R, G, B; columns: projector red, green, blue light (a Bayer camera under an LCD
@@ -109,16 +126,42 @@ class SensorModel:
         """Radiance image (float, ``H×W``) → digital image (uint8/uint16), with noise drawn
         from ``rng``; values past the full well saturate at the ADC maximum."""
         mean = self.electrons(np.asarray(radiance, dtype=np.float32))
+        read = np.float32(self.read_noise)
+        # The draws in a fixed order (shot noise, Poisson where dim, read noise): a seed gives
+        # the same frame on every path and in every version.
+        shot = rng.standard_normal(mean.shape, dtype=np.float32) if self.shot_noise else None
+        low = poisson = None
         if self.shot_noise:
-            e = mean + np.sqrt(mean) * rng.standard_normal(mean.shape, dtype=np.float32)
-            low = mean < self.poisson_below
-            if np.any(low):
-                e[low] = rng.poisson(mean[low].astype(np.float64))
-        else:
-            e = mean
-        if self.read_noise > 0:
-            e += rng.standard_normal(e.shape, dtype=np.float32) * np.float32(self.read_noise)
-        dn = np.rint(e * np.float32(self.max_dn / self.full_well))
+            low = np.flatnonzero(mean.reshape(-1) < self.poisson_below)
+            if low.size:
+                poisson = rng.poisson(mean.reshape(-1)[low].astype(np.float64))
+        noise = rng.standard_normal(mean.shape, dtype=np.float32) if self.read_noise > 0 else None
+        if _noisy_counts is not None and not os.environ.get("SLSCAN_NO_NUMBA"):
+            out = np.empty(mean.shape, dtype=self.dtype)
+            unused = np.empty(1, np.float32)
+            _noisy_counts(
+                mean.reshape(-1),
+                unused if shot is None else shot.reshape(-1),
+                unused if noise is None else noise.reshape(-1),
+                read, np.float32(self.max_dn / self.full_well), np.float32(self.max_dn),
+                out.reshape(-1),
+            )  # fmt: skip
+            if poisson is not None:  # the exact Poisson shot noise where the signal is dim
+                e = poisson.astype(np.float32)
+                if noise is not None:
+                    e += noise.reshape(-1)[low] * read
+                out.reshape(-1)[low] = self._quantise(e)
+            return out
+        e = mean + np.sqrt(mean) * shot if shot is not None else mean
+        if poisson is not None:
+            e.reshape(-1)[low] = poisson
+        if noise is not None:
+            e += noise * read
+        return self._quantise(e)
+
+    def _quantise(self, electrons: np.ndarray) -> np.ndarray:
+        """Electrons (float32) → ADC counts, saturating at the full well."""
+        dn = np.rint(electrons * np.float32(self.max_dn / self.full_well))
         return np.clip(dn, 0, self.max_dn).astype(self.dtype)
 
     def noise_dn(self, radiance: float) -> float:

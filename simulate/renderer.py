@@ -33,9 +33,11 @@ from .scene import Scene, SceneError
 from .variant import mitsuba
 
 try:  # the compiled transport assembly (the same matrix, 20× faster); NumPy otherwise
+    from .transport_kernel import store_pass as _store_pass
     from .transport_kernel import transport_csr as _transport_kernel
+    from .transport_kernel import transport_product as _transport_product
 except ImportError:  # pragma: no cover - depends on the environment
-    _transport_kernel = None
+    _transport_kernel = _transport_product = _store_pass = None
 
 Progress = Callable[[int, int], None]
 
@@ -146,7 +148,9 @@ class VirtualRig:
             integrator=self.mi.load_dict(integrator),
             seed=seed,
         )
-        return np.array(img, dtype=np.float32)
+        # A view of Dr.Jit's buffer, not a copy: its allocator reuses memory between renders,
+        # where a fresh NumPy image per pass pays the page faults of 47 MB each time.
+        return np.asarray(img, dtype=np.float32)
 
     def _sample_offsets(self) -> list[tuple[float, float]]:
         n = self.settings.samples_per_axis
@@ -185,11 +189,19 @@ class VirtualRig:
         z_max = np.full((H, W), -np.inf)
         compiled = _transport_kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA")
         color = self.settings.sensor.color
-        if compiled:  # what the kernel needs of each pass: hit points and white radiance
+        if compiled:
             positions = np.empty((len(offsets), H, W, 3), np.float32)
             values = np.empty((len(offsets), H, W, 4 if color else 1), np.float32)
         for k, offset in enumerate(offsets):
             out = self._render(sensor_dict(self.mi, cam, offset), integrator)
+            if compiled:  # what the kernel needs of each pass: hit points and white radiance
+                _store_pass(out, positions[k], values[k], z_min, z_max)
+                if k == centre:
+                    self._mitsuba_points = out[..., 3:6].copy()
+                    self._ground_truth = self._make_ground_truth(out, values[k, ..., 0] > 0)
+                if progress is not None:
+                    progress(k + 1, len(offsets))
+                continue
             z = np.where(np.any(out[..., 3:6] != 0, axis=-1), out[..., 5], np.inf)
             np.minimum(z_min, z, out=z_min)
             np.maximum(z_max, z, out=z_max)
@@ -197,14 +209,6 @@ class VirtualRig:
             if k == centre:
                 self._mitsuba_points = out[..., 3:6].copy()
                 self._ground_truth = self._make_ground_truth(out, weight > 0)
-            if compiled:
-                positions[k] = out[..., 3:6]
-                values[k, ..., 0] = weight.reshape(H, W)
-                if color:
-                    values[k, ..., 1:] = out[..., 0:3]
-                if progress is not None:
-                    progress(k + 1, len(offsets))
-                continue
             lit = np.flatnonzero(weight > 0)
             points = self._on_exact_rays(out[..., 3:6].reshape(-1, 3)[lit], lit, offset)
             uvw = points @ KR.T + Kt
@@ -295,19 +299,36 @@ class VirtualRig:
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         return np.einsum("ij,ij->i", raw.astype(np.float64), d)[:, None] * d
 
+    def _on_pixel_rays(self, raw: np.ndarray) -> np.ndarray:
+        """:meth:`_on_exact_rays` for a whole ``H×W×3`` image of hit points at the pixel
+        centres, with the rays' separable x and y parts (float64 ``H×W×3``)."""
+        K = self.rig.camera.K
+        H, W = raw.shape[:2]
+        dx = (np.arange(W) - K[0, 2]) / K[0, 0]
+        dy = ((np.arange(H) - K[1, 2]) / K[1, 1])[:, None]
+        # Along the ray d = (dx, dy, 1): X = (raw · d / |d|²) d.
+        along = raw[..., 0] * dx + raw[..., 1] * dy + raw[..., 2].astype(np.float64)
+        along /= dx * dx + dy * dy + 1.0
+        points = np.empty((H, W, 3))
+        np.multiply(along, dx, out=points[..., 0])
+        np.multiply(along, dy, out=points[..., 1])
+        points[..., 2] = along
+        return points
+
     def _make_ground_truth(self, out: np.ndarray, lit: np.ndarray) -> GroundTruth:
         H, W = out.shape[:2]
         raw = out[..., 3:6]
         hit = np.any(raw != 0, axis=-1)
-        points = self._on_exact_rays(raw.reshape(-1, 3), np.arange(H * W), (0.0, 0.0))
-        points = points.reshape(H, W, 3)
+        points = self._on_pixel_rays(raw)
         normals = out[..., 6:9].astype(np.float64)
         lit = lit.reshape(H, W) & hit
         # Orient normals towards the camera (Mitsuba's geometric normals are not).
-        flip = np.sum(normals * points, axis=-1) > 0
-        normals[flip] *= -1
-        norm = np.linalg.norm(normals, axis=-1, keepdims=True)
-        normals = np.divide(normals, norm, out=np.zeros_like(normals), where=norm > 0)
+        facing = np.einsum("ijk,ijk->ij", normals, points)
+        norm = np.sqrt(np.einsum("ijk,ijk->ij", normals, normals))
+        scale = np.divide(
+            np.where(facing > 0, -1.0, 1.0), norm, out=np.zeros_like(norm), where=norm > 0
+        )
+        normals *= scale[..., None]
         points[~hit] = np.nan
         normals[~hit] = np.nan
         uv = project(points @ self.rig.R.T + self.rig.t, self.rig.projector)
@@ -400,10 +421,14 @@ class VirtualRig:
                     axis=-1,
                 )
                 return sensor.to_camera(rgb + self._ambient_image())
-            direct = (self._transport @ emitted.ravel()).reshape(H, W)
             if self._ambient_camera is None:  # the ambient image as the camera sees it, once
-                self._ambient_camera = sensor.to_camera(self._ambient_image())
-            return direct + self._ambient_camera
+                self._ambient_camera = sensor.to_camera(self._ambient_image()).astype(np.float32)
+            T = self._transport
+            if _transport_product is None or os.environ.get("SLSCAN_NO_NUMBA"):
+                return (T @ emitted.ravel()).reshape(H, W) + self._ambient_camera
+            flat = np.ascontiguousarray(emitted, dtype=np.float32).reshape(-1)
+            ambient = self._ambient_camera.reshape(-1)
+            return _transport_product(T.indptr, T.indices, T.data, flat, ambient).reshape(H, W)
         self._set_emitted(emitted)
         if self.settings.light == "direct":
             n = self.settings.samples_per_axis

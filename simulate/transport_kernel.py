@@ -92,6 +92,31 @@ def _add(tex, val, n, texel, values, k, y, x, share):  # pragma: no cover - comp
     return n + 1
 
 
+@njit(parallel=True, cache=True)
+def store_pass(out, positions, values, z_min, z_max):  # pragma: no cover - compiled
+    """One AOV render ``out`` (H×W×9 float32: RGB radiance under white, hit point, normal)
+    into the pass's ``positions`` (H×W×3) and ``values`` (H×W×C: the grey weight, the mean
+    of RGB, then for C = 4 the RGB), and the running depth range of the pixel's hits in
+    ``z_min``/``z_max`` (H×W float64; a miss counts as depth +inf)."""
+    H, W = out.shape[0], out.shape[1]
+    color = values.shape[2] > 1
+    for y in prange(H):
+        for x in range(W):
+            r, g, b = out[y, x, 0], out[y, x, 1], out[y, x, 2]
+            values[y, x, 0] = (r + g + b) / np.float32(3.0)
+            if color:
+                values[y, x, 1] = r
+                values[y, x, 2] = g
+                values[y, x, 3] = b
+            px, py, pz = out[y, x, 3], out[y, x, 4], out[y, x, 5]
+            positions[y, x, 0] = px
+            positions[y, x, 1] = py
+            positions[y, x, 2] = pz
+            z = np.float64(pz) if (px != 0 or py != 0 or pz != 0) else np.inf
+            z_min[y, x] = min(z_min[y, x], z)
+            z_max[y, x] = max(z_max[y, x], z)
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def transport_csr(
     positions, values, offsets, cam, KR, Kt, Wp, Hp, bilinear
@@ -128,3 +153,18 @@ def transport_csr(
                 for c in range(channels):
                     data[start + i, c] = val[i, c]
     return indptr, indices, data
+
+
+@njit(parallel=True, cache=True)
+def transport_product(indptr, indices, data, emitted, ambient):  # pragma: no cover - compiled
+    """``T @ emitted + ambient`` for the CSR transport matrix ``T`` (``indptr``, ``indices``,
+    float32 ``data``), float32 ``emitted`` (one value per projector texel) and ``ambient``
+    (one value per camera pixel): SciPy's row sums in the same order, rows in parallel."""
+    n_rows = indptr.shape[0] - 1
+    out = np.empty(n_rows, np.float32)
+    for i in prange(n_rows):
+        total = np.float32(0.0)
+        for j in range(indptr[i], indptr[i + 1]):
+            total += data[j] * emitted[indices[j]]
+        out[i] = total + ambient[i]
+    return out

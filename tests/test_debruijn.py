@@ -72,8 +72,9 @@ def test_plane_and_sphere_with_a_colour_camera():
 
 @pytest.mark.parametrize("nir", [False, True])
 def test_compiled_alignment_equals_the_numpy_version(nir, monkeypatch):
-    """The Numba DP kernel gives the NumPy recurrences' matches exactly, on a rendered sphere
-    before a plane (both passes, edges already taken in the second)."""
+    """The compiled decoder (Numba DP alignment and per-row kernels) gives the NumPy
+    decoder's result exactly, on a rendered sphere before a plane (both alignment passes,
+    edges already taken in the second)."""
     import slscan.decode.debruijn as debruijn
 
     if debruijn._align_rows is None:
@@ -84,10 +85,7 @@ def test_compiled_alignment_equals_the_numpy_version(nir, monkeypatch):
     codec = DeBruijn.nir(*rig.projector.size) if nir else DeBruijn(*rig.projector.size)
     frames = vr.capture(codec.patterns())
     compiled = codec.decode(frames)
-    reference = debruijn.DeBruijn._align
-    monkeypatch.setattr(
-        debruijn.DeBruijn, "_align", lambda self, *a: reference(self, *a, numpy=True)
-    )
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
     plain = codec.decode(frames)
     assert compiled.mask.sum() > 0.5 * compiled.mask.size
     assert np.array_equal(compiled.u, plain.u, equal_nan=True)

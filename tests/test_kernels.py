@@ -195,3 +195,30 @@ def test_transport_kernel_matches_numpy(settings, monkeypatch):
         diff = abs(a - b).max()
         assert diff <= 1e-6 * abs(b).max()
     assert np.array_equal(fast.ground_truth().mixed_mask, slow.ground_truth().mixed_mask)
+    # A frame through the compiled transport product and sensor equals the NumPy one
+    # (the same matrix, so only the product, the ambient light and the noise differ in code).
+    pattern = GrayCode(*rig.projector.size).patterns()[6]
+    monkeypatch.delenv("SLSCAN_NO_NUMBA")
+    frame_fast, radiance_fast = fast.frame(pattern, 6), fast.radiance(pattern, 6)
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    frame_slow, radiance_slow = fast.frame(pattern, 6), fast.radiance(pattern, 6)
+    np.testing.assert_allclose(radiance_fast, radiance_slow, rtol=1e-6, atol=1e-7)
+    assert np.abs(frame_fast.astype(int) - frame_slow).max() <= 1
+    assert np.mean(frame_fast != frame_slow) < 1e-4
+
+
+@pytest.mark.parametrize(
+    "sensor",
+    [SensorModel(), SensorModel(bits=12), SensorModel(shot_noise=False), SensorModel(read_noise=0)],
+    ids=["8bit", "12bit", "read-only", "shot-only"],
+)
+def test_sensor_kernel_matches_numpy(sensor, monkeypatch):
+    """The compiled sensor gives the NumPy sensor's counts, Poisson-dim pixels included."""
+    radiance = np.random.default_rng(0).uniform(-0.1, 1.6, (300, 400)).astype(np.float32)
+    radiance[:40] *= 1e-3  # below the Poisson threshold
+    fast = sensor.capture(radiance, np.random.default_rng([3, 4]))
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    slow = sensor.capture(radiance, np.random.default_rng([3, 4]))
+    assert fast.dtype == slow.dtype == sensor.dtype
+    assert np.array_equal(fast, slow)
+    assert 0 < fast.mean() < sensor.max_dn
