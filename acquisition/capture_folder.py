@@ -20,6 +20,7 @@ import json
 import os
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -346,11 +347,12 @@ def _check_manifest(manifest: Any, path: Path) -> None:
 
 @dataclass
 class Capture:
-    """A capture folder read back: its manifest and frames in order."""
+    """A capture folder read back: its manifest and frames in order (an ``N×H×W`` or
+    ``N×H×W×3`` stack as read from a folder; any sequence of frames where built in code)."""
 
     folder: Path
     manifest: dict[str, Any]
-    frames: list[np.ndarray]
+    frames: np.ndarray | list[np.ndarray]
 
     @property
     def codec_name(self) -> str:
@@ -399,35 +401,36 @@ def read_capture(folder: str | Path) -> Capture:
 
     Raises:
         CaptureError: no manifest, an incomplete capture, a missing or unreadable frame, or
-            frames of mixed sizes, each naming the frame and the file.
+            frames of mixed sizes, channels or bit depths, each naming the frame and the file.
     """
     folder = Path(folder)
     manifest = _read_manifest(folder)
     entries = manifest["frames"]
     if not entries:
         raise CaptureError(f"capture {folder} lists no frames")
-    frames: list[np.ndarray] = []
     for i, entry in enumerate(entries):
         path = folder / entry["file"]
         if not path.is_file():
             label = f"frame {i} ({entry.get('pattern', '?')})"
             hint = "" if manifest.get("complete") else " (the capture is incomplete: resume it)"
             raise CaptureError(f"capture {folder}: {label} is missing: {path.name}{hint}")
-    images = read_images([folder / entry["file"] for entry in entries])
-    for i, (entry, img) in enumerate(zip(entries, images, strict=True)):
-        path = folder / entry["file"]
-        label = f"frame {i} ({entry.get('pattern', '?')})"
+    paths = [folder / entry["file"] for entry in entries]
+
+    def problem(i: int, img: np.ndarray | None, first: np.ndarray) -> CaptureError:
+        label = f"frame {i} ({entries[i].get('pattern', '?')})"
         if img is None:
-            raise CaptureError(f"capture {folder}: {label} cannot be read as an image: {path.name}")
-        if img.ndim == 3:
-            img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
-        if frames and img.shape[:2] != frames[0].shape[:2]:
-            h0, w0 = frames[0].shape[:2]
-            raise CaptureError(
-                f"capture {folder}: {label} ({path.name}) is {img.shape[1]}x{img.shape[0]} but "
-                f"frame 0 is {w0}x{h0}; all frames must have the same size"
+            return CaptureError(
+                f"capture {folder}: {label} cannot be read as an image: {paths[i].name}"
             )
-        frames.append(img)
+        if img.shape[:2] != first.shape[:2]:
+            h0, w0 = first.shape[:2]
+            return CaptureError(
+                f"capture {folder}: {label} ({paths[i].name}) is {img.shape[1]}x{img.shape[0]} "
+                f"but frame 0 is {w0}x{h0}; all frames must have the same size"
+            )
+        return CaptureError(f"capture {folder}: {label} ({paths[i].name}) {_unlike(img, first)}")
+
+    frames = read_frame_stack(paths, problem)
     bits = (
         manifest.get("camera", {}).get("bit_depth")
         if isinstance(manifest.get("camera"), dict)
@@ -436,21 +439,65 @@ def read_capture(folder: str | Path) -> Capture:
     return Capture(folder, manifest, expand_bit_depth(frames, bits))
 
 
-def read_images(paths: list[Path]) -> list[np.ndarray | None]:
-    """The images at ``paths`` as OpenCV reads them (BGR, own bit depth; None where a file
-    cannot be read), read in parallel: PNG decoding releases the GIL, and a 44-frame capture
-    spends most of a decode command there."""
+def _read_image(path: Path) -> np.ndarray | None:
+    """One frame as OpenCV reads it in its own bit depth, colour as RGB (None: unreadable)."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is not None and img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+    return img
+
+
+def _unlike(img: np.ndarray, first: np.ndarray) -> str:
+    """How a frame of the right size differs from frame 0 (channels or bit depth)."""
+    kind = {2: "grey", 3: "colour"}
+    if img.ndim != first.ndim:
+        return (
+            f"is a {kind.get(img.ndim, str(img.ndim) + '-d')} image but frame 0 is "
+            f"{kind.get(first.ndim, str(first.ndim) + '-d')}; store every frame the same way"
+        )
+    return f"is {img.dtype} but frame 0 is {first.dtype}; store every frame at one bit depth"
+
+
+def read_frame_stack(
+    paths: list[Path], problem: Callable[[int, np.ndarray | None, np.ndarray], Exception]
+) -> np.ndarray:
+    """The frames at ``paths`` as one ``N×H×W`` (grey) or ``N×H×W×3`` (RGB) stack in their
+    own type, each decoded straight into its slot, in parallel (PNG decoding releases the
+    GIL, and a 44-frame capture spends most of a decode command there). A stack, not a list:
+    the decoders read it as it is, without a second copy of every frame.
+
+    Raises:
+        Exception: ``problem(i, image, frame 0)`` for the first frame that cannot be read
+            (``image`` None) or differs from frame 0 in size, channels or type.
+    """
     from concurrent.futures import ThreadPoolExecutor
 
-    def read(path: Path) -> np.ndarray | None:
-        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    first = _read_image(paths[0])
+    if first is None:
+        raise problem(0, None, np.zeros((0, 0)))
+    stack = np.empty((len(paths), *first.shape), dtype=first.dtype)
+    stack[0] = first
+
+    def read(i: int) -> np.ndarray | None:
+        """None when frame i is in its slot, else what was read instead (a wrong image)."""
+        img = _read_image(paths[i])
+        if img is None or img.shape != first.shape or img.dtype != first.dtype:
+            return img if img is not None else np.zeros(0)
+        stack[i] = img
+        return None
 
     workers = max(1, min(8, os.cpu_count() or 1, len(paths)))
     with ThreadPoolExecutor(workers, thread_name_prefix="slscan-read") as pool:
-        return list(pool.map(read, paths))
+        wrong = list(pool.map(read, range(1, len(paths))))
+    for i, img in enumerate(wrong, start=1):
+        if img is not None:
+            raise problem(i, img if img.size else None, first)
+    return stack
 
 
-def expand_bit_depth(frames: list[np.ndarray], bits: object = None) -> list[np.ndarray]:
+def expand_bit_depth(
+    frames: list[np.ndarray] | np.ndarray, bits: object = None
+) -> list[np.ndarray] | np.ndarray:
     """16-bit frames of a camera with fewer bits, scaled up to the full 16-bit range.
 
     A 10-, 12- or 14-bit camera's frames are stored in 16-bit PNGs with their values in the
@@ -460,7 +507,7 @@ def expand_bit_depth(frames: list[np.ndarray], bits: object = None) -> list[np.n
     10, 12, 14, 16 whose range holds every value. Shifting left is exact: the saturated level
     of the camera becomes (nearly) full scale, as the decoders expect.
     """
-    if not frames or frames[0].dtype != np.uint16:
+    if not len(frames) or frames[0].dtype != np.uint16:
         return frames
     top = max(int(f.max()) for f in frames)
     if isinstance(bits, int) and not isinstance(bits, bool) and 8 < bits < 16 and top < 2**bits:
@@ -470,6 +517,8 @@ def expand_bit_depth(frames: list[np.ndarray], bits: object = None) -> list[np.n
     if depth >= 16:
         return frames
     shift = 16 - depth
+    if isinstance(frames, np.ndarray):  # a stack read for this capture: shifted in place
+        return np.left_shift(frames, shift, out=frames)
     return [np.left_shift(f, shift) for f in frames]
 
 
@@ -519,15 +568,17 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
             f"{len(files)}"
         )
     order = [files[i] for i in indices]
-    frames = []
-    for path, img in zip(order, read_images(order), strict=True):
+
+    def problem(i: int, img: np.ndarray | None, first: np.ndarray) -> CaptureError:
         if img is None:
-            raise CaptureError(f"{folder}: cannot read {path.name} as an image")
-        if img.ndim == 3:
-            img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
-        if frames and img.shape[:2] != frames[0].shape[:2]:
-            raise CaptureError(f"{folder}: {path.name} has a different size from {order[0].name}")
-        frames.append(img)
+            return CaptureError(f"{folder}: cannot read {order[i].name} as an image")
+        if img.shape[:2] != first.shape[:2]:
+            return CaptureError(
+                f"{folder}: {order[i].name} has a different size from {order[0].name}"
+            )
+        return CaptureError(f"{folder}: {order[i].name} {_unlike(img, first)}")
+
+    frames = read_frame_stack(order, problem)
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,

@@ -19,13 +19,19 @@ restores the order names the frames to look at.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .frames import to_float_stack
+from .frames import full_scale, to_float_stack
+
+try:  # the compiled first pass (the same masks and planes); NumPy otherwise
+    from .frame_order_kernel import order_planes as _order_planes
+except ImportError:  # pragma: no cover - depends on the environment
+    _order_planes = None
 
 if TYPE_CHECKING:
     from .gray import GrayCode
@@ -129,36 +135,11 @@ def check_gray_order(
     for axis, bits, along in (("columns", codec.column_bits, 1), ("rows", codec.row_bits, 0)):
         if bits == 0:
             continue
-        # Every second line across the direction checked: the statistics need no more, and
-        # the check costs half a decode instead of a whole one. Only those lines of this
-        # axis's frames are converted to float (converting every frame whole took 1 s of the
-        # 1.1 s at 1280×1024).
-        lines = (
-            (slice(None, None, 2), slice(None))
-            if along == 1
-            else (slice(None), slice(None, None, 2))
-        )
-        picked = [0, 1, *range(k, k + 2 * bits)]
-        stack = to_float_stack([np.asarray(frames[i])[lines] for i in picked], len(picked))
-        white, black = stack[0], stack[1]
-        contrast = white - black
-        lit = contrast > max(codec.min_contrast, 0.02)
+        first = k
+        k += 2 * bits
+        lit, clean, usable, planes, off, judged = _axis_relations(codec, frames, first, bits, along)
         if lit.sum() < 100:
             return report  # nothing to check; the decoder reports a dark capture itself
-        first = k
-        pattern, inverse = stack[2::2], stack[3::2]
-        k += 2 * bits
-        diffs = pattern - inverse
-        weak = np.abs(diffs) < codec.edge_margin * contrast
-        clean = lit & ~weak.any(axis=0)  # for the pairs' relation: no stripe edge inside
-        usable = lit & (weak.sum(axis=0) <= 1)  # for the order: as the decoder accepts
-        # Complementarity of each pair over every lit pixel. At a stripe edge both frames are
-        # half lit, and a non-linear camera response makes their sum exceed white + black by
-        # up to ~0.5 of the contrast; two frames of different bits that agree there sum to
-        # twice white or twice black, a whole contrast off.
-        off = np.abs(pattern + inverse - white - black) > 0.7 * contrast
-        # Where white saturates, a half-lit edge pixel can too: the sum says nothing there.
-        judged = lit & (white < 0.98)
         judged = judged if judged.sum() >= 100 else np.zeros_like(judged)
         per_pair = [float(off[b][judged].mean()) if judged.any() else 0.0 for b in range(bits)]
         worst = int(np.argmax(per_pair))
@@ -175,7 +156,6 @@ def check_gray_order(
                 + " (a correct pair: under 1 %): frames of different bits, or a stray frame"
             )
             continue
-        planes = (diffs > 0).astype(np.int32)
         size = codec.width if axis == "columns" else codec.height
         direction = (directions or {}).get(axis, 0)
 
@@ -195,6 +175,51 @@ def check_gray_order(
             planes, bits, axis, [numbers[i] for i in range(first, first + 2 * bits)], names, score
         )
     return report
+
+
+def _axis_relations(codec: GrayCode, frames, first: int, bits: int, along: int) -> tuple:
+    """On every second line across the direction checked (the statistics need no more, and
+    the check costs half a decode instead of a whole one), for the axis whose ``bits`` pairs
+    start at frame ``first``: ``(lit, clean, usable, planes, off, judged)`` — the lit pixels;
+    those with no stripe edge (for the pairs' relation); those the decoder accepts (at most
+    one partial bit, for the order); the bit planes (bits×h×w, most significant first); per
+    pair where pattern + inverse is far from white + black; the lit pixels that relation
+    can judge (white not saturated). The compiled kernel reads a stack of grey frames as it
+    is; otherwise only those lines of the axis's frames are converted to float."""
+    min_lit = max(codec.min_contrast, 0.02)
+    if (
+        _order_planes is not None
+        and not os.environ.get("SLSCAN_NO_NUMBA")
+        and isinstance(frames, np.ndarray)
+        and frames.ndim == 3
+        and frames.dtype in (np.uint8, np.uint16, np.float32)
+    ):
+        stack = np.ascontiguousarray(frames)
+        scale = np.float32(1.0 / full_scale(stack.dtype))
+        return _order_planes(
+            stack, scale, first, bits, along, np.float32(min_lit), np.float32(codec.edge_margin)
+        )
+    lines = (
+        (slice(None, None, 2), slice(None)) if along == 1 else (slice(None), slice(None, None, 2))
+    )
+    picked = [0, 1, *range(first, first + 2 * bits)]
+    stack = to_float_stack([np.asarray(frames[i])[lines] for i in picked], len(picked))
+    white, black = stack[0], stack[1]
+    contrast = white - black
+    lit = contrast > min_lit
+    pattern, inverse = stack[2::2], stack[3::2]
+    diffs = pattern - inverse
+    weak = np.abs(diffs) < codec.edge_margin * contrast
+    clean = lit & ~weak.any(axis=0)
+    usable = lit & (weak.sum(axis=0) <= 1)
+    # Complementarity of each pair over every lit pixel. At a stripe edge both frames are
+    # half lit, and a non-linear camera response makes their sum exceed white + black by up
+    # to ~0.5 of the contrast; two frames of different bits that agree there sum to twice
+    # white or twice black, a whole contrast off.
+    off = np.abs(pattern + inverse - white - black) > 0.7 * contrast
+    # Where white saturates, a half-lit edge pixel can too: the sum says nothing there.
+    judged = lit & (white < 0.98)
+    return lit, clean, usable, (diffs > 0).astype(np.uint8), off, judged
 
 
 def _flip_scores(planes, bits, score) -> list[float]:

@@ -140,10 +140,9 @@ def _check_channel_order(capture: Capture, codec: Codec, corr: Correspondence) -
     """A one-shot colour frame stored with its channels swapped (OpenCV's BGR read as RGB)
     decodes a few pixels, all wrong. Where a colour frame decodes poorly (under 30 % of the
     image), decoding it as BGR tells: refused if that decodes twice as many pixels."""
-    from ..decode.debruijn import DeBruijn
-
     frame = capture.frames[0]
-    if not isinstance(codec, DeBruijn) or frame.ndim != 3 or corr.mask.mean() >= 0.3:
+    # By name: importing the De Bruijn decoder (and SciPy) to rule it out costs 0.15 s.
+    if codec.name != "debruijn" or frame.ndim != 3 or corr.mask.mean() >= 0.3:
         return
     try:
         swapped = codec.decode([np.ascontiguousarray(frame[..., ::-1])])

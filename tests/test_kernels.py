@@ -222,3 +222,24 @@ def test_sensor_kernel_matches_numpy(sensor, monkeypatch):
     assert fast.dtype == slow.dtype == sensor.dtype
     assert np.array_equal(fast, slow)
     assert 0 < fast.mean() < sensor.max_dn
+
+
+@pytest.mark.parametrize("swap", [None, (10, 11), (14, 16), (30, 31)], ids=str)
+def test_frame_order_kernel_matches_numpy(sphere_rig, swap, monkeypatch):
+    """The compiled first pass of the frame-order check (a stack read as it is) gives the
+    NumPy check's numbers and verdict (a list of frames), on a correct capture and on
+    captures with frames swapped."""
+    from slscan.decode.frame_order import check_gray_order
+
+    rig, vr = sphere_rig
+    codec = GrayCode(*rig.projector.size)
+    frames = vr.capture(codec.patterns())
+    if swap is not None:
+        i, j = swap
+        frames[i], frames[j] = frames[j], frames[i]
+    fast = check_gray_order(codec, np.stack(frames))
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    slow = check_gray_order(codec, np.stack(frames))
+    assert fast == slow
+    assert fast.ok == (swap is None)
+    assert fast.violations and fast.violations == slow.violations
