@@ -24,7 +24,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
@@ -39,8 +38,10 @@ EDGE_BIAS = np.float32(0.07)
 
 try:
     from .debruijn_kernel import align_rows as _align_rows
+    from .debruijn_kernel import interpolate_rows as _interpolate_rows
+    from .debruijn_kernel import row_edges as _row_edges
 except ImportError:  # pragma: no cover - Numba is a dependency; the NumPy path is the fallback
-    _align_rows = None
+    _align_rows = _row_edges = _interpolate_rows = None
 
 
 def de_bruijn(k: int, n: int) -> list[int]:
@@ -192,13 +193,23 @@ class DeBruijn:
         img = np.asarray(frames[0])
         if img.ndim != 3 or img.shape[2] != 3:
             raise FrameError(f"De Bruijn colour stripes need an RGB frame, got shape {img.shape}")
-        rgb = img.astype(np.float32) / np.float32(full_scale(img.dtype))
-        W = rgb.shape[1]
-        # Each channel's local range along the row: the surface colour, used by the edge
-        # detector and by the stripe-colour check.
-        low = minimum_filter1d(rgb, self.window, axis=1)
-        high = maximum_filter1d(rgb, self.window, axis=1)
-        xs, vecs, edge_sigma, counts = self._edges(rgb, high - low)
+        W = img.shape[1]
+        # The compiled sliding window reflects once at each end: rows wider than it.
+        compiled = (
+            _row_edges is not None and not os.environ.get("SLSCAN_NO_NUMBA") and W > self.window
+        )
+        if compiled:
+            rgb, low, high, white, xs, vecs, edge_sigma, counts = self._edges_compiled(img)
+        else:
+            from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+            rgb = img.astype(np.float32) / np.float32(full_scale(img.dtype))
+            # Each channel's local range along the row: the surface colour, used by the edge
+            # detector and by the stripe-colour check.
+            low = minimum_filter1d(rgb, self.window, axis=1)
+            high = maximum_filter1d(rgb, self.window, axis=1)
+            xs, vecs, edge_sigma, counts = self._edges(rgb, high - low)
+            white = rgb.max(axis=2)
         if counts.max() == 0:
             raise FrameError(
                 f"no colour edges above {self.min_edge:.0%} of full scale: the "
@@ -207,20 +218,48 @@ class DeBruijn:
         expected = self.edge_vectors().astype(np.float32)
         norm = np.linalg.norm(expected, axis=1, keepdims=True)
         expected /= np.where(norm > 0, norm, 1)
-        match = self._keep_runs(self._match(vecs, counts, expected), counts)
-        u, sigma = self._interpolate(xs, match, edge_sigma, W, rgb, low, high)
-        # Rows are matched independently; a run matched at a wrong offset disagrees with the
-        # rows above and below, which a correct one agrees with (surfaces are continuous
-        # in at least one vertical direction).
-        tol = 2 * self.stripe_width
-        with np.errstate(invalid="ignore"):
-            up = np.zeros_like(u, bool)
-            down = np.zeros_like(u, bool)
-            up[1:] = np.abs(u[1:] - u[:-1]) <= tol
-            down[:-1] = np.abs(u[:-1] - u[1:]) <= tol
-        u[~(up | down)] = np.nan
+        match = self._match(vecs, counts, expected)
+        if compiled:  # runs, interpolation and the rows' agreement in one pass
+            u, sigma = _interpolate_rows(
+                xs, match, edge_sigma.astype(np.float32), rgb, low, high,
+                self.stripe_colors(), self.stripe_width, self.channels, self.min_run,
+            )  # fmt: skip
+        else:
+            match = self._keep_runs(match, counts)
+            u, sigma = self._interpolate(xs, match, edge_sigma, W, rgb, low, high)
+            # Rows are matched independently; a run matched at a wrong offset disagrees with
+            # the rows above and below, which a correct one agrees with (surfaces are
+            # continuous in at least one vertical direction).
+            tol = 2 * self.stripe_width
+            with np.errstate(invalid="ignore"):
+                up = np.zeros_like(u, bool)
+                down = np.zeros_like(u, bool)
+                up[1:] = np.abs(u[1:] - u[:-1]) <= tol
+                down[:-1] = np.abs(u[:-1] - u[1:]) <= tol
+            u[~(up | down)] = np.nan
         mask = np.isfinite(u)
-        return assemble(mask, u, None, sigma, None, white=rgb.max(axis=2))
+        return assemble(mask, u, None, sigma, None, white=white)
+
+    def _edges_compiled(self, img: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(rgb, low, high, white, xs, vecs, edge_sigma, counts)`` of the frame ``img``:
+        the NumPy path's float frame, local ranges, white and :meth:`_edges`, by one
+        compiled pass over the rows."""
+        if img.dtype not in (np.uint8, np.uint16, np.float32):
+            img = img.astype(np.float32)
+        rgb, low, high, white, xs, vecs, den, counts, samples = _row_edges(
+            np.ascontiguousarray(img),
+            np.float32(full_scale(img.dtype)),
+            int(self.window),
+            np.float32(self.min_edge),
+            self.channels,
+        )
+        noise = _noise_from_samples(samples, in_place=True)
+        filled = np.arange(xs.shape[1])[None, :] < counts[:, None]
+        curvature = np.maximum(-den, np.float32(1e-3))
+        edge_sigma = np.where(
+            filled, np.sqrt(EDGE_BIAS**2 + (noise / curvature) ** 2), np.float32(0.0)
+        )
+        return rgb, low, high, white, xs, vecs, edge_sigma, counts
 
     def _edges(self, rgb: np.ndarray, local_range: np.ndarray) -> tuple[np.ndarray, ...]:
         """Per row: sub-pixel edge positions, unit change vectors, the standard deviation of
@@ -474,6 +513,20 @@ def pixel_noise(rgb: np.ndarray, local_range: np.ndarray) -> np.float32:
     its absolute value is 0.674 of its σ)."""
     d = np.abs(rgb[:, 1:] - rgb[:, :-1])
     lit = local_range[:, 1:].max(axis=2) > 0.1
-    if not np.any(lit):
+    return _noise_from_samples(d[lit])
+
+
+def _noise_from_samples(samples: np.ndarray, in_place: bool = False) -> np.float32:
+    """:func:`pixel_noise` from its samples (the absolute neighbour differences); with
+    ``in_place`` the samples (flat, finite) are reordered for NumPy's median without a copy
+    of the 3.5 M samples of a 1280×1024 frame."""
+    if not samples.size:
         return np.float32(0.0)
-    return np.float32(np.median(d[lit]) / (0.6745 * np.sqrt(2.0)))
+    if in_place:
+        half = samples.size // 2
+        middle = [half - 1, half] if samples.size % 2 == 0 else [half]
+        samples.partition(middle)
+        median = samples[middle[0] : half + 1].mean()  # as np.median: the float32 mean
+    else:
+        median = np.median(samples)
+    return np.float32(median / (0.6745 * np.sqrt(2.0)))

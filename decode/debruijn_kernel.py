@@ -18,29 +18,82 @@ def align_rows(vecs, counts, expected, taken, threshold, bonus, passes):  # prag
     ``passes`` times (each pass aligns the edges the previous ones left), rows in parallel."""
     R, m = vecs.shape[0], vecs.shape[1]
     N = expected.shape[0]
+    # The projected edges' distinct change vectors (a few dozen among hundreds of edges):
+    # an observed edge's similarity is computed once per distinct vector.
+    symbol = np.empty(N, np.int64)
+    distinct = np.empty((N, 3), np.float32)
+    K = 0
+    for j in range(N):
+        symbol[j] = -1
+        for d in range(K):
+            if (
+                distinct[d, 0] == expected[j, 0]
+                and distinct[d, 1] == expected[j, 1]
+                and distinct[d, 2] == expected[j, 2]
+            ):
+                symbol[j] = d
+                break
+        if symbol[j] < 0:
+            distinct[K] = expected[j]
+            symbol[j] = K
+            K += 1
+    # Each symbol's projected edges in increasing order (CSR): an observed edge like one
+    # symbol only visits that symbol's edges.
+    first = np.zeros(K + 1, np.int64)
+    for j in range(N):
+        first[symbol[j] + 1] += 1
+    first = np.cumsum(first)
+    members = np.empty(N, np.int64)
+    fill = first[:K].copy()
+    for j in range(N):
+        members[fill[symbol[j]]] = j
+        fill[symbol[j]] += 1
     out = taken.copy()
     for r in prange(R):
         S = np.empty((m + 1, N + 1), np.float32)
         chained = np.zeros((m + 1, N + 1), np.bool_)
         M = np.empty(N + 1, np.float32)
-        new_m = np.empty(N + 1, np.float32)
         used = np.zeros(N, np.bool_)
-        sim = np.empty(N, np.float32)
+        dsim = np.empty(K, np.float32)
+        cand = np.empty((2, N), np.int64)
+        value = np.empty(N, np.float32)
         for _ in range(passes):
             _align_row(
-                vecs, counts, expected, out, threshold, bonus, r, S, chained, M, new_m, used, sim
-            )
+                vecs, counts, distinct[:K], symbol, first, members, out, threshold, bonus,
+                r, S, chained, M, used, dsim, cand, value,
+            )  # fmt: skip
     return out
 
 
 @njit(inline="always")
 def _align_row(
-    vecs, counts, expected, out, threshold, bonus, r, S, chained, M, new_m, used, sim
+    vecs,
+    counts,
+    distinct,
+    symbol,
+    first,
+    members,
+    out,
+    threshold,
+    bonus,
+    r,
+    S,
+    chained,
+    M,
+    used,
+    dsim,
+    cand,
+    value,
 ):  # pragma: no cover - compiled
     """One pass of the alignment of row ``r``, in place in ``out`` (on entry: the edges
-    already taken, ``>= 0``); the rest are the row's work buffers."""
+    already taken, ``>= 0``); the rest are the row's work buffers.
+
+    The NumPy recurrences, kept sparse: ``M`` (best score with edge i matched to j) is
+    −inf except at the few projected edges an observed edge resembles, so only those are
+    updated, and ``S[i + 1]`` is ``max(S[i], running max of M)`` (``S[i]`` never decreases
+    along j). The same values, the same ties."""
     m = vecs.shape[1]
-    N = expected.shape[0]
+    N = symbol.shape[0]
     ninf = np.float32(-np.inf)
     used[:] = False
     for i in range(m):
@@ -49,27 +102,53 @@ def _align_row(
     S[0, :] = 0.0
     M[:] = ninf
     chained[:, :] = False
+    n_prev = 0
+    prev = 0
     for i in range(m):
-        ok = out[r, i] < 0 and i < counts[r]
-        for j in range(N):
-            s = (
-                vecs[r, i, 0] * expected[j, 0]
-                + vecs[r, i, 1] * expected[j, 1]
-                + vecs[r, i, 2] * expected[j, 2]
-            ) - threshold
-            sim[j] = s if (ok and not used[j] and s > 0) else ninf
-        new_m[0] = ninf
-        for j in range(N):
-            chain = M[j] + bonus
-            fresh = S[i, j]
-            new_m[j + 1] = sim[j] + max(chain, fresh)
-            chained[i + 1, j + 1] = chain > fresh
+        cur = 1 - prev
+        n_cur = 0
+        if out[r, i] < 0 and i < counts[r]:
+            alike = 0
+            like = -1
+            for d in range(distinct.shape[0]):
+                dsim[d] = (
+                    vecs[r, i, 0] * distinct[d, 0]
+                    + vecs[r, i, 1] * distinct[d, 1]
+                    + vecs[r, i, 2] * distinct[d, 2]
+                ) - threshold
+                if dsim[d] > 0:
+                    alike += 1
+                    like = d
+            # One symbol alike (the usual case): its edges only; several: every edge.
+            lo, hi = (first[like], first[like + 1]) if alike == 1 else (0, N if alike else 0)
+            for k in range(lo, hi):
+                j = members[k] if alike == 1 else k
+                s = dsim[symbol[j]]
+                if s > 0 and not used[j]:
+                    chain = M[j] + bonus
+                    fresh = S[i, j]
+                    cand[cur, n_cur] = j
+                    value[n_cur] = s + max(chain, fresh)
+                    chained[i + 1, j + 1] = chain > fresh
+                    n_cur += 1
+        for t in range(n_prev):
+            M[cand[prev, t] + 1] = ninf
+        for t in range(n_cur):
+            M[cand[cur, t] + 1] = value[t]
+        # Between candidates the running maximum is constant: plain copies and maxima.
+        start = 0
         best = ninf
-        for j in range(N + 1):
-            M[j] = new_m[j]
-            cur = max(S[i, j], M[j])
-            best = max(best, cur)
-            S[i + 1, j] = best
+        for t in range(n_cur + 1):
+            stop = cand[cur, t] + 1 if t < n_cur else N + 1
+            if best == ninf:
+                S[i + 1, start:stop] = S[i, start:stop]
+            else:
+                for j in range(start, stop):
+                    S[i + 1, j] = max(S[i, j], best)
+            if t < n_cur:
+                best = max(best, value[t])
+            start = stop
+        prev, n_prev = cur, n_cur
     i, j = m, N
     in_chain = False
     for _ in range(m + N):
@@ -86,3 +165,257 @@ def _align_row(
             j -= 1
         if go_up or take:
             i -= 1
+
+
+@njit(inline="always")
+def _reflect(i, n):  # pragma: no cover - compiled
+    """SciPy's ``reflect`` boundary (d c b a | a b c d | d c b a) for index ``i`` of ``n``."""
+    if i < 0:
+        return -i - 1
+    if i >= n:
+        return 2 * n - i - 1
+    return i
+
+
+@njit(parallel=True, cache=True)
+def row_edges(img, full, window, min_edge, channels):  # pragma: no cover - compiled
+    """The per-row part of ``DeBruijn.decode`` up to the alignment, with its float32
+    arithmetic: ``img`` (H×W×3 uint8/uint16/float32) over ``full`` (full scale) as ``rgb``;
+    each channel's minimum and maximum over ``window`` px along the row (SciPy's
+    ``minimum_filter1d``/``maximum_filter1d``, reflected at the ends); the colour edges of
+    ``DeBruijn._edges`` and the samples of :func:`~slscan.decode.debruijn.pixel_noise`.
+
+    Returns ``(rgb, low, high, white, xs, vecs, den, counts, noise_samples)``: ``xs``,
+    ``vecs``, ``den`` (the parabola's second difference) per edge slot (H×m, NaN / 0 /
+    0 where a row has fewer edges), ``counts`` per row, and the noise samples (the absolute
+    neighbour differences of every channel where the pattern is lit), flat."""
+    H, W, _ = img.shape
+    rgb = np.empty((H, W, 3), np.float32)
+    low = np.empty((H, W, 3), np.float32)
+    high = np.empty((H, W, 3), np.float32)
+    white = np.empty((H, W), np.float32)
+    e = np.zeros((H, max(W - 1, 1)), np.float32)
+    peak = np.zeros((H, max(W - 1, 1)), np.bool_)
+    counts = np.zeros(H, np.int64)
+    lit_counts = np.zeros(H + 1, np.int64)
+    before = window // 2
+    for y in prange(H):
+        for x in range(W):
+            for c in range(3):
+                rgb[y, x, c] = np.float32(img[y, x, c]) / full
+            white[y, x] = max(max(rgb[y, x, 0], rgb[y, x, 1]), rgb[y, x, 2])
+        # Sliding minimum and maximum by van Herk / Gil–Werman: within blocks of ``window``
+        # of the reflected row, running extremes forward (g) and backward (h); a window
+        # spans at most two blocks: min(h[start], g[end]). Three operations per pixel
+        # whatever the window (81 px by default).
+        L = W + window - 1
+        ext = np.empty(L, np.float32)
+        g_lo = np.empty(L, np.float32)
+        g_hi = np.empty(L, np.float32)
+        h_lo = np.empty(L, np.float32)
+        h_hi = np.empty(L, np.float32)
+        for c in range(3):
+            for i in range(L):
+                ext[i] = rgb[y, _reflect(i - before, W), c]
+            for i in range(L):
+                if i % window == 0:
+                    g_lo[i] = ext[i]
+                    g_hi[i] = ext[i]
+                else:
+                    g_lo[i] = min(g_lo[i - 1], ext[i])
+                    g_hi[i] = max(g_hi[i - 1], ext[i])
+            for i in range(L - 1, -1, -1):
+                if i % window == window - 1 or i == L - 1:
+                    h_lo[i] = ext[i]
+                    h_hi[i] = ext[i]
+                else:
+                    h_lo[i] = min(h_lo[i + 1], ext[i])
+                    h_hi[i] = max(h_hi[i + 1], ext[i])
+            for x in range(W):
+                low[y, x, c] = min(h_lo[x], g_lo[x + window - 1])
+                high[y, x, c] = max(h_hi[x], g_hi[x + window - 1])
+        lit = 0
+        for x in range(W - 1):
+            d0 = rgb[y, x + 1, 0] - rgb[y, x, 0]
+            d1 = rgb[y, x + 1, 1] - rgb[y, x, 1]
+            d2 = rgb[y, x + 1, 2] - rgb[y, x, 2]
+            e[y, x] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            span_max = max(
+                max(high[y, x + 1, 0] - low[y, x + 1, 0], high[y, x + 1, 1] - low[y, x + 1, 1]),
+                high[y, x + 1, 2] - low[y, x + 1, 2],
+            )
+            if span_max > np.float32(0.1):
+                lit += 1
+        lit_counts[y + 1] = 3 * lit
+        n = 0
+        for x in range(1, W - 2):
+            ok = e[y, x] >= e[y, x - 1] and e[y, x] > e[y, x + 1]
+            if ok and x >= 2 and x <= W - 4:
+                ok = e[y, x] >= e[y, x - 2] and e[y, x] > e[y, x + 2]
+            if not ok:
+                continue
+            # The step across the blurred edge, each channel against its local range.
+            w0 = rgb[y, x + 2, 0] - rgb[y, x - 1, 0]
+            w1 = rgb[y, x + 2, 1] - rgb[y, x - 1, 1]
+            w2 = rgb[y, x + 2, 2] - rgb[y, x - 1, 2]
+            step = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            r0 = abs(w0) / (np.float32(0.01) + (high[y, x + 1, 0] - low[y, x + 1, 0]))
+            r1 = abs(w1) / (np.float32(0.01) + (high[y, x + 1, 1] - low[y, x + 1, 1]))
+            r2 = abs(w2) / (np.float32(0.01) + (high[y, x + 1, 2] - low[y, x + 1, 2]))
+            if step >= min_edge and max(max(r0, r1), r2) >= np.float32(0.4):
+                peak[y, x] = True
+                n += 1
+        counts[y] = n
+    m = max(counts.max(), 1) if H else 1
+    xs = np.full((H, m), np.nan, np.float32)
+    vecs = np.zeros((H, m, 3), np.float32)
+    den = np.zeros((H, m), np.float32)
+    starts = np.cumsum(lit_counts)
+    samples = np.empty(starts[-1], np.float32)
+    for y in prange(H):
+        k = starts[y]
+        for x in range(W - 1):
+            span_max = max(
+                max(high[y, x + 1, 0] - low[y, x + 1, 0], high[y, x + 1, 1] - low[y, x + 1, 1]),
+                high[y, x + 1, 2] - low[y, x + 1, 2],
+            )
+            if span_max > np.float32(0.1):
+                for c in range(3):
+                    samples[k] = abs(rgb[y, x + 1, c] - rgb[y, x, c])
+                    k += 1
+        slot = 0
+        for x in range(1, W - 2):
+            if not peak[y, x]:
+                continue
+            # Parabola through the gradient magnitude around the peak.
+            e0, e1, e2 = e[y, x - 1], e[y, x], e[y, x + 1]
+            d = e0 - np.float32(2.0) * e1 + e2
+            offset = np.float32(0.0)
+            if d < 0:
+                offset = np.float32(0.5) * (e0 - e2) / d
+            offset = min(max(offset, np.float32(-0.5)), np.float32(0.5))
+            xs[y, slot] = np.float32(np.float64(x) + 0.5 + np.float64(offset))
+            den[y, slot] = d
+            v0 = (rgb[y, x + 2, 0] - rgb[y, x - 1, 0]) / (
+                np.float32(0.01) + (high[y, x + 1, 0] - low[y, x + 1, 0])
+            )
+            v1 = (rgb[y, x + 2, 1] - rgb[y, x - 1, 1]) / (
+                np.float32(0.01) + (high[y, x + 1, 1] - low[y, x + 1, 1])
+            )
+            v2 = (rgb[y, x + 2, 2] - rgb[y, x - 1, 2]) / (
+                np.float32(0.01) + (high[y, x + 1, 2] - low[y, x + 1, 2])
+            )
+            if channels == 2:
+                v2 = np.float32(0.0)
+            norm = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            vecs[y, slot, 0] = v0 / norm
+            vecs[y, slot, 1] = v1 / norm
+            vecs[y, slot, 2] = v2 / norm
+            slot += 1
+    return rgb, low, high, white, xs, vecs, den, counts, samples
+
+
+@njit(parallel=True, cache=True)
+def interpolate_rows(
+    xs, match, edge_sigma, rgb, low, high, colors, stripe, channels, min_run
+):  # pragma: no cover - compiled
+    """``DeBruijn._keep_runs``, ``_interpolate`` (with ``_curvature``) and the decoder's
+    row-to-row agreement, row by row with their arithmetic (float32, float64 where NumPy
+    promotes): ``xs``, ``match``, ``edge_sigma`` (H×m) per edge slot, the frame ``rgb`` and
+    its local ``low``/``high`` (H×W×3), the stripes' binary ``colors`` (S×3 int64), the
+    stripe width in projector px. Returns ``u`` and ``sigma`` (H×W float32, NaN where not
+    decoded)."""
+    H, m = match.shape
+    W = rgb.shape[1]
+    u = np.full((H, W), np.nan, np.float32)
+    sigma = np.full((H, W), np.nan, np.float32)
+    sw32 = np.float32(stripe)
+    for y in prange(H):
+        # Runs of at least min_run consecutive matches (one skipped edge allowed between).
+        kept = np.full(m, -1, np.int64)
+        length = np.zeros(m, np.int64)
+        for i in range(m):
+            if match[y, i] < 0:
+                continue
+            link = i > 0 and match[y, i - 1] >= 0 and match[y, i] - match[y, i - 1] == 1
+            length[i] = length[i - 1] + 1 if link else 1
+        for i in range(m - 2, -1, -1):
+            if match[y, i + 1] >= 0 and match[y, i] >= 0 and match[y, i + 1] - match[y, i] == 1:
+                length[i] = length[i + 1]
+        for i in range(m):
+            if match[y, i] >= 0 and length[i] >= min_run:
+                kept[i] = match[y, i]
+        for i in range(m - 1):
+            a, b = kept[i], kept[i + 1]
+            if a < 0 or b < 0 or b - a != 1:
+                continue
+            x0, x1 = xs[y, i], xs[y, i + 1]
+            # The stripe between the two edges must show the projected colour.
+            mid = np.int64(np.rint(np.float32(0.5) * (x0 + x1)))
+            mid = min(max(mid, 0), W - 1)
+            same = True
+            for c in range(channels):
+                seen = (rgb[y, mid, c] - low[y, mid, c]) > np.float32(0.5) * (
+                    high[y, mid, c] - low[y, mid, c]
+                )
+                if seen != (colors[a + 1, c] != 0):
+                    same = False
+            if not same:
+                continue
+            span = x1 - x0
+            reach = np.int64(
+                min(max(np.ceil(np.float32(10.0) / max(span, np.float32(1.0))), 1.0), 3.0)
+            )
+            curve = _segment_curvature(xs, kept, y, i, x0, x1, reach, m, sw32)
+            u0 = np.float64((a + 1) * stripe) - 0.5
+            px = np.float32(stripe) / span
+            s0, s1 = edge_sigma[y, i], edge_sigma[y, i + 1]
+            lo = np.int64(np.ceil(x0))
+            hi = np.int64(np.floor(x1))
+            for x in range(max(lo, 0), min(hi, W - 1) + 1):
+                frac = (np.float64(x) - np.float64(x0)) / np.float64(span)
+                u[y, x] = np.float32(
+                    u0
+                    + frac * stripe
+                    + (np.float64(x) - np.float64(x0))
+                    * (np.float64(x) - np.float64(x1))
+                    * np.float64(curve)
+                )
+                g0 = (1 - frac) * np.float64(s0)
+                g1 = frac * np.float64(s1)
+                sigma[y, x] = np.float32(np.float64(px) * np.sqrt(g0**2 + g1**2))
+    # Rows are matched independently: keep a pixel where the row above or below agrees.
+    tol = np.float32(2 * stripe)
+    keep = np.zeros((H, W), np.bool_)
+    for y in prange(H):
+        for x in range(W):
+            ok = y > 0 and abs(u[y, x] - u[y - 1, x]) <= tol
+            ok = ok or (y < H - 1 and abs(u[y, x] - u[y + 1, x]) <= tol)
+            keep[y, x] = ok
+    for y in prange(H):
+        for x in range(W):
+            if not keep[y, x]:
+                u[y, x] = np.nan
+    return u, sigma
+
+
+@njit(inline="always")
+def _segment_curvature(xs, kept, y, i, x0, x1, reach, m, sw32):  # pragma: no cover - compiled
+    """``DeBruijn._curvature`` of the segment between edges ``i`` and ``i + 1`` of row
+    ``y`` (0 where it cannot be estimated)."""
+    if i - reach < 0 or i + 1 + reach >= m:
+        return np.float32(0.0)
+    a0, a1 = kept[i], kept[i + 1]
+    ml, mr = kept[i - reach], kept[i + 1 + reach]
+    if ml < 0 or mr < 0 or not (ml < a0 and mr > a1):
+        return np.float32(0.0)
+    if a0 - ml > 2 * reach or mr - a1 > 2 * reach:
+        return np.float32(0.0)
+    xl, xr = xs[y, i - reach], xs[y, i + 1 + reach]
+    slope_l = np.float64(a0 - ml) * np.float64(sw32) / np.float64(x0 - xl)
+    slope_r = np.float64(mr - a1) * np.float64(sw32) / np.float64(xr - x1)
+    chord = np.float32(0.5) * (x1 + xr) - np.float32(0.5) * (xl + x0)
+    bend = 0.5 * (slope_r - slope_l) / np.float64(chord)
+    if not np.isfinite(bend) or not (x1 - x0 >= np.float32(6.0)):
+        return np.float32(0.0)
+    return np.float32(bend)
