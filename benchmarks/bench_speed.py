@@ -21,9 +21,9 @@ import numba
 import numpy as np
 from bench_decode import naive_gray
 from harness import Row, median_time
-from slscan.decode import GrayCode, PhaseShift
+from slscan.decode import DeBruijn, GrayCode, PhaseShift
 from slscan.decode.triangular import Triangular
-from slscan.simulate import RenderSettings, VirtualRig, default_scene
+from slscan.simulate import RenderSettings, SensorModel, VirtualRig, default_scene
 from slscan.triangulate import RangeMap, default_rig
 from slscan.triangulate.outliers import reject_outliers
 from slscan.triangulate.rangemap import grid_normals
@@ -113,6 +113,23 @@ def _peak_of(args: list[str]) -> float:
     return int(out.stdout) / 1e6
 
 
+def _upscaled(capture: Path, out: Path, size: tuple[int, int]) -> Path:
+    """A copy of ``capture`` with every frame resized to ``size`` (no rig, no truth)."""
+    import json
+
+    import cv2
+
+    out.mkdir()
+    manifest = json.loads((capture / "capture.json").read_text())
+    for entry in manifest["frames"]:
+        img = cv2.imread(str(capture / entry["file"]), cv2.IMREAD_UNCHANGED)
+        big = cv2.resize(img, size, interpolation=cv2.INTER_LINEAR)
+        cv2.imwrite(str(out / entry["file"]), big, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    manifest.update(rig=None, ground_truth=None)
+    (out / "capture.json").write_text(json.dumps(manifest))
+    return out
+
+
 def run(quick: bool = False) -> list[Row]:
     reps = 3 if quick else 7
     rig = default_rig()
@@ -148,6 +165,16 @@ def run(quick: bool = False) -> list[Row]:
         )
     )
 
+    from slscan.decode.frame_order import check_gray_order
+
+    rows += _compare(
+        "speed: Gray frame-order check 1280×1024",
+        "frame-order check (44-frame stack)",
+        lambda: check_gray_order(gray, stack),
+        reps,
+        note="run by slscan decode and reconstruct after every Gray decode",
+    )
+
     phase = PhaseShift(W, H, steps=8)
     phase_frames = vr.capture(phase.patterns())
     rows += _compare(
@@ -165,6 +192,18 @@ def run(quick: bool = False) -> list[Row]:
         lambda: tri.decode(tri_frames),
         reps,
         note=f"{tri.frame_count} frames",
+    )
+
+    debruijn = DeBruijn(W, H)
+    colour = VirtualRig(default_scene(), rig, RenderSettings(sensor=SensorModel(color=True)))
+    debruijn_frames = colour.capture(debruijn.patterns())
+    del colour
+    rows += _compare(
+        "speed: De Bruijn one shot 1280×1024",
+        "De Bruijn k=7 n=3",
+        lambda: debruijn.decode(debruijn_frames),
+        reps,
+        note="1 RGB frame",
     )
 
     corr = gray.decode(frames)
@@ -238,7 +277,20 @@ def run(quick: bool = False) -> list[Row]:
         script.write_text(PLAIN_SCRIPT)
         t_plain, _ = _process([sys.executable, str(script), str(capture), str(out)], reps)
         plain_peak = _peak_of([sys.executable, str(script), str(capture), str(out)])
+        # The process's own footprint (interpreter, libraries, compiled kernels): the peak
+        # of decoding a capture 1/64 the size.
+        tiny = Path(tmp) / "tiny"
+        subprocess.run(
+            [*SLSCAN, "simulate", "--out", str(tiny), "--codec", "gray", "--camera-scale",
+             "0.125"], check=True, capture_output=True,
+        )  # fmt: skip
+        footprint = _peak_of([*SLSCAN, "decode", str(tiny), "--out", str(out)])
+        # 12 megapixels: the capture's frames scaled up to 4096×3000, read from disk.
+        big = _upscaled(capture, Path(tmp) / "big", (4096, 3000))
+        t_big, _ = _process([*SLSCAN, "decode", str(big), "--out", str(out)], 2)
+        big_peak = _peak_of([*SLSCAN, "decode", str(big), "--out", str(out)])
     frames_gb = stack.nbytes / 1e9
+    big_gb = frames_gb * 4096 * 3000 / (W * H)
     base = "slscan decode (44-frame capture folder → .npz)"
     rows += [
         Row(
@@ -254,7 +306,18 @@ def run(quick: bool = False) -> list[Row]:
             t_dec,
             reps,
             note=f"peak memory {dec_peak:.2f} GB = {dec_peak / frames_gb:.1f}× the frames "
-            f"({frames_gb * 1000:.0f} MB as uint8); includes the frame-order check",
+            f"({frames_gb * 1000:.0f} MB as uint8), of it {footprint:.2f} GB the process "
+            f"itself (a 160×128 decode): the data {(dec_peak - footprint) / frames_gb:.1f}× "
+            "the frames; includes the frame-order check",
+        ),
+        Row(
+            group,
+            "slscan decode of a 4096×3000 44-frame capture",
+            t_big,
+            2,
+            note=f"{t_big / 12.288:.3f} s per megapixel against "
+            f"{t_dec / (W * H / 1e6):.3f} for the 1280×1024 command; peak memory "
+            f"{big_peak:.2f} GB = {big_peak / big_gb:.1f}× the frames ({big_gb:.2f} GB)",
         ),
         Row(
             group,

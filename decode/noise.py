@@ -9,9 +9,15 @@ holds only a few residual samples.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
+
+try:  # the compiled sampling (the same samples); NumPy otherwise
+    from .noise_kernel import pair_samples as _pair_samples
+except ImportError:  # pragma: no cover - depends on the environment
+    _pair_samples = None
 
 
 @dataclass(frozen=True)
@@ -52,6 +58,7 @@ def fit_noise_model(
     dof: int,
     scale: float = 1.0,
     max_samples: int = 200_000,
+    codes: np.ndarray | None = None,
 ) -> NoiseModel:
     """Fit ``σ² = a + b·I`` to per-pixel squared residuals.
 
@@ -60,6 +67,8 @@ def fit_noise_model(
         residual_sq: per-pixel sum of squared residuals, distributed as
             ``scale · σ²(I) · χ²(dof)``.
         dof: degrees of freedom of that sum; scale: its variance factor.
+        codes: optionally, an integer code per sample that increases with its intensity
+            (the camera's level): sorted by it instead (the same order, by radix).
 
     The fit uses 1 %-trimmed means of intensity bins (robust to stripe edges and mixed pixels,
     and unbiased for quantised low signals, unlike medians), corrected by the trimmed mean of
@@ -70,6 +79,8 @@ def fit_noise_model(
     y = np.asarray(residual_sq, dtype=np.float64).ravel()
     ok = np.isfinite(x) & np.isfinite(y)
     x, y = x[ok], y[ok]
+    if codes is not None:
+        codes = np.asarray(codes).ravel()[ok]
     # Mean of the lowest 99 % of a χ²(dof) sample, relative to σ²: x·f_k(x) = k·f_{k+2}(x).
     keep = 0.99
     trim_factor = scale * dof * _chi2_cdf_at_quantile(dof, keep) / keep
@@ -83,9 +94,10 @@ def fit_noise_model(
     if x.size > max_samples:  # an evenly spaced sample (a random one cost 10 ms per decode)
         idx = np.linspace(0, x.size - 1, max_samples).astype(np.int64)
         x, y = x[idx], y[idx]
+        codes = None if codes is None else codes[idx]
     # Sorted by intensity once, each bin is a slice (np.quantile of 21 levels of unsorted
     # data took 24 ms, and 20 boolean selections another 9).
-    order = np.argsort(x, kind="stable")
+    order = np.argsort(x if codes is None else codes, kind="stable")
     x, y = x[order], y[order]
     edges = np.quantile(x, np.linspace(0, 1, 21))
     bins = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, 19)
@@ -118,6 +130,18 @@ def noise_from_pairs(
     at the black level), which pins both ends of ``σ²(I)``. Every ``stride``-th pixel along
     each axis is enough for the fit. ``pairs`` may be in the camera's own type, with ``scale``
     mapping its values to [0, 1]."""
+    n_pairs = min(max_pairs, len(pairs) // 2)
+    if (
+        _pair_samples is not None
+        and not os.environ.get("SLSCAN_NO_NUMBA")
+        and isinstance(pairs, np.ndarray)
+        and pairs.dtype in (np.uint8, np.uint16)
+        and white.dtype == black.dtype == np.float32
+    ):
+        levels, residuals, codes = _pair_samples(
+            pairs, white, black, np.float32(scale), n_pairs, stride
+        )
+        return fit_noise_model(levels, residuals, dof=1, scale=2.0, codes=codes)
     sub = (slice(None, None, stride), slice(None, None, stride))
     pairs = np.multiply(pairs[: 2 * max_pairs][(slice(None), *sub)], scale, dtype=np.float32)
     white, black = white[sub], black[sub]

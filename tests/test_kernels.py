@@ -243,3 +243,25 @@ def test_frame_order_kernel_matches_numpy(sphere_rig, swap, monkeypatch):
     assert fast == slow
     assert fast.ok == (swap is None)
     assert fast.violations and fast.violations == slow.violations
+
+
+@pytest.mark.parametrize("bits", [8, 12])
+def test_noise_sampling_kernel_matches_numpy(sphere_rig, bits, monkeypatch):
+    """The noise model fitted from the compiled pair sampling (sorted by the camera's
+    integer levels) is the NumPy one, to the last bit, for 8- and 16-bit stacks."""
+    from slscan.decode.noise import noise_from_pairs
+
+    rig, _ = sphere_rig
+    vr = VirtualRig(sphere_scene(), rig, RenderSettings(sensor=SensorModel(bits=bits)))
+    codec = GrayCode(*rig.projector.size)
+    stack = np.stack(vr.capture(codec.patterns()))
+    if bits > 8:
+        stack <<= 16 - bits  # as a capture folder expands a 12-bit camera's frames
+    scale = np.float32(1.0 / np.iinfo(stack.dtype).max)
+    white = np.multiply(stack[0], scale, dtype=np.float32)
+    black = np.multiply(stack[1], scale, dtype=np.float32)
+    fast = noise_from_pairs(stack[2:], white, black, scale)
+    monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    slow = noise_from_pairs(stack[2:], white, black, scale)
+    assert fast == slow
+    assert 0 < fast.a < 1e-3 and 0 < fast.b < 1e-2
