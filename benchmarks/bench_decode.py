@@ -227,8 +227,8 @@ def run(quick: bool = False) -> list[Row]:
 
 
 def _debruijn_rows(rig, reps: int) -> list[Row]:
-    """One-shot De Bruijn decode of one colour frame: the compiled DP alignment against the
-    NumPy recurrences it replaced (the same matches, tests/test_debruijn.py)."""
+    """One-shot De Bruijn decode of one colour frame: the compiled decoder against the NumPy
+    decoder it replaced (the same result, tests/test_debruijn.py)."""
     from slscan.decode import DeBruijn
     from slscan.simulate import SensorModel
 
@@ -243,10 +243,10 @@ def _debruijn_rows(rig, reps: int) -> list[Row]:
         t_numpy = median_time(lambda: codec.decode(frames), reps)
     finally:
         del os.environ["SLSCAN_NO_NUMBA"]
-    base = "slscan debruijn, one shot (compiled alignment)"
+    base = "slscan debruijn, one shot (compiled)"
     return [
         Row(group, base, t_kernel, reps, note="1 frame, simulated bunny; target ≤ 100 ms"),
-        Row(group, "slscan debruijn, NumPy alignment (before)", t_numpy, reps, baseline=base),
+        Row(group, "slscan debruijn, NumPy decoder (before)", t_numpy, reps, baseline=base),
     ]
 
 

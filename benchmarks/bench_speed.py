@@ -17,6 +17,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import cv2
 import numba
 import numpy as np
 from bench_decode import naive_gray
@@ -113,18 +114,15 @@ def _peak_of(args: list[str]) -> float:
     return int(out.stdout) / 1e6
 
 
-def _upscaled(capture: Path, out: Path, size: tuple[int, int]) -> Path:
-    """A copy of ``capture`` with every frame resized to ``size`` (no rig, no truth)."""
+def _copy_frames(capture: Path, out: Path, change) -> Path:
+    """A copy of ``capture`` with ``change`` applied to every frame (no rig, no truth)."""
     import json
-
-    import cv2
 
     out.mkdir()
     manifest = json.loads((capture / "capture.json").read_text())
     for entry in manifest["frames"]:
         img = cv2.imread(str(capture / entry["file"]), cv2.IMREAD_UNCHANGED)
-        big = cv2.resize(img, size, interpolation=cv2.INTER_LINEAR)
-        cv2.imwrite(str(out / entry["file"]), big, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        cv2.imwrite(str(out / entry["file"]), change(img), [cv2.IMWRITE_PNG_COMPRESSION, 1])
     manifest.update(rig=None, ground_truth=None)
     (out / "capture.json").write_text(json.dumps(manifest))
     return out
@@ -278,19 +276,19 @@ def run(quick: bool = False) -> list[Row]:
         t_plain, _ = _process([sys.executable, str(script), str(capture), str(out)], reps)
         plain_peak = _peak_of([sys.executable, str(script), str(capture), str(out)])
         # The process's own footprint (interpreter, libraries, compiled kernels): the peak
-        # of decoding a capture 1/64 the size.
-        tiny = Path(tmp) / "tiny"
-        subprocess.run(
-            [*SLSCAN, "simulate", "--out", str(tiny), "--codec", "gray", "--camera-scale",
-             "0.125"], check=True, capture_output=True,
-        )  # fmt: skip
+        # of decoding a 160×128 window of the capture (1/64 of its pixels).
+        x0, y0 = (W - 160) // 2, (H - 128) // 2
+        tiny = _copy_frames(capture, Path(tmp) / "tiny", lambda f: f[y0 : y0 + 128, x0 : x0 + 160])
         footprint = _peak_of([*SLSCAN, "decode", str(tiny), "--out", str(out)])
         # 12 megapixels: the capture's frames scaled up to 4096×3000, read from disk.
-        big = _upscaled(capture, Path(tmp) / "big", (4096, 3000))
+        big = _copy_frames(
+            capture, Path(tmp) / "big", lambda f: cv2.resize(f, (4096, 3000), cv2.INTER_LINEAR)
+        )
         t_big, _ = _process([*SLSCAN, "decode", str(big), "--out", str(out)], 2)
         big_peak = _peak_of([*SLSCAN, "decode", str(big), "--out", str(out)])
     frames_gb = stack.nbytes / 1e9
-    big_gb = frames_gb * 4096 * 3000 / (W * H)
+    megapixels = stack[0].size / 1e6  # the camera's (the projector's size is W×H)
+    big_gb = frames_gb * 12.288 / megapixels
     base = "slscan decode (44-frame capture folder → .npz)"
     rows += [
         Row(
@@ -316,7 +314,7 @@ def run(quick: bool = False) -> list[Row]:
             t_big,
             2,
             note=f"{t_big / 12.288:.3f} s per megapixel against "
-            f"{t_dec / (W * H / 1e6):.3f} for the 1280×1024 command; peak memory "
+            f"{t_dec / megapixels:.3f} for the 1280×1024 command; peak memory "
             f"{big_peak:.2f} GB = {big_peak / big_gb:.1f}× the frames ({big_gb:.2f} GB)",
         ),
         Row(

@@ -244,11 +244,12 @@ class DeBruijn:
         """``(rgb, low, high, white, xs, vecs, edge_sigma, counts)`` of the frame ``img``:
         the NumPy path's float frame, local ranges, white and :meth:`_edges`, by one
         compiled pass over the rows."""
+        full = np.float32(full_scale(img.dtype))  # refuses an unsupported type first
         if img.dtype not in (np.uint8, np.uint16, np.float32):
-            img = img.astype(np.float32)
+            img = img.astype(np.float32)  # another float type: full scale 1 as well
         rgb, low, high, white, xs, vecs, den, counts, samples = _row_edges(
             np.ascontiguousarray(img),
-            np.float32(full_scale(img.dtype)),
+            full,
             int(self.window),
             np.float32(self.min_edge),
             self.channels,
