@@ -185,6 +185,25 @@ def test_mixed_frame_sizes(cli_capture, tmp_path, capsys):
     assert "frame 5 (col_bit09_inv) (frame_005.png) is 20x10 but frame 0 is 160x128" in err
 
 
+@pytest.mark.parametrize(
+    ("change", "said"),
+    [
+        (lambda f: f.astype(np.uint16) * 257, "is uint16 but frame 0 is uint8"),
+        (lambda f: cv2.cvtColor(f, cv2.COLOR_GRAY2BGR), "is a colour image but frame 0 is grey"),
+    ],
+    ids=["bit depth", "channels"],
+)
+def test_frames_of_mixed_types(cli_capture, tmp_path, capsys, change, said):
+    """The frames read into one stack: a frame of another bit depth or with colour channels
+    among grey ones is refused naming it (not stacked, not decoded)."""
+    cap = _copy(cli_capture, tmp_path)
+    frame = cv2.imread(str(cap / "frame_005.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(cap / "frame_005.png"), change(frame))
+    err = _error(capsys, ["decode", str(cap), "--out", str(tmp_path / "c.npz")])
+    assert f"frame 5 (col_bit09_inv) (frame_005.png) {said}" in err
+    assert not (tmp_path / "c.npz").exists()
+
+
 def test_unreadable_frame(cli_capture, tmp_path, capsys):
     cap = _copy(cli_capture, tmp_path)
     (cap / "frame_003.png").write_bytes(b"not a png")
