@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -354,17 +355,24 @@ def simulate_capture(
     )
     if resume and writer.manifest.get("complete") and not writer.missing_frames():
         return out  # resuming a complete capture does nothing
+    truth = None
     try:
         virtual = VirtualRig(scene, rig, settings)
         n = settings.samples_per_axis
         virtual.precompute(progress(f"precompute ({n}x{n} sample passes)") if progress else None)
-        write_simulation_files(writer, virtual, pose, turntable)
+        # The ground truth is compressed (a second) while the frames render: zlib and the
+        # PNG encoder release the GIL.
+        truth = write_simulation_files(writer, virtual, pose, turntable, background=True)
         projector, camera, clock = ideal_rig(virtual)
         session = CaptureSession(projector, camera, clock, IDEAL)
         todo = len(writer.missing_frames())
         bar = progress(f"render {todo} frames") if progress else None
         session.capture(codec.patterns(), writer, bar)
+        truth.result()
+        writer.set_ground_truth(GROUND_TRUTH_FILE)
     except BaseException:
+        if truth is not None:  # let it finish: its temporary file must not outlive abandon
+            truth.exception()
         writer.abandon()  # a run that failed before its first frame leaves no stub
         raise
     writer.finish()
@@ -402,8 +410,11 @@ def write_simulation_files(
     virtual: VirtualRig,
     pose: np.ndarray | None = None,
     turntable: tuple[np.ndarray, np.ndarray, float] | None = None,
-) -> None:
-    """The rig file and the ground truth of a simulated capture, recorded in its manifest."""
+    background: bool = False,
+) -> Future | None:
+    """The rig file and the ground truth of a simulated capture, recorded in its manifest.
+    With ``background``, the ground truth is written on a thread: the returned future
+    finishes it, and the caller records it (``writer.set_ground_truth``) once it is done."""
     out = writer.folder
     virtual.rig.save(out / RIG_FILE)
     writer.set_rig(RIG_FILE)
@@ -413,8 +424,14 @@ def write_simulation_files(
     truth = virtual.ground_truth()
     if pose is not None:
         truth.pose = np.asarray(pose, float)
+    if background:
+        pool = ThreadPoolExecutor(1, thread_name_prefix="slscan-ground-truth")
+        future = pool.submit(truth.save, out / GROUND_TRUTH_FILE)
+        pool.shutdown(wait=False)  # the thread ends with the save
+        return future
     truth.save(out / GROUND_TRUTH_FILE)
     writer.set_ground_truth(GROUND_TRUTH_FILE)
+    return None
 
 
 def _digest(data: str | bytes) -> str:

@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
+
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def finish(mask, u, v, sigma_u, sigma_v, sigma_ref):  # pragma: no cover - compiled
@@ -31,3 +33,7 @@ def finish(mask, u, v, sigma_u, sigma_v, sigma_ref):  # pragma: no cover - compi
             s = su if np.isnan(sv) else (sv if np.isnan(su) else max(su, sv))
             conf[y, x] = 0.0 if np.isnan(s) else ref / (ref + s)
     return conf
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+finish = deferring_interrupts(finish)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
+
 
 @njit(parallel=True, cache=True)
 def align_rows(vecs, counts, expected, taken, threshold, bonus, passes):  # pragma: no cover
@@ -419,3 +421,9 @@ def _segment_curvature(xs, kept, y, i, x0, x1, reach, m, sw32):  # pragma: no co
     if not np.isfinite(bend) or not (x1 - x0 >= np.float32(6.0)):
         return np.float32(0.0)
     return np.float32(bend)
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+align_rows, row_edges, interpolate_rows = deferring_interrupts(
+    align_rows, row_edges, interpolate_rows
+)

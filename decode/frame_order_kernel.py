@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
+
 
 @njit(parallel=True, cache=True)
 def order_planes(
@@ -60,3 +62,7 @@ def order_planes(
             clean[y, x] = n_weak == 0
             usable[y, x] = n_weak <= 1
     return lit, clean, usable, planes, off, judged
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+order_planes = deferring_interrupts(order_planes)

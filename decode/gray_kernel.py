@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
+
 VALID = np.uint8(1)
 ON_EDGE = np.uint8(2)
 
@@ -223,3 +225,7 @@ def refine_lines(
                 sigma[y, x] = out_sigma[g, i]
                 ok[y, x] = out_ok[g, i]
     return refined, ok, sigma
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+axis_codes, refine_lines = deferring_interrupts(axis_codes, refine_lines)

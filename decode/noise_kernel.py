@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
+
 
 @njit(parallel=True, cache=True)
 def pair_samples(pairs, white, black, scale, n_pairs, stride):  # pragma: no cover - compiled
@@ -60,3 +62,7 @@ def pair_samples(pairs, white, black, scale, n_pairs, stride):  # pragma: no cov
                 codes[k + n_b] = np.uint16(np.rint(bl / scale))
                 k += 1
     return levels, residuals, codes
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+pair_samples = deferring_interrupts(pair_samples)

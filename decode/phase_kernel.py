@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
 from .gray_kernel import gray_bits_row, gray_decode
 
 MODULATED = np.uint8(1)
@@ -90,3 +91,7 @@ def gray_unwrapped_axis(
             sigma_out[y, x] = sigma
             flags[y, x] = flag
     return x_out, sigma_out, flags
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+gray_unwrapped_axis = deferring_interrupts(gray_unwrapped_axis)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
 from .gray_kernel import gray_bits_row, gray_decode
 
 VALID = np.uint8(1)
@@ -124,3 +125,7 @@ def ratio_axis(
             x_out[y, x] = xp
             sigma_out[y, x] = sigma
     return x_out, sigma_out, flags
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+ratio_axis = deferring_interrupts(ratio_axis)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..interrupts import deferring_interrupts
+
 KERNEL_CODES = {"none": 0, "huber": 1, "cauchy": 2, "tukey": 3, "welsch": 4}
 
 
@@ -89,3 +91,7 @@ def gicp_normal_equations(pc, d, ns, nq, w, s2, eps, kernel, kscale):  # pragma:
                 s += MJ[t, r] * d[i, t]
             b[r] -= wi * s
     return A, b, maha
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+gicp_normal_equations = deferring_interrupts(gicp_normal_equations)

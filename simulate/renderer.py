@@ -142,12 +142,17 @@ class VirtualRig:
     def _render(
         self, sensor: dict, integrator: dict, seed: int = 0, scene: object | None = None
     ) -> np.ndarray:
-        img = self.mi.render(
-            scene if scene is not None else self._mi_scene,
-            sensor=self.mi.load_dict(sensor),
-            integrator=self.mi.load_dict(integrator),
-            seed=seed,
-        )
+        try:
+            img = self.mi.render(
+                scene if scene is not None else self._mi_scene,
+                sensor=self.mi.load_dict(sensor),
+                integrator=self.mi.load_dict(integrator),
+                seed=seed,
+            )
+        except RuntimeError as exc:  # Dr.Jit wraps a Ctrl-C inside the render in its error
+            if isinstance(exc.__cause__, KeyboardInterrupt):
+                raise KeyboardInterrupt from None
+            raise
         # A view of Dr.Jit's buffer, not a copy: its allocator reuses memory between renders,
         # where a fresh NumPy image per pass pays the page faults of 47 MB each time.
         return np.asarray(img, dtype=np.float32)

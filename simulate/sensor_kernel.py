@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
+
 
 @njit(parallel=True, cache=True)
 def noisy_counts(mean, shot, noise, read, dn_per_electron, max_dn, out):  # pragma: no cover
@@ -21,3 +23,7 @@ def noisy_counts(mean, shot, noise, read, dn_per_electron, max_dn, out):  # prag
             e += noise[i] * read
         dn = np.rint(e * dn_per_electron)
         out[i] = min(max(dn, np.float32(0.0)), max_dn)
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+noisy_counts = deferring_interrupts(noisy_counts)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
+
 
 @njit(inline="always")
 def _close(points, mask, y0, x0, y1, x1, fx, ratio):  # pragma: no cover - compiled
@@ -158,3 +160,9 @@ def normals(points, mask, right, down):  # pragma: no cover - compiled
             out[y, x, 1] = n1
             out[y, x, 2] = n2
     return out
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+continuity, flying, component_sizes, normals = deferring_interrupts(
+    continuity, flying, component_sizes, normals
+)

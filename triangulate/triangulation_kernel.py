@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..interrupts import deferring_interrupts
+
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def optimal_points(
@@ -90,3 +92,7 @@ def optimal_points(
             points[y, x, 2] = s * d2
             sigma_out[y, x] = sig
     return points, sigma_out
+
+
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+optimal_points = deferring_interrupts(optimal_points)

@@ -1,0 +1,49 @@
+"""Ctrl-C during a compiled kernel: held until the kernel returns, then raised.
+
+Numba's parallel kernels do not stop for signals, and a SIGINT that arrives while one runs
+is handled as the call returns, in the middle of boxing its result: a kernel that returns a
+tuple then fails with ``SystemError: … returned a result with an exception set`` (and, in a
+long precompute, can crash the process). Wrapped entry points record the signal instead and
+raise :class:`KeyboardInterrupt` once the kernel is done (a second or two at most), so the
+command line ends with its one ``interrupted`` line and keeps what it wrote.
+"""
+
+from __future__ import annotations
+
+import functools
+import signal
+import threading
+from collections.abc import Callable
+from typing import Any
+
+
+def deferring_interrupts(*kernels: Callable[..., Any]) -> Any:
+    """The ``kernels`` (compiled functions called from Python), each wrapped so that a
+    SIGINT received while it runs is raised as :class:`KeyboardInterrupt` after it returns.
+    Returns one wrapper for one kernel, else a tuple of them."""
+    wrapped = tuple(_deferring(k) for k in kernels)
+    return wrapped[0] if len(wrapped) == 1 else wrapped
+
+
+def _deferring(kernel: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(kernel)
+    def call(*args: Any) -> Any:
+        # Only the main thread receives Python's signals, and only the default handler
+        # raises mid-call; a handler someone else installed is left alone.
+        if (
+            threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+        ):
+            return kernel(*args)
+        received: list[int] = []
+        signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+        try:
+            result = kernel(*args)
+        finally:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+        if received:
+            raise KeyboardInterrupt
+        return result
+
+    call.kernel = kernel  # type: ignore[attr-defined]  # the compiled function itself
+    return call
