@@ -27,7 +27,7 @@ import numpy as np
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
 from .frames import frame_stack, to_float_stack
-from .layout import lit_pixels
+from .layout import lit_mask, lit_pixels
 from .noise import noise_from_pairs
 from .parameters import GRAY, default
 from .subpixel import refine_from_edges
@@ -214,10 +214,9 @@ class GrayCode:
             stack, scale = to_float_stack(frames, self.frame_count), np.float32(1.0)
         white = np.multiply(stack[0], scale, dtype=np.float32)
         black = np.multiply(stack[1], scale, dtype=np.float32)
-        lit, _ = lit_pixels(white, black, self.min_contrast)
+        lit = lit_mask(white, black, self.min_contrast)
         mask = lit.copy()
         noise = noise_from_pairs(stack[2:], white, black, scale) if self.subpixel else None
-        levels = 0.5 * (white + black)
         decoded = []
         weak: list[np.ndarray | None] = []  # per axis: pixels on an XOR base-plane edge
         k = 2
@@ -279,6 +278,7 @@ class GrayCode:
                     )  # fmt: skip
                 else:
                     diffs = np.stack([_bit_diff(stack, scale, first + 2 * i) for i in range(bits)])
+                    levels = 0.5 * (white + black)
                     refined, done, sigma = refine_from_edges(
                         value, refine_mask, diffs, bits, 1 - axis, noise, levels
                     )

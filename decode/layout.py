@@ -59,6 +59,17 @@ def lit_pixels(
         FrameError: when no pixel does (a black capture, or the projector not seen).
     """
     contrast = white - black
+    lit = _checked_lit(contrast, min_contrast)
+    inv = np.where(lit, 1.0 / np.where(lit, contrast, 1.0), 0.0).astype(np.float32)
+    return lit, inv
+
+
+def lit_mask(white: np.ndarray, black: np.ndarray, min_contrast: float) -> np.ndarray:
+    """The lit pixels of :func:`lit_pixels` alone (same error when there are none)."""
+    return _checked_lit(white - black, min_contrast)
+
+
+def _checked_lit(contrast: np.ndarray, min_contrast: float) -> np.ndarray:
     lit = contrast >= min_contrast
     if not np.any(lit):
         raise FrameError(
@@ -66,5 +77,4 @@ def lit_pixels(
             f"(largest is {float(contrast.max()):.1%}): the capture is black or the "
             "projector was not seen; check exposure, projector and frame order"
         )
-    inv = np.where(lit, 1.0 / np.where(lit, contrast, 1.0), 0.0).astype(np.float32)
-    return lit, inv
+    return lit
