@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..compiled import use_compiled
 from ..errors import SlscanError
 
 try:  # the compiled end of a decode (the same values, one pass); NumPy otherwise
@@ -116,7 +116,7 @@ def assemble(
         a = np.full(mask.shape, np.nan, np.float32) if a is None else np.asarray(a, np.float32)
         out.append(np.ascontiguousarray(a))
     u, v, su, sv = out
-    if _kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA"):
+    if use_compiled(_kernel):
         conf = _kernel(np.ascontiguousarray(mask), u, v, su, sv, SIGMA_REF)
     else:
         for a in out:

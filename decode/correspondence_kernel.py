@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -35,5 +35,5 @@ def finish(mask, u, v, sigma_u, sigma_v, sigma_ref):  # pragma: no cover - compi
     return conf
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 finish = deferring_interrupts(finish)

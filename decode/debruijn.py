@@ -19,12 +19,12 @@ linearly. One frame; columns only.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..compiled import use_compiled
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
 from .frames import FrameError, full_scale
@@ -195,9 +195,7 @@ class DeBruijn:
             raise FrameError(f"De Bruijn colour stripes need an RGB frame, got shape {img.shape}")
         W = img.shape[1]
         # The compiled sliding window reflects once at each end: rows wider than it.
-        compiled = (
-            _row_edges is not None and not os.environ.get("SLSCAN_NO_NUMBA") and W > self.window
-        )
+        compiled = use_compiled(_row_edges) and W > self.window
         if compiled:
             rgb, low, high, white, xs, vecs, edge_sigma, counts = self._edges_compiled(img)
         else:
@@ -320,7 +318,7 @@ class DeBruijn:
         # runs win over fragmented alignments with as many matches (small alphabets have many).
         bonus = np.float32(0.5)
         untaken = np.full(vecs.shape[:2], -1, np.int64)
-        if _align_rows is not None and not os.environ.get("SLSCAN_NO_NUMBA"):
+        if use_compiled(_align_rows):
             return _align_rows(
                 np.ascontiguousarray(vecs, np.float32),
                 np.ascontiguousarray(counts, np.int64),

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 
 @njit(parallel=True, cache=True)
@@ -423,7 +423,7 @@ def _segment_curvature(xs, kept, y, i, x0, x1, reach, m, sw32):  # pragma: no co
     return np.float32(bend)
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 align_rows, row_edges, interpolate_rows = deferring_interrupts(
     align_rows, row_edges, interpolate_rows
 )

@@ -19,13 +19,13 @@ restores the order names the frames to look at.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..compiled import use_compiled
 from .frames import full_scale, to_float_stack
 
 try:  # the compiled first pass (the same masks and planes); NumPy otherwise
@@ -188,8 +188,7 @@ def _axis_relations(codec: GrayCode, frames, first: int, bits: int, along: int) 
     is; otherwise only those lines of the axis's frames are converted to float."""
     min_lit = max(codec.min_contrast, 0.02)
     if (
-        _order_planes is not None
-        and not os.environ.get("SLSCAN_NO_NUMBA")
+        use_compiled(_order_planes)
         and isinstance(frames, np.ndarray)
         and frames.ndim == 3
         and frames.dtype in (np.uint8, np.uint16, np.float32)

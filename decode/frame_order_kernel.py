@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 
 @njit(parallel=True, cache=True)
@@ -64,5 +64,5 @@ def order_planes(
     return lit, clean, usable, planes, off, judged
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 order_planes = deferring_interrupts(order_planes)

@@ -82,10 +82,9 @@ def frame_stack(
         FrameError: as :func:`to_float_stack`.
     """
     n, shape, dtype = _check_frames(frames, expected)
-    if np.asarray(frames[0]).ndim == 3:
-        return to_float_stack(frames, expected), np.float32(1.0)
-    if np.issubdtype(dtype, np.floating) and dtype != np.float32:
-        return to_float_stack(frames, expected), np.float32(1.0)
+    colour = np.asarray(frames[0]).ndim == 3
+    if colour or (np.issubdtype(dtype, np.floating) and dtype != np.float32):
+        return _checked_float_stack(frames, n, shape, dtype), np.float32(1.0)
     scale = np.float32(1.0 / full_scale(dtype))
     if isinstance(frames, np.ndarray):
         return np.ascontiguousarray(frames), scale
@@ -93,6 +92,15 @@ def frame_stack(
     for i, f in enumerate(frames):
         out[i] = f
     return out, scale
+
+
+def white_and_black(stack: np.ndarray, scale: np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """Frames 0 and 1 of a :func:`frame_stack` (all-white and all-black patterns) as float32
+    in [0, 1], ``H×W`` each."""
+    return (
+        np.multiply(stack[0], scale, dtype=np.float32),
+        np.multiply(stack[1], scale, dtype=np.float32),
+    )
 
 
 def _checked_float_stack(frames, n: int, shape: tuple, dtype: np.dtype) -> np.ndarray:

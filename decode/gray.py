@@ -18,15 +18,15 @@ is rejected instead of decoding to a value that belongs to neither surface.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..compiled import use_compiled
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
-from .frames import frame_stack, to_float_stack
+from .frames import frame_stack, to_float_stack, white_and_black
 from .layout import lit_mask, lit_pixels
 from .noise import noise_from_pairs
 from .parameters import GRAY, default
@@ -207,13 +207,12 @@ class GrayCode:
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with projector contrast.
         """
-        compiled = _compiled()
+        compiled = use_compiled(_kernels)
         if compiled:
             stack, scale = frame_stack(frames, self.frame_count)
         else:
             stack, scale = to_float_stack(frames, self.frame_count), np.float32(1.0)
-        white = np.multiply(stack[0], scale, dtype=np.float32)
-        black = np.multiply(stack[1], scale, dtype=np.float32)
+        white, black = white_and_black(stack, scale)
         lit = lit_mask(white, black, self.min_contrast)
         mask = lit.copy()
         noise = noise_from_pairs(stack[2:], white, black, scale) if self.subpixel else None
@@ -348,11 +347,6 @@ def _bit_diff(stack: np.ndarray, scale: np.float32, plane: int) -> np.ndarray:
     """Pattern − inverse of the bit plane at frame ``plane`` (float32, fraction of full scale)."""
     p = np.multiply(stack[plane], scale, dtype=np.float32)
     return p - np.multiply(stack[plane + 1], scale, dtype=np.float32)
-
-
-def _compiled() -> bool:
-    """Whether the compiled kernels run (Numba installed and SLSCAN_NO_NUMBA unset)."""
-    return _kernels is not None and not os.environ.get("SLSCAN_NO_NUMBA")
 
 
 def _bridge_base_edges(

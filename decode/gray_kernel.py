@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 VALID = np.uint8(1)
 ON_EDGE = np.uint8(2)
@@ -227,5 +227,5 @@ def refine_lines(
     return refined, ok, sigma
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 axis_codes, refine_lines = deferring_interrupts(axis_codes, refine_lines)

@@ -9,10 +9,11 @@ holds only a few residual samples.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..compiled import use_compiled
 
 try:  # the compiled sampling (the same samples); NumPy otherwise
     from .noise_kernel import pair_samples as _pair_samples
@@ -132,8 +133,7 @@ def noise_from_pairs(
     mapping its values to [0, 1]."""
     n_pairs = min(max_pairs, len(pairs) // 2)
     if (
-        _pair_samples is not None
-        and not os.environ.get("SLSCAN_NO_NUMBA")
+        use_compiled(_pair_samples)
         and isinstance(pairs, np.ndarray)
         and pairs.dtype in (np.uint8, np.uint16)
         and white.dtype == black.dtype == np.float32

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 
 @njit(parallel=True, cache=True)
@@ -64,5 +64,5 @@ def pair_samples(pairs, white, black, scale, n_pairs, stride):  # pragma: no cov
     return levels, residuals, codes
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 pair_samples = deferring_interrupts(pair_samples)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 from .gray_kernel import gray_bits_row, gray_decode
 
 MODULATED = np.uint8(1)
@@ -93,5 +93,5 @@ def gray_unwrapped_axis(
     return x_out, sigma_out, flags
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 gray_unwrapped_axis = deferring_interrupts(gray_unwrapped_axis)

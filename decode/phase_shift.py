@@ -24,15 +24,15 @@ bits (pattern, inverse; most significant first) followed by the N phase frames; 
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..compiled import use_compiled
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
-from .frames import FrameError, frame_stack, to_float_stack
+from .frames import FrameError, frame_stack, to_float_stack, white_and_black
 from .layout import AxisPatterns
 from .noise import NoiseModel, fit_noise_model, noise_from_pairs
 from .parameters import PHASE, default
@@ -44,10 +44,6 @@ try:  # the compiled kernel for Gray unwrapping (the same results, faster); NumP
     from .phase_kernel import gray_unwrapped_axis as _kernel
 except ImportError:  # pragma: no cover - depends on the environment
     _kernel = None
-
-
-def _compiled() -> bool:
-    return _kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA")
 
 
 UNWRAPPINGS = ("gray", "heterodyne")
@@ -200,7 +196,7 @@ class PhaseShift(AxisPatterns):
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with fringe modulation.
         """
-        if self.unwrapping == "gray" and _compiled():
+        if self.unwrapping == "gray" and use_compiled(_kernel):
             return self._decode_compiled(frames)
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
@@ -247,8 +243,7 @@ class PhaseShift(AxisPatterns):
         """:meth:`decode` with Gray unwrapping by the compiled kernel, one pass per axis over
         the frames in their own type (the NumPy path above is its reference)."""
         stack, scale = frame_stack(frames, self.frame_count)
-        white = np.multiply(stack[0], scale, dtype=np.float32)
-        black = np.multiply(stack[1], scale, dtype=np.float32)
+        white, black = white_and_black(stack, scale)
         mask = np.ones(white.shape, bool)
         results = {"col": None, "row": None}
         sigmas = {"col": None, "row": None}

@@ -27,17 +27,17 @@ inverse; most significant first) followed by the N triangular patterns.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
+from ..compiled import use_compiled
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
-from .frames import frame_stack, to_float_stack
-from .layout import AxisPatterns, lit_pixels
+from .frames import frame_stack, to_float_stack, white_and_black
+from .layout import AxisPatterns, lit_mask, lit_pixels
 from .noise import noise_from_pairs
 from .parameters import TRIANGULAR, default
 from .response import precompensate, response_lut
@@ -47,10 +47,6 @@ try:  # the compiled kernel (the same results, many times faster); NumPy otherwi
     from .triangular_kernel import ratio_axis as _kernel
 except ImportError:  # pragma: no cover - depends on the environment
     _kernel = None
-
-
-def _compiled() -> bool:
-    return _kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA")
 
 
 STEPS = (2, 3, 4, 6)
@@ -161,7 +157,7 @@ class Triangular(AxisPatterns):
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with projector contrast.
         """
-        if _compiled():
+        if use_compiled(_kernel):
             return self._decode_compiled(frames)
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
@@ -208,9 +204,8 @@ class Triangular(AxisPatterns):
         """:meth:`decode` by the compiled kernel, one pass per axis over the frames in their
         own type (the NumPy path is its reference)."""
         stack, scale = frame_stack(frames, self.frame_count)
-        white = np.multiply(stack[0], scale, dtype=np.float32)
-        black = np.multiply(stack[1], scale, dtype=np.float32)
-        lit_pixels(white, black, self.min_contrast)  # raises where nothing is lit
+        white, black = white_and_black(stack, scale)
+        lit_mask(white, black, self.min_contrast)  # raises where nothing is lit
         noise = noise_from_pairs(stack[2:], white, black, scale)
         a, b = region_models(self.steps)
         mask = np.ones(white.shape, bool)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 from .gray_kernel import gray_bits_row, gray_decode
 
 VALID = np.uint8(1)
@@ -127,5 +127,5 @@ def ratio_axis(
     return x_out, sigma_out, flags
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 ratio_axis = deferring_interrupts(ratio_axis)

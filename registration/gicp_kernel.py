@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 KERNEL_CODES = {"none": 0, "huber": 1, "cauchy": 2, "tukey": 3, "welsch": 4}
 
@@ -93,5 +93,5 @@ def gicp_normal_equations(pc, d, ns, nq, w, s2, eps, kernel, kscale):  # pragma:
     return A, b, maha
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 gicp_normal_equations = deferring_interrupts(gicp_normal_equations)

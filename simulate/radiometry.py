@@ -6,12 +6,12 @@ reference distance under a full-white pattern (see :mod:`slscan.simulate.scene`)
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
+from ..compiled import use_compiled
 from ..errors import SlscanError
 
 try:  # the compiled sensor (the same counts in one pass); NumPy otherwise
@@ -136,7 +136,7 @@ class SensorModel:
             if low.size:
                 poisson = rng.poisson(mean.reshape(-1)[low].astype(np.float64))
         noise = rng.standard_normal(mean.shape, dtype=np.float32) if self.read_noise > 0 else None
-        if _noisy_counts is not None and not os.environ.get("SLSCAN_NO_NUMBA"):
+        if use_compiled(_noisy_counts):
             out = np.empty(mean.shape, dtype=self.dtype)
             unused = np.empty(1, np.float32)
             _noisy_counts(

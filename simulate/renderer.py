@@ -16,13 +16,13 @@ Frames then pass through the projector response and the camera sensor model.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 
+from ..compiled import use_compiled
 from ..errors import SlscanError
 from ..triangulate.lens import project
 from ..triangulate.rig import Rig
@@ -192,7 +192,7 @@ class VirtualRig:
         centre = len(offsets) // 2
         z_min = np.full((H, W), np.inf)
         z_max = np.full((H, W), -np.inf)
-        compiled = _transport_kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA")
+        compiled = use_compiled(_transport_kernel)
         color = self.settings.sensor.color
         if compiled:
             positions = np.empty((len(offsets), H, W, 3), np.float32)
@@ -429,7 +429,7 @@ class VirtualRig:
             if self._ambient_camera is None:  # the ambient image as the camera sees it, once
                 self._ambient_camera = sensor.to_camera(self._ambient_image()).astype(np.float32)
             T = self._transport
-            if _transport_product is None or os.environ.get("SLSCAN_NO_NUMBA"):
+            if not use_compiled(_transport_product):
                 return (T @ emitted.ravel()).reshape(H, W) + self._ambient_camera
             flat = np.ascontiguousarray(emitted, dtype=np.float32).reshape(-1)
             ambient = self._ambient_camera.reshape(-1)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 
 @njit(parallel=True, cache=True)
@@ -25,5 +25,5 @@ def noisy_counts(mean, shot, noise, read, dn_per_electron, max_dn, out):  # prag
         out[i] = min(max(dn, np.float32(0.0)), max_dn)
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 noisy_counts = deferring_interrupts(noisy_counts)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 MAX_ENTRIES = 64  # per camera pixel: up to 4 texels for each of up to 16 samples, unmerged
 
@@ -172,7 +172,7 @@ def transport_product(indptr, indices, data, emitted, ambient):  # pragma: no co
     return out
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 store_pass, transport_csr, transport_product = deferring_interrupts(
     store_pass, transport_csr, transport_product
 )

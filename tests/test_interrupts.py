@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from slscan.interrupts import deferring_interrupts
+from slscan.compiled import deferring_interrupts
 
 numba = pytest.importorskip("numba")
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 
 @njit(inline="always")
@@ -162,7 +162,7 @@ def normals(points, mask, right, down):  # pragma: no cover - compiled
     return out
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 continuity, flying, component_sizes, normals = deferring_interrupts(
     continuity, flying, component_sizes, normals
 )

@@ -11,9 +11,9 @@ the continuity graph smaller than ``min_component`` pixels.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
+
+from ..compiled import use_compiled
 
 try:  # compiled grid kernels (the same results, one pass each); NumPy and SciPy otherwise
     from . import grid_kernel as _kernels
@@ -23,7 +23,7 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 def compiled() -> bool:
     """Whether the compiled grid kernels run (Numba installed, SLSCAN_NO_NUMBA unset)."""
-    return _kernels is not None and not os.environ.get("SLSCAN_NO_NUMBA")
+    return use_compiled(_kernels)
 
 
 def neighbours_close(

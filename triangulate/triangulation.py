@@ -18,10 +18,9 @@ Lens distortion of both devices is honoured (pixels are undistorted exactly, see
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
+from ..compiled import use_compiled
 from ..errors import SlscanError
 from .lens import cached_camera_rays, camera_rays, pixels_to_normalized, project
 from .rig import Rig
@@ -126,7 +125,7 @@ def triangulate_optimal(
         points ``H×W×3`` (camera frame, mm, NaN where invalid) and the standard deviation of
         each point along its camera ray, ``H×W`` mm (NaN where invalid).
     """
-    if _kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA"):
+    if use_compiled(_kernel):
         return _optimal_compiled(rig, u, v, mask, sigma_u, sigma_v, iterations, sigma_floor)
     mask, d, target = _rays(rig, u, v, mask)
     s = np.einsum("ij,ij->i", _midpoints(rig, d, target), d)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..interrupts import deferring_interrupts
+from ..compiled import deferring_interrupts
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -94,5 +94,5 @@ def optimal_points(
     return points, sigma_out
 
 
-# Ctrl-C while a kernel runs is raised when it returns (see slscan.interrupts).
+# Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
 optimal_points = deferring_interrupts(optimal_points)

@@ -1,20 +1,32 @@
-"""Ctrl-C during a compiled kernel: held until the kernel returns, then raised.
+"""How slscan runs its compiled (Numba) kernels: whether they run at all, and Ctrl-C while
+they do.
+
+Every kernel has a NumPy reference path; :func:`use_compiled` picks the kernel where Numba
+imported it and ``SLSCAN_NO_NUMBA`` is unset (the tests run both and hold them equal).
 
 Numba's parallel kernels do not stop for signals, and a SIGINT that arrives while one runs
 is handled as the call returns, in the middle of boxing its result: a kernel that returns a
 tuple then fails with ``SystemError: … returned a result with an exception set`` (and, in a
-long precompute, can crash the process). Wrapped entry points record the signal instead and
-raise :class:`KeyboardInterrupt` once the kernel is done (a second or two at most), so the
-command line ends with its one ``interrupted`` line and keeps what it wrote.
+long precompute, can crash the process). Entry points wrapped by
+:func:`deferring_interrupts` record the signal instead and raise :class:`KeyboardInterrupt`
+once the kernel is done (a second or two at most), so the command line ends with its one
+``interrupted`` line and keeps what it wrote.
 """
 
 from __future__ import annotations
 
 import functools
+import os
 import signal
 import threading
 from collections.abc import Callable
 from typing import Any
+
+
+def use_compiled(kernel: object | None) -> bool:
+    """Whether a compiled kernel runs: it imported (None where Numba is missing) and
+    ``SLSCAN_NO_NUMBA`` does not ask for the NumPy reference path."""
+    return kernel is not None and not os.environ.get("SLSCAN_NO_NUMBA")
 
 
 def deferring_interrupts(*kernels: Callable[..., Any]) -> Any:
