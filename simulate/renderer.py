@@ -26,11 +26,12 @@ from ..compiled import use_compiled
 from ..errors import SlscanError
 from ..triangulate.lens import project
 from ..triangulate.rig import Rig
+from .direct_samples import direct_samples, mitsuba_sensor_samples
 from .ground_truth import GroundTruth
 from .mitsuba_scene import PROJECTOR_ID, pad_pattern, scene_dict, sensor_dict
 from .radiometry import ProjectorResponse, SensorModel
 from .scene import Scene, SceneError
-from .variant import mitsuba
+from .variant import is_jit, mitsuba
 
 try:  # the compiled transport assembly (the same matrix, 20× faster); NumPy otherwise
     from .transport_kernel import store_pass as _store_pass
@@ -157,6 +158,16 @@ class VirtualRig:
         # where a fresh NumPy image per pass pays the page faults of 47 MB each time.
         return np.asarray(img, dtype=np.float32)
 
+    def _direct_pass(
+        self, offset: tuple[float, float], out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Radiance under the current (white) texture, hit points and normals of the rays
+        through image points (x + ox, y + oy): ``H×W×9`` float32 (see :mod:`.direct_samples`;
+        Mitsuba's own sensor and ``aov`` film in the scalar variant)."""
+        if is_jit(self.mi):
+            return direct_samples(self.mi, self._mi_scene, self.rig.camera, offset, out)
+        return mitsuba_sensor_samples(self._render, self.mi, self.rig.camera, offset)
+
     def _sample_offsets(self) -> list[tuple[float, float]]:
         n = self.settings.samples_per_axis
         steps = [(i + 0.5) / n - 0.5 for i in range(n)]
@@ -177,11 +188,6 @@ class VirtualRig:
         W, H = cam.size
         Wp, Hp = proj.size
         n_pix = W * H
-        integrator = {
-            "type": "aov",
-            "aovs": "pos:position,nn:geo_normal",
-            "img": {"type": "path", "max_depth": 2, "hide_emitters": True},
-        }
         self._set_emitted(np.ones((Hp, Wp), dtype=np.float32))
         offsets = self._sample_offsets()
         # Pinhole projection into the projector (the renderer refuses distortion):
@@ -197,8 +203,9 @@ class VirtualRig:
         if compiled:
             positions = np.empty((len(offsets), H, W, 3), np.float32)
             values = np.empty((len(offsets), H, W, 4 if color else 1), np.float32)
+        out = None
         for k, offset in enumerate(offsets):
-            out = self._render(sensor_dict(self.mi, cam, offset), integrator)
+            out = self._direct_pass(offset, out)
             if compiled:  # what the kernel needs of each pass: hit points and white radiance
                 _store_pass(out, positions[k], values[k], z_min, z_max)
                 if k == centre:

@@ -15,7 +15,9 @@ from slscan.simulate import (
     VirtualRig,
     plane_scene,
 )
+from slscan.simulate.direct_samples import direct_samples, mitsuba_sensor_samples
 from slscan.simulate.mitsuba_scene import sensor_dict
+from slscan.simulate.variant import is_jit
 from slscan.triangulate.lens import pixel_grid, project
 
 NO_RESPONSE = ProjectorResponse(gamma=1.0, black_level=0.0)
@@ -120,6 +122,41 @@ def test_a_plane_seen_by_hand():
     assert differ.sum() <= 20 and np.all(beyond[differ] < 0.5)
     np.testing.assert_allclose(gt.u[lit], u[lit], atol=1e-3)
     np.testing.assert_allclose(gt.v[lit], v[lit], atol=1e-3)
+
+
+GLOSSY_BOX = Scene.from_dict(
+    {
+        "ambient": 0.0,
+        "objects": [
+            {"shape": "plane", "point": [0, 0, 600], "normal": [0, 0, -1], "size": [2000, 2000]},
+            {
+                "shape": "box",
+                "center": [0, 0, 500],
+                "size": [40, 40, 40],
+                "albedo": [0.7, 0.5, 0.3],
+                "roughness": 0.3,
+                "specular": 0.4,
+            },
+        ],
+    }
+)
+
+
+@pytest.mark.parametrize("scene", [BUNNY_GREY, GLOSSY_BOX], ids=["bunny", "glossy-box"])
+def test_precompute_samples_equal_mitsuba_aov_renders(scene):
+    """The precompute's film-less direct-light samples (one Dr.Jit kernel of Mitsuba's
+    sensor rays, intersections, emitter sampling and BSDF evaluation) are bit for bit what
+    Mitsuba's aov + path integrator renders with its film, at the pixel centre and off it."""
+    rig = small_rig(0.25)
+    vr = VirtualRig(scene, rig)
+    if not is_jit(vr.mi):
+        pytest.skip("the film-less samples need a JIT variant of Mitsuba")
+    vr._set_emitted(np.ones(rig.projector.size[::-1], dtype=np.float32))
+    for offset in [(0.0, 0.0), (1 / 3, -1 / 3), (-1 / 3, 0.0)]:
+        fast = direct_samples(vr.mi, vr._mi_scene, rig.camera, offset)
+        film = mitsuba_sensor_samples(vr._render, vr.mi, rig.camera, offset)
+        assert (film[..., 0] > 0).mean() > 0.5  # most pixels lit: a real comparison
+        np.testing.assert_array_equal(fast, film)
 
 
 def test_ground_truth_depth_normals_and_shadow():
