@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..simulate.renderer import RenderSettings, VirtualRig
+from ..simulate.renderer import FRAMES_IN_FLIGHT, RenderSettings, VirtualRig
 from ..simulate.scene import Scene
 from ..triangulate.rig import Rig
 from .capture_folder import GROUND_TRUTH_FILE, RIG_FILE, CaptureWriter
@@ -175,6 +175,7 @@ class SimCamera:
         self._rng = np.random.default_rng([seed, 7])
         self.records: dict[int, FrameRecord] = {}
         self._pure: dict[tuple[int, int | None, float], np.ndarray] = {}
+        self._ahead: dict[tuple[int, int, float], Future[np.ndarray]] = {}
         self._queue: list[int] = []  # finished, unread frames (free-running)
         self._next_seq = self._first_after(clock.now())
         self._trigger_at: float | None = None
@@ -284,15 +285,34 @@ class SimCamera:
             return np.zeros_like(self.projector.patterns[0])
         return self.projector.patterns[index]
 
+    def _render_ahead(self, index: int) -> None:
+        """Start rendering the frames of the patterns after ``index`` on the virtual rig's
+        worker threads (a capture shows its patterns in order): the same frames, while this
+        one renders. Frames of an earlier upload are forgotten."""
+        generation = self.projector.generation
+        self._ahead = {k: f for k, f in self._ahead.items() if k[0] == generation}
+        last = min(index + FRAMES_IN_FLIGHT, len(self.projector.patterns))
+        for later in range(index + 1, last):
+            key = (generation, later, self.exposure)
+            if key not in self._pure and key not in self._ahead:
+                self._ahead[key] = self.rig.frame_async(self._pattern(later), later)
+
     def _render(self, seen: list[tuple[int | None, float]], seq: int) -> np.ndarray:
         gain = self.exposure / self.base_exposure  # light collected ∝ exposure time
         if len(seen) == 1:
             index = seen[0][0]
             cached = (self.projector.generation, index, self.exposure)
+            if gain == 1.0 and index is not None:
+                self._render_ahead(index)
             if cached not in self._pure:
                 key = BLACK_NOISE_KEY if index is None else index
                 if gain == 1.0:
-                    self._pure[cached] = self.rig.frame(self._pattern(index), key)
+                    ahead = self._ahead.pop(cached, None)
+                    self._pure[cached] = (
+                        ahead.result()
+                        if ahead is not None
+                        else self.rig.frame(self._pattern(index), key)
+                    )
                 else:
                     rng = np.random.default_rng([self.rig.settings.seed, key, 7, round(gain * 1e6)])
                     radiance = gain * self.rig.radiance(self._pattern(index), key)

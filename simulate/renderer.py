@@ -16,8 +16,12 @@ Frames then pass through the projector response and the camera sensor model.
 
 from __future__ import annotations
 
+import os
+from collections import deque
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -392,8 +396,23 @@ class VirtualRig:
                 self._ambient = img
         return self._ambient
 
+    def _ambient_in_camera(self) -> np.ndarray:
+        """The ambient image as a monochrome camera sees it (``H×W`` float32, once)."""
+        if self._ambient_camera is None:
+            camera = self.settings.sensor.to_camera(self._ambient_image())
+            self._ambient_camera = camera.astype(np.float32)
+        return self._ambient_camera
+
     def _depth(self) -> int:
         return 2 if self.settings.light == "direct" else self.settings.max_depth
+
+    def _check_pattern(self, pattern: np.ndarray) -> None:
+        proj = self.rig.projector
+        if pattern.shape[:2] != (proj.height, proj.width):
+            raise SlscanError(
+                f"pattern is {pattern.shape[1]}x{pattern.shape[0]} but the projector is "
+                f"{proj.width}x{proj.height}"
+            )
 
     def radiance(self, pattern: np.ndarray, index: int = 0) -> np.ndarray:
         """Noise-free camera radiance for one projector pattern: ``H×W`` float32, or
@@ -404,13 +423,8 @@ class VirtualRig:
                 float in [0, 1]).
             index: frame number, seeds the Monte-Carlo sampling of full renders.
         """
-        proj = self.rig.projector
         pat = np.asarray(pattern)
-        if pat.shape[:2] != (proj.height, proj.width):
-            raise SlscanError(
-                f"pattern is {pat.shape[1]}x{pat.shape[0]} but the projector is "
-                f"{proj.width}x{proj.height}"
-            )
+        self._check_pattern(pat)
         color = self.settings.sensor.color
         if pat.ndim == 3 and not color:
             pat = pat.mean(axis=-1).astype(pat.dtype)
@@ -433,13 +447,11 @@ class VirtualRig:
                     axis=-1,
                 )
                 return sensor.to_camera(rgb + self._ambient_image())
-            if self._ambient_camera is None:  # the ambient image as the camera sees it, once
-                self._ambient_camera = sensor.to_camera(self._ambient_image()).astype(np.float32)
             T = self._transport
             if not use_compiled(_transport_product):
-                return (T @ emitted.ravel()).reshape(H, W) + self._ambient_camera
+                return (T @ emitted.ravel()).reshape(H, W) + self._ambient_in_camera()
             flat = np.ascontiguousarray(emitted, dtype=np.float32).reshape(-1)
-            ambient = self._ambient_camera.reshape(-1)
+            ambient = self._ambient_in_camera().reshape(-1)
             return _transport_product(T.indptr, T.indices, T.data, flat, ambient).reshape(H, W)
         self._set_emitted(emitted)
         if self.settings.light == "direct":
@@ -457,16 +469,55 @@ class VirtualRig:
         """Camera frames (uint8/uint16 ``H×W``) of a pattern sequence, with sensor noise.
 
         Frame ``i`` draws its noise from a generator seeded by ``(seed, i)``, so any frame of
-        a capture can be re-rendered identically.
+        a capture can be re-rendered identically. Up to :data:`FRAMES_IN_FLIGHT` frames are
+        rendered at once (see :meth:`frame_async`): the same frames, sooner.
         """
-        frames = []
+        frames: list[np.ndarray] = []
+        pending: deque[Future[np.ndarray]] = deque()
         for i, pattern in enumerate(patterns):
-            frames.append(self.frame(pattern, i))
+            pending.append(self.frame_async(pattern, i))
+            if len(pending) >= FRAMES_IN_FLIGHT:
+                frames.append(pending.popleft().result())
+                if progress is not None:
+                    progress(len(frames), len(patterns))
+        while pending:
+            frames.append(pending.popleft().result())
             if progress is not None:
-                progress(i + 1, len(patterns))
+                progress(len(frames), len(patterns))
         return frames
 
     def frame(self, pattern: np.ndarray, index: int) -> np.ndarray:
         """Camera frame ``index`` of a capture (noise seeded by ``(seed, index)``)."""
         rng = np.random.default_rng([self.settings.seed, index])
         return self.settings.sensor.capture(self.radiance(pattern, index), rng)
+
+    def frame_async(self, pattern: np.ndarray, index: int) -> Future[np.ndarray]:
+        """:meth:`frame` on a worker thread, so that several frames render at once: their
+        noise draws (NumPy's generator: one thread per frame, ~60 % of a frame's time) then
+        use every core. The same frame as :meth:`frame`, bit for bit.
+
+        Only the transport method renders on workers (read-only matrices, kernels and
+        NumPy calls that release the GIL); a full Mitsuba render runs here and now, and a
+        bad pattern raises here too. The precompute runs on the calling thread first.
+        """
+        if not self.uses_transport or _frame_pool() is None:
+            done: Future[np.ndarray] = Future()
+            done.set_result(self.frame(pattern, index))
+            return done
+        self._check_pattern(np.asarray(pattern))
+        self.precompute()  # what frames share, computed once, here
+        if not self.settings.sensor.color:
+            self._ambient_in_camera()
+        return _frame_pool().submit(self.frame, pattern, index)
+
+
+FRAMES_IN_FLIGHT = max(1, min(4, os.cpu_count() or 1))
+
+
+@cache
+def _frame_pool() -> ThreadPoolExecutor | None:
+    """The worker threads of :meth:`VirtualRig.frame_async`, shared by every virtual rig
+    (none on a single core)."""
+    if FRAMES_IN_FLIGHT < 2:
+        return None
+    return ThreadPoolExecutor(FRAMES_IN_FLIGHT, thread_name_prefix="slscan-frame")

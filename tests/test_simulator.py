@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import small_rig
+from slscan.errors import SlscanError
 from slscan.simulate import (
     ProjectorResponse,
     RenderSettings,
@@ -17,6 +18,7 @@ from slscan.simulate import (
 )
 from slscan.simulate.direct_samples import direct_samples, mitsuba_sensor_samples
 from slscan.simulate.mitsuba_scene import sensor_dict
+from slscan.simulate.renderer import FRAMES_IN_FLIGHT
 from slscan.simulate.variant import is_jit
 from slscan.triangulate.lens import pixel_grid, project
 
@@ -302,6 +304,23 @@ def test_capture_is_reproducible_and_noise_differs_per_frame():
     b = VirtualRig(plane_scene(), rig, RenderSettings(seed=5)).capture(pat)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
     assert not np.array_equal(a[0], a[1])
+
+
+def test_frames_rendered_at_once_are_the_frames_rendered_one_by_one():
+    """capture() renders several frames on worker threads at once: the same frames, in
+    order, with progress reported once per frame."""
+    rig = small_rig(0.125)
+    vr = VirtualRig(BUNNY_GREY, rig, RenderSettings(seed=3))
+    W, H = rig.projector.size
+    patterns = [np.full((H, W), level, np.uint8) for level in range(0, 256, 23)]
+    steps: list[tuple[int, int]] = []
+    frames = vr.capture(patterns, progress=lambda i, n: steps.append((i, n)))
+    one_by_one = [vr.frame(p, i) for i, p in enumerate(patterns)]
+    assert len(frames) == len(patterns) > FRAMES_IN_FLIGHT
+    assert all(np.array_equal(a, b) for a, b in zip(frames, one_by_one, strict=True))
+    assert steps == [(i + 1, len(patterns)) for i in range(len(patterns))]
+    with pytest.raises(SlscanError, match="pattern is"):  # a wrong pattern fails at once
+        vr.frame_async(np.zeros((H + 1, W), np.uint8), 0)
 
 
 def test_renderer_rejects_distortion_and_wrong_pattern_size():
