@@ -181,10 +181,20 @@ class VirtualRig:
     def precompute(self, progress: Progress | None = None) -> None:
         """Render the ground truth and the direct light transport now (otherwise done on first
         use), reporting one step per pixel sub-sample pass."""
+        if self.uses_transport and self._ambient is None:  # first: no other big buffer yet
+            self._ambient_image()
+            self._release_render_memory()
         if self._ground_truth is None:
             self._precompute(progress)
-        if self.uses_transport:
-            self._ambient_image()
+
+    def _release_render_memory(self) -> None:
+        """Hand Dr.Jit's cache of freed render buffers back to the system (after the ambient
+        render and after the sample passes, each of which leaves some 0.1–0.3 GB cached at
+        1280×1024), before NumPy allocates the transport matrix and the frames."""
+        if is_jit(self.mi):
+            import drjit as dr
+
+            dr.flush_malloc_cache()
 
     def _precompute(self, progress: Progress | None = None) -> None:
         """Ground truth and the direct light-transport matrix, from one render per sample."""
@@ -204,14 +214,15 @@ class VirtualRig:
         z_max = np.full((H, W), -np.inf)
         compiled = use_compiled(_transport_kernel)
         color = self.settings.sensor.color
+        camera = np.array([cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]])
         if compiled:
-            positions = np.empty((len(offsets), H, W, 3), np.float32)
+            along = np.empty((len(offsets), H, W))  # hit distance along each exact ray
             values = np.empty((len(offsets), H, W, 4 if color else 1), np.float32)
         out = None
         for k, offset in enumerate(offsets):
             out = self._direct_pass(offset, out)
-            if compiled:  # what the kernel needs of each pass: hit points and white radiance
-                _store_pass(out, positions[k], values[k], z_min, z_max)
+            if compiled:  # what the kernel needs of each pass: hit distances, white radiance
+                _store_pass(out, np.asarray(offset), camera, along[k], values[k], z_min, z_max)
                 if k == centre:
                     self._mitsuba_points = out[..., 3:6].copy()
                     self._ground_truth = self._make_ground_truth(out, values[k, ..., 0] > 0)
@@ -238,6 +249,8 @@ class VirtualRig:
                     rgb_vals.append(rgb[lit[pix]] * (w / len(offsets))[:, None])
             if progress is not None:
                 progress(k + 1, len(offsets))
+        del out
+        self._release_render_memory()  # before the transport matrix is assembled
         # Footprints whose samples lie more than MIXED_DEPTH_MM apart in depth (or partly miss)
         # straddle a depth discontinuity: their pixel-centre truth is ambiguous.
         with np.errstate(invalid="ignore"):  # inf − inf where every sample misses
@@ -245,13 +258,11 @@ class VirtualRig:
         self._ground_truth.mixed_mask = self._ground_truth.hit_mask & (spread > MIXED_DEPTH_MM)
         shape = (n_pix, Wp * Hp)
         if compiled:
-            K = cam.K
             indptr, indices, data = _transport_kernel(
-                positions, values, np.asarray(offsets, np.float64),
-                np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]), KR, Kt, Wp, Hp,
+                along, values, np.asarray(offsets, np.float64), camera, KR, Kt, Wp, Hp,
                 self.settings.projector_filter == "bilinear",
             )  # fmt: skip
-            del positions, values
+            del along, values
             matrices = [
                 sp.csr_matrix((data[:, ch], indices, indptr), shape=shape)
                 for ch in range(data.shape[1])

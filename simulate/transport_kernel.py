@@ -18,28 +18,29 @@ MAX_ENTRIES = 64  # per camera pixel: up to 4 texels for each of up to 16 sample
 
 
 @njit(inline="always")
+def _exact_ray(x, y, ox, oy, cam):  # pragma: no cover - compiled
+    """Unit direction of the exact float64 ray through image point (x + ox, y + oy)."""
+    dx = (x + ox - cam[2]) / cam[0]
+    dy = (y + oy - cam[3]) / cam[1]
+    norm = np.sqrt(dx * dx + dy * dy + 1.0)
+    return dx / norm, dy / norm, 1.0 / norm
+
+
+@njit(inline="always")
 def _pixel_entries(
-    positions, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val
+    along, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val
 ):  # pragma: no cover - compiled
     """The merged (texel, value per channel) entries of camera pixel (y, x), sorted by texel;
     returns their count."""
-    n_samples = positions.shape[0]
+    n_samples = along.shape[0]
     channels = val.shape[1]
-    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     n = 0
     for k in range(n_samples):
         if not values[k, y, x, 0] > 0:
             continue
         # The exact ray of the sub-pixel; Mitsuba's float32 hit distance along it.
-        dx = (x + offsets[k, 0] - cx) / fx
-        dy = (y + offsets[k, 1] - cy) / fy
-        norm = np.sqrt(dx * dx + dy * dy + 1.0)
-        dx, dy, dz = dx / norm, dy / norm, 1.0 / norm
-        t = (
-            np.float64(positions[k, y, x, 0]) * dx
-            + np.float64(positions[k, y, x, 1]) * dy
-            + np.float64(positions[k, y, x, 2]) * dz
-        )
+        dx, dy, dz = _exact_ray(x, y, offsets[k, 0], offsets[k, 1], cam)
+        t = along[k, y, x]
         px, py, pz = t * dx, t * dy, t * dz
         uw = KR[0, 0] * px + KR[0, 1] * py + KR[0, 2] * pz + Kt[0]
         vw = KR[1, 0] * px + KR[1, 1] * py + KR[1, 2] * pz + Kt[1]
@@ -95,11 +96,13 @@ def _add(tex, val, n, texel, values, k, y, x, share):  # pragma: no cover - comp
 
 
 @njit(parallel=True, cache=True)
-def store_pass(out, positions, values, z_min, z_max):  # pragma: no cover - compiled
-    """One AOV render ``out`` (H×W×9 float32: RGB radiance under white, hit point, normal)
-    into the pass's ``positions`` (H×W×3) and ``values`` (H×W×C: the grey weight, the mean
-    of RGB, then for C = 4 the RGB), and the running depth range of the pixel's hits in
-    ``z_min``/``z_max`` (H×W float64; a miss counts as depth +inf)."""
+def store_pass(out, offset, cam, along, values, z_min, z_max):  # pragma: no cover - compiled
+    """One pass's samples ``out`` (H×W×9 float32: RGB radiance under white, hit point,
+    normal; rays through image points (x + ox, y + oy), ``offset`` = (ox, oy)) into the
+    pass's ``along`` (H×W float64: the hit's distance along the exact float64 ray of its
+    image point, for camera (fx, fy, cx, cy) ``cam``), ``values`` (H×W×C: the grey weight,
+    the mean of RGB, then for C = 4 the RGB), and the running depth range of the pixel's
+    hits in ``z_min``/``z_max`` (H×W float64; a miss counts as depth +inf)."""
     H, W = out.shape[0], out.shape[1]
     color = values.shape[2] > 1
     for y in prange(H):
@@ -111,9 +114,8 @@ def store_pass(out, positions, values, z_min, z_max):  # pragma: no cover - comp
                 values[y, x, 2] = g
                 values[y, x, 3] = b
             px, py, pz = out[y, x, 3], out[y, x, 4], out[y, x, 5]
-            positions[y, x, 0] = px
-            positions[y, x, 1] = py
-            positions[y, x, 2] = pz
+            dx, dy, dz = _exact_ray(x, y, offset[0], offset[1], cam)
+            along[y, x] = np.float64(px) * dx + np.float64(py) * dy + np.float64(pz) * dz
             z = np.float64(pz) if (px != 0 or py != 0 or pz != 0) else np.inf
             z_min[y, x] = min(z_min[y, x], z)
             z_max[y, x] = max(z_max[y, x], z)
@@ -121,10 +123,11 @@ def store_pass(out, positions, values, z_min, z_max):  # pragma: no cover - comp
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def transport_csr(
-    positions, values, offsets, cam, KR, Kt, Wp, Hp, bilinear
+    along, values, offsets, cam, KR, Kt, Wp, Hp, bilinear
 ):  # pragma: no cover - compiled
     """CSR arrays (indptr int64, indices int32, data nnz×C float32) of the transport matrix
-    from ``positions`` (S×H×W×3 float32 Mitsuba hit points per sub-sample), ``values``
+    from ``along`` (S×H×W float64: each sub-sample's hit distance along its exact ray, from
+    :func:`store_pass`), ``values``
     (S×H×W×C float32 white-light radiance: the grey weight, 0 where the sample is unlit,
     then for a colour camera its three channels), ``offsets`` (S×2 sub-pixel offsets), the
     camera's (fx, fy, cx, cy) and the projection ``[u·w, v·w, w] = KR·X + Kt`` into the
@@ -136,7 +139,7 @@ def transport_csr(
         val = np.empty((MAX_ENTRIES, channels), np.float64)
         for x in range(W):
             counts[y * W + x + 1] = _pixel_entries(
-                positions, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val,
+                along, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val,
             )  # fmt: skip
     indptr = np.cumsum(counts)
     nnz = indptr[-1]
@@ -147,7 +150,7 @@ def transport_csr(
         val = np.empty((MAX_ENTRIES, channels), np.float64)
         for x in range(W):
             n = _pixel_entries(
-                positions, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val,
+                along, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val,
             )  # fmt: skip
             start = indptr[y * W + x]
             for i in range(n):
