@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -37,9 +38,35 @@ def deferring_interrupts(*kernels: Callable[..., Any]) -> Any:
     return wrapped[0] if len(wrapped) == 1 else wrapped
 
 
+_numba_prepared = False
+
+
+def _prepare_numba() -> None:
+    """Load Numba's array implementations without its BLAS probe.
+
+    On the first compiled call in a process, Numba imports ``numba.np.arraymath``, which
+    imports ``scipy.linalg`` (0.3 s, a third of a short command's start-up) only to learn
+    whether ``np.dot`` and friends may call BLAS from compiled code. No slscan kernel does,
+    so the probe is answered "no" (Numba's own fallback when SciPy is missing) unless
+    SciPy's BLAS is loaded already.
+    """
+    global _numba_prepared
+    _numba_prepared = True
+    blas = "scipy.linalg.cython_blas"
+    if blas in sys.modules or "numba.np.arraymath" in sys.modules:
+        return
+    sys.modules[blas] = None  # type: ignore[assignment]  # importing it raises ImportError
+    try:
+        import numba.np.arraymath  # noqa: F401
+    finally:
+        del sys.modules[blas]
+
+
 def _deferring(kernel: Callable[..., Any]) -> Callable[..., Any]:
     @functools.wraps(kernel)
     def call(*args: Any) -> Any:
+        if not _numba_prepared:
+            _prepare_numba()
         # Only the main thread receives Python's signals, and only the default handler
         # raises mid-call; a handler someone else installed is left alone.
         if (
