@@ -117,7 +117,11 @@ def axis_codes(
 
 @njit(inline="always")
 def _index(line, i, along_rows):  # pragma: no cover - compiled
-    return (line, i) if along_rows else (i, line)
+    """(y, x) of pixel ``i`` of a line, as unsigned integers: Numba guards every signed index
+    against negative wrap-around, which cost a third of the refinement's time."""
+    a = np.uint64(line)
+    b = np.uint64(i)
+    return (a, b) if along_rows else (b, a)
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -175,12 +179,12 @@ def refine_lines(
                 t = 0
                 while ((hi >> t) & 1) == 0 and t < bits:
                     t += 1
-                plane = first + 2 * (bits - 1 - t)
+                plane = np.uint64(first + 2 * (bits - 1 - t))
                 d0 = np.float32(stack[plane, y0, x0]) * scale - (
-                    np.float32(stack[plane + 1, y0, x0]) * scale
+                    np.float32(stack[plane + np.uint64(1), y0, x0]) * scale
                 )
                 d1 = np.float32(stack[plane, y1, x1]) * scale - (
-                    np.float32(stack[plane + 1, y1, x1]) * scale
+                    np.float32(stack[plane + np.uint64(1), y1, x1]) * scale
                 )
                 if d0 * d1 >= 0:
                     continue
