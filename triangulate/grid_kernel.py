@@ -92,31 +92,34 @@ def component_sizes(mask, right, down):  # pragma: no cover - compiled
     """Per pixel, the size of its 4-connected component through the continuous pairs
     (``right``, ``down``) among ``mask`` pixels (0 outside the mask)."""
     H, W = mask.shape
-    parent = np.arange(H * W)
+    # Unsigned: every access goes through an index read from the array, and Numba guards a
+    # signed one against negative wrap-around (a quarter of the time).
+    parent = np.arange(H * W).astype(np.uint64)
+    one, width = np.uint64(1), np.uint64(W)
     for y in range(H):
         for x in range(W):
-            i = y * W + x
+            i = np.uint64(y) * width + np.uint64(x)
             if x < W - 1 and right[y, x]:
-                a, b = _root(parent, i), _root(parent, i + 1)
+                a, b = _root(parent, i), _root(parent, i + one)
                 if a != b:
                     parent[max(a, b)] = min(a, b)
             if y < H - 1 and down[y, x]:
-                a, b = _root(parent, i), _root(parent, i + W)
+                a, b = _root(parent, i), _root(parent, i + width)
                 if a != b:
                     parent[max(a, b)] = min(a, b)
     # Every link points to a smaller index: one forward pass leaves each pixel its root.
     for i in range(H * W):
         parent[i] = parent[parent[i]]
+    flat = mask.reshape(-1)
     size = np.zeros(H * W, np.int64)
-    for y in range(H):
-        for x in range(W):
-            if mask[y, x]:
-                size[parent[y * W + x]] += 1
+    for i in range(H * W):
+        if flat[i]:
+            size[parent[i]] += 1
     out = np.zeros((H, W), np.int64)
-    for y in range(H):
-        for x in range(W):
-            if mask[y, x]:
-                out[y, x] = size[parent[y * W + x]]
+    flat_out = out.reshape(-1)
+    for i in range(H * W):
+        if flat[i]:
+            flat_out[i] = size[parent[i]]
     return out
 
 
@@ -129,30 +132,34 @@ def normals(points, mask, right, down):  # pragma: no cover - compiled
     out = np.empty((H, W, 3), np.float64)
     for y in prange(H):
         for x in range(W):
-            tx = np.zeros(3)
-            ty = np.zeros(3)
+            # The tangents in scalars: small arrays here were allocated for every pixel.
+            tx0 = tx1 = tx2 = ty0 = ty1 = ty2 = 0.0
             okx = False
             oky = False
             if x < W - 1 and right[y, x]:
-                for c in range(3):
-                    tx[c] += points[y, x + 1, c] - points[y, x, c]
+                tx0 += points[y, x + 1, 0] - points[y, x, 0]
+                tx1 += points[y, x + 1, 1] - points[y, x, 1]
+                tx2 += points[y, x + 1, 2] - points[y, x, 2]
                 okx = True
             if x > 0 and right[y, x - 1]:
-                for c in range(3):
-                    tx[c] += points[y, x, c] - points[y, x - 1, c]
+                tx0 += points[y, x, 0] - points[y, x - 1, 0]
+                tx1 += points[y, x, 1] - points[y, x - 1, 1]
+                tx2 += points[y, x, 2] - points[y, x - 1, 2]
                 okx = True
             if y < H - 1 and down[y, x]:
-                for c in range(3):
-                    ty[c] += points[y + 1, x, c] - points[y, x, c]
+                ty0 += points[y + 1, x, 0] - points[y, x, 0]
+                ty1 += points[y + 1, x, 1] - points[y, x, 1]
+                ty2 += points[y + 1, x, 2] - points[y, x, 2]
                 oky = True
             if y > 0 and down[y - 1, x]:
-                for c in range(3):
-                    ty[c] += points[y, x, c] - points[y - 1, x, c]
+                ty0 += points[y, x, 0] - points[y - 1, x, 0]
+                ty1 += points[y, x, 1] - points[y - 1, x, 1]
+                ty2 += points[y, x, 2] - points[y - 1, x, 2]
                 oky = True
             # (down × right) points towards the camera for a facing surface.
-            n0 = ty[1] * tx[2] - ty[2] * tx[1]
-            n1 = ty[2] * tx[0] - ty[0] * tx[2]
-            n2 = ty[0] * tx[1] - ty[1] * tx[0]
+            n0 = ty1 * tx2 - ty2 * tx1
+            n1 = ty2 * tx0 - ty0 * tx2
+            n2 = ty0 * tx1 - ty1 * tx0
             norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
             if not (mask[y, x] and okx and oky and norm > 0):
                 out[y, x, 0] = np.nan
