@@ -17,6 +17,39 @@ from .gray_kernel import gray_bits_row, gray_decode
 MODULATED = np.uint8(1)
 VALID = np.uint8(2)
 TWO_PI = 2.0 * np.pi
+TAN_PI_8 = np.sqrt(2.0) - 1.0
+# atan(z) = z·P(z²) on |z| ≤ tan(π/8): Chebyshev least squares of atan(√t)/√t on 0 ≤ t ≤
+# tan²(π/8) (400 nodes), as a power series in t; its error is below 1e-11 rad.
+ATAN_P = (
+    0.9999999999791286,
+    -0.3333333212787793,
+    0.19999885898600903,
+    -0.14281639257602574,
+    0.11041054140834364,
+    -0.08459109066477767,
+    0.047129970812168735,
+)
+
+
+@njit(inline="always")
+def atan2(y, x):  # pragma: no cover - compiled
+    """``arctan2(y, x)`` of finite float64 values to 1e-11 rad: a polynomial after reducing
+    to the first octant, in selects rather than branches so that the pixel loop stays
+    vectorised (1.3 M values: 3.4 ms, the library call 42 ms — 44 % of the phase kernel).
+    Rounded to float32 it is the library's phase but in rare ties (195 of 4 M, by 1 ulp).
+    Both zero gives 0, and −0.0 counts as +0.0 (the phase is taken modulo 2π anyway)."""
+    ax, ay = abs(x), abs(y)
+    hi, lo = max(ax, ay), min(ax, ay)
+    a = lo / hi if hi > 0 else 0.0
+    big = a > TAN_PI_8  # atan a = π/4 + atan((a − 1)/(a + 1))
+    z = (a - 1.0) / (a + 1.0) if big else a
+    t = z * z
+    c0, c1, c2, c3, c4, c5, c6 = ATAN_P
+    r = z * (c0 + t * (c1 + t * (c2 + t * (c3 + t * (c4 + t * (c5 + t * c6))))))
+    r = r + 0.25 * np.pi if big else r
+    r = 0.5 * np.pi - r if ay > ax else r
+    r = np.pi - r if x < 0 else r
+    return -r if y < 0 else r
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -63,7 +96,7 @@ def gray_unwrapped_axis(
                 peak[x] = max(peak[x], value)
         for x in range(W):
             half = gray_decode(code[x], bits)
-            phase = np.float32(np.arctan2(s[x], c[x]))
+            phase = np.float32(atan2(np.float64(s[x]), np.float64(c[x])))
             if phase < 0:
                 phase = np.float32(phase + np.float32(TWO_PI))
             if phase >= np.float32(TWO_PI):

@@ -86,6 +86,31 @@ def test_phase_kernel_matches_numpy(sphere_rig, steps, monkeypatch):
     _assert_same(fast, slow, atol=2e-4)
 
 
+def test_phase_kernel_arctangent_is_accurate():
+    """The phase kernel's own arctan2 (a polynomial, in selects) against NumPy's in float64
+    over every octant and six decades of magnitude: within 1e-11 rad, on the axes and the
+    diagonals too."""
+    from numba import njit
+    from slscan.decode.phase_kernel import atan2
+
+    @njit
+    def many(y, x):
+        out = np.empty(y.size)
+        for i in range(y.size):
+            out[i] = atan2(y[i], x[i])
+        return out
+
+    rng = np.random.default_rng(5)
+    scale = 10.0 ** rng.uniform(-3, 3, (2, 200_000))
+    y, x = rng.normal(size=(2, 200_000)) * scale
+    axes = np.array([1.0, -1.0, 0.0, 0.0, 1.0, 1.0, -1.0, -1.0, np.sqrt(2) - 1])
+    y = np.concatenate([y, [0.0, 0.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0]])
+    x = np.concatenate([x, axes])
+    err = np.abs(many(y, x) - np.arctan2(y, x))
+    assert err.max() < 1e-11
+    assert many(np.zeros(1), np.zeros(1))[0] == 0.0  # no phase at all: 0, not NaN
+
+
 @pytest.mark.parametrize("steps", [2, 3, 4, 6])
 def test_triangular_kernel_matches_numpy(sphere_rig, steps, monkeypatch):
     rig, vr = sphere_rig
