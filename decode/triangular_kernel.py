@@ -21,10 +21,9 @@ TIE = 1e-12  # residuals this close tie: see slscan.decode.triangular.TIE
 @njit(inline="always")
 def _tie_position(q, p):  # pragma: no cover - compiled
     """:func:`slscan.decode.triangular.tie_position` of one pixel."""
-    if abs(p - q) > 0.5:
-        m = 0.5 * (p + q + 1.0)
-        return m - 1.0 if m >= 1.0 else m
-    return 0.5 * (p + q)
+    m = 0.5 * (p + q + 1.0)
+    across = m - 1.0 if m >= 1.0 else m
+    return across if abs(p - q) > 0.5 else 0.5 * (p + q)
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -98,11 +97,12 @@ def ratio_axis(
                     p = min(max(num / nb, lo), hi)
                     r = sq[x] - 2.0 * dot_a[x] + aa - 2.0 * p * num + p * p * nb
                     r = max(r, 0.0)  # an exact fit can round below zero
-                    if r < best_r[x] - TIE:
-                        best_s[x] = p
-                        best_r[x] = r
-                    elif r <= best_r[x] + TIE:
-                        best_s[x] = _tie_position(best_s[x], p)
+                    # Selects and unconditional stores, not branches: the loop vectorises.
+                    s0, r0 = best_s[x], best_r[x]
+                    better = r < r0 - TIE
+                    tie = r <= r0 + TIE
+                    best_s[x] = p if better else (_tie_position(s0, p) if tie else s0)
+                    best_r[x] = r if better else r0
         for x in range(W):
             white = np.float32(stack[0, y, x]) * scale
             black = np.float32(stack[1, y, x]) * scale
