@@ -25,6 +25,7 @@ from harness import Row, median_time
 from slscan.decode import DeBruijn, GrayCode, PhaseShift
 from slscan.decode.triangular import Triangular
 from slscan.simulate import RenderSettings, SensorModel, VirtualRig, default_scene
+from slscan.simulate.renderer import FRAMES_IN_FLIGHT
 from slscan.triangulate import RangeMap, default_rig
 from slscan.triangulate.outliers import reject_outliers_with_continuity
 from slscan.triangulate.rangemap import grid_normals
@@ -260,6 +261,17 @@ def run(quick: bool = False) -> list[Row]:
     pattern = gray.patterns()[5]
     t_frame = median_time(lambda: vr.frame(pattern, 5), 10)
     rows.append(Row(group, "one frame: transport product + sensor noise", t_frame, 10))
+    patterns = gray.patterns()
+    t_each = median_time(lambda: vr.capture(patterns), 3) / len(patterns)
+    rows.append(
+        Row(
+            group,
+            f"per frame of a {len(patterns)}-frame capture ({FRAMES_IN_FLIGHT} rendered at once)",
+            t_each,
+            3,
+            baseline="one frame: transport product + sensor noise",
+        )
+    )
 
     group = "speed: whole commands (fresh processes)"
     with tempfile.TemporaryDirectory() as tmp:
