@@ -38,18 +38,26 @@ def deferring_interrupts(*kernels: Callable[..., Any]) -> Any:
     return wrapped[0] if len(wrapped) == 1 else wrapped
 
 
+_skip_blas_probe = False  # set by the command line: see skip_numba_blas_probe
 _numba_prepared = False
 
 
-def _prepare_numba() -> None:
-    """Load Numba's array implementations without its BLAS probe.
+def skip_numba_blas_probe() -> None:
+    """In this process, load Numba's array implementations without its BLAS probe (on the
+    first compiled call).
 
-    On the first compiled call in a process, Numba imports ``numba.np.arraymath``, which
+    On its first compiled call in a process, Numba imports ``numba.np.arraymath``, which
     imports ``scipy.linalg`` (0.3 s, a third of a short command's start-up) only to learn
     whether ``np.dot`` and friends may call BLAS from compiled code. No slscan kernel does,
-    so the probe is answered "no" (Numba's own fallback when SciPy is missing) unless
-    SciPy's BLAS is loaded already.
+    so slscan's command line has the probe answered "no" (Numba's own answer where SciPy is
+    missing) unless SciPy's BLAS is loaded already. A program that imports slscan as a
+    library keeps Numba as it is: its own compiled code may use ``np.dot``.
     """
+    global _skip_blas_probe
+    _skip_blas_probe = True
+
+
+def _prepare_numba() -> None:
     global _numba_prepared
     _numba_prepared = True
     blas = "scipy.linalg.cython_blas"
@@ -65,7 +73,7 @@ def _prepare_numba() -> None:
 def _deferring(kernel: Callable[..., Any]) -> Callable[..., Any]:
     @functools.wraps(kernel)
     def call(*args: Any) -> Any:
-        if not _numba_prepared:
+        if _skip_blas_probe and not _numba_prepared:
             _prepare_numba()
         # Only the main thread receives Python's signals, and only the default handler
         # raises mid-call; a handler someone else installed is left alone.

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..compiled import skip_numba_blas_probe  # light: os, signal, threading
 from ..errors import SlscanError
 from .progress import progress_bar, stage_progress  # light: sys and time only
 
@@ -1470,6 +1471,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((a for a in argv if not a.startswith("-")), "")
     args = build_parser(command).parse_args(argv)
+    skip_numba_blas_probe()  # slscan's own process: no compiled code of it needs BLAS
     try:
         args.func(args)
     except SlscanError as exc:
