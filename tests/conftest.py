@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gzip
 import shutil
+import signal
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,16 @@ from slscan.simulate import GroundTruth, RenderSettings, VirtualRig, plane_scene
 from slscan.triangulate import Rig, default_rig
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Ctrl-C as a terminal sends it, also where the suite was started in the background:
+    a shell starts background jobs with SIGINT ignored, Python then installs no handler, and
+    the commands the interrupt tests start would inherit the ignored signal."""
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 # The ten Stanford bunny scans at half resolution, in the repository (tests/data/…/README.md).
 BUNNY_HALF = Path(__file__).resolve().parent / "data" / "stanford_bunny_half"
 
