@@ -2,12 +2,12 @@
 
 The transport precompute needs, for every pixel and sub-pixel offset, the hit point, the
 geometric normal and the radiance under a white projector. Mitsuba's ``aov`` integrator
-around ``path`` (depth 2) gives them, but at 0.85–1.1 s per 1280×1024 pass on 2 cores
+around ``path`` (depth 2) gives them, but at 0.85–1.19 s per 1280×1024 pass on 2 cores
 (``path`` also casts a BSDF-sampled ray that can only find the delta projector's zero, and
 the film splats nine channels per sample). Here the same Mitsuba calls —
 ``Scene.ray_intersect``, ``Scene.sample_emitter_direction`` (with its shadow ray) and the
 surface's ``BSDF.eval`` — run once per ray of Mitsuba's own perspective sensor, sampled at
-each pixel's centre as its integrators sample it, in one Dr.Jit kernel: 0.27–0.37 s per
+each pixel's centre as its integrators sample it, in one Dr.Jit kernel: 0.27–0.31 s per
 pass, and bit for bit the output of the ``aov`` render (checked on the bunny and on a box
 scene: no value differs).
 

@@ -127,11 +127,10 @@ def transport_csr(
 ):  # pragma: no cover - compiled
     """CSR arrays (indptr int64, indices int32, data nnz×C float32) of the transport matrix
     from ``along`` (S×H×W float64: each sub-sample's hit distance along its exact ray, from
-    :func:`store_pass`), ``values``
-    (S×H×W×C float32 white-light radiance: the grey weight, 0 where the sample is unlit,
-    then for a colour camera its three channels), ``offsets`` (S×2 sub-pixel offsets), the
-    camera's (fx, fy, cx, cy) and the projection ``[u·w, v·w, w] = KR·X + Kt`` into the
-    ``Wp×Hp`` projector."""
+    :func:`store_pass`), ``values`` (S×H×W×C float32 white-light radiance: the grey weight,
+    0 where the sample is unlit, then for a colour camera its three channels), ``offsets``
+    (S×2 sub-pixel offsets), the camera's (fx, fy, cx, cy) and the projection
+    ``[u·w, v·w, w] = KR·X + Kt`` into the ``Wp×Hp`` projector."""
     _, H, W, channels = values.shape
     counts = np.zeros(H * W + 1, np.int64)
     for y in prange(H):
