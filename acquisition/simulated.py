@@ -288,7 +288,8 @@ class SimCamera:
     def _render_ahead(self, index: int) -> None:
         """Start rendering the frames of the patterns after ``index`` on the virtual rig's
         worker threads (a capture shows its patterns in order): the same frames, while this
-        one renders. Frames of an earlier upload are forgotten."""
+        one renders. Frames of an earlier upload are forgotten. (A rig that renders on the
+        caller's thread, as full Mitsuba renders do, gains nothing by it: not called.)"""
         generation = self.projector.generation
         self._ahead = {k: f for k, f in self._ahead.items() if k[0] == generation}
         last = min(index + FRAMES_IN_FLIGHT, len(self.projector.patterns))
@@ -302,7 +303,7 @@ class SimCamera:
         if len(seen) == 1:
             index = seen[0][0]
             cached = (self.projector.generation, index, self.exposure)
-            if gain == 1.0 and index is not None:
+            if gain == 1.0 and index is not None and self.rig.renders_in_background:
                 self._render_ahead(index)
             if cached not in self._pure:
                 key = BLACK_NOISE_KEY if index is None else index

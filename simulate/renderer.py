@@ -140,6 +140,12 @@ class VirtualRig:
     def uses_transport(self) -> bool:
         return self.settings.light == "direct" and self.settings.method == "transport"
 
+    @property
+    def renders_in_background(self) -> bool:
+        """Whether :meth:`frame_async` renders on worker threads (the transport method, on
+        more than one core) rather than at once on the caller's."""
+        return self.uses_transport and _frame_pool() is not None
+
     def _set_emitted(self, emitted: np.ndarray) -> None:
         self._params[self._texture_key] = self.mi.TensorXf(pad_pattern(emitted))
         self._params.update()
@@ -485,16 +491,18 @@ class VirtualRig:
         """
         frames: list[np.ndarray] = []
         pending: deque[Future[np.ndarray]] = deque()
-        for i, pattern in enumerate(patterns):
-            pending.append(self.frame_async(pattern, i))
-            if len(pending) >= FRAMES_IN_FLIGHT:
-                frames.append(pending.popleft().result())
-                if progress is not None:
-                    progress(len(frames), len(patterns))
-        while pending:
+
+        def collect_oldest() -> None:
             frames.append(pending.popleft().result())
             if progress is not None:
                 progress(len(frames), len(patterns))
+
+        for i, pattern in enumerate(patterns):
+            pending.append(self.frame_async(pattern, i))
+            if len(pending) >= FRAMES_IN_FLIGHT:
+                collect_oldest()
+        while pending:
+            collect_oldest()
         return frames
 
     def frame(self, pattern: np.ndarray, index: int) -> np.ndarray:
@@ -511,7 +519,7 @@ class VirtualRig:
         NumPy calls that release the GIL); a full Mitsuba render runs here and now, and a
         bad pattern raises here too. The precompute runs on the calling thread first.
         """
-        if not self.uses_transport or _frame_pool() is None:
+        if not self.renders_in_background:
             done: Future[np.ndarray] = Future()
             done.set_result(self.frame(pattern, index))
             return done
