@@ -63,23 +63,28 @@ class OrderReport:
         return self.problem is None
 
 
-def _decode(planes: np.ndarray, codec: GrayCode, bits: int) -> np.ndarray:
-    """Integer values from bit planes (most significant first), as the decoder computes them."""
+def _flipped(code: np.ndarray, bits: int, plane: int) -> np.ndarray:
+    """``code`` with bit plane ``plane`` (0: the most significant of ``bits``) inverted: the
+    plane's pattern and inverse swapped."""
+    return code ^ np.int32(1 << (bits - 1 - plane))
+
+
+def _swapped(code: np.ndarray, bits: int, a: int, b: int) -> np.ndarray:
+    """``code`` with bit planes ``a`` and ``b`` exchanged (most significant first): two
+    pairs of frames swapped."""
+    shift_a, shift_b = bits - 1 - a, bits - 1 - b
+    differ = ((code >> shift_a) ^ (code >> shift_b)) & 1
+    return code ^ ((differ << shift_a) | (differ << shift_b))
+
+
+def _score(codec, bits, size, usable, clean, along, direction, code) -> tuple[float, float, float]:
+    """(backward, jumps, outside) of the observed codes ``code`` (h×w int32, bit planes most
+    significant first): :func:`_irregularity` of their values, and the share of usable
+    pixels whose value lies outside the projector (a flip of a high bit moves the view's
+    values by half the code range; the right correction keeps them inside)."""
     from .gray import gray_decode
 
-    code = np.zeros(planes.shape[1:], np.int32)
-    for plane in planes:
-        code = (code << 1) | plane
-    return gray_decode(codec.undo_xor(code, bits), bits)
-
-
-def _score(
-    codec, bits, size, usable, clean, along, direction, planes
-) -> tuple[float, float, float]:
-    """(backward, jumps, outside): :func:`_irregularity` of the planes' values, and the share
-    of usable pixels whose value lies outside the projector (a flip of a high bit moves the
-    view's values by half the code range; the right correction keeps them inside)."""
-    values = _decode(planes, codec, bits)
+    values = gray_decode(codec.undo_xor(code, bits), bits)
     inside = values < size
     back, jumps = _irregularity(values, usable & inside, clean & inside, along, direction)
     return back, jumps, float(np.mean(~inside[usable])) if usable.any() else 0.0
@@ -141,12 +146,12 @@ def check_gray_order(
             continue
         first = k
         k += 2 * bits
-        lit, clean, usable, planes, off, judged = _axis_relations(codec, frames, first, bits, along)
-        if lit.sum() < 100:
+        lit, clean, usable, code, off_counts, n_judged = _axis_relations(
+            codec, frames, first, bits, along
+        )
+        if np.count_nonzero(lit) < 100:
             return report  # nothing to check; the decoder reports a dark capture itself
-        judged = judged if judged.sum() >= 100 else np.zeros_like(judged)
-        n_judged = int(np.count_nonzero(judged))
-        off_counts = np.count_nonzero(off & judged, axis=(1, 2)) if n_judged else np.zeros(bits)
+        n_judged = n_judged if n_judged >= 100 else 0
         per_pair = [int(c) / n_judged if n_judged else 0.0 for c in off_counts]
         worst = int(np.argmax(per_pair))
         report.violations[axis] = per_pair[worst]
@@ -166,19 +171,20 @@ def check_gray_order(
         direction = (directions or {}).get(axis, 0)
 
         score = partial(_score, codec, bits, size, usable, clean, along, direction)
-        backward, jumps, outside = score(planes)
+        backward, jumps, outside = score(code)
         report.backward[axis] = backward
         report.jumps[axis] = jumps
         regular = backward <= MAX_BACKWARD and jumps <= MAX_JUMPS and outside <= MAX_OUTSIDE
         if regular and backward + jumps > QUIETLY_IRREGULAR:
             # A flipped coarse bit mirrors whole blocks: every block runs the same (wrong) way
-            # and only the block boundaries jump, a few % as at depth edges. The difference:
-            # flipping that bit back makes the map regular, which no flip does for depth edges.
-            regular = min(_flip_scores(planes, bits, score)) > 0.3 * (backward + jumps)
+            # and only the block boundaries jump, a few % as at depth edges; two swapped bit
+            # planes (neighbours above all) move blocks likewise. The difference: undoing the
+            # mistake makes the map regular, which no flip or swap does for depth edges.
+            regular = not _explained(codec, bits, size, usable, clean, along, direction, code)
         if regular or report.problem is not None:
             continue
         report.problem, report.suspects = _locate(
-            planes, bits, axis, [numbers[i] for i in range(first, first + 2 * bits)], names, score
+            code, bits, axis, [numbers[i] for i in range(first, first + 2 * bits)], names, score
         )
     return report
 
@@ -186,12 +192,14 @@ def check_gray_order(
 def _axis_relations(codec: GrayCode, frames, first: int, bits: int, along: int) -> tuple:
     """On every second line across the direction checked (the statistics need no more, and
     the check costs half a decode instead of a whole one), for the axis whose ``bits`` pairs
-    start at frame ``first``: ``(lit, clean, usable, planes, off, judged)`` — the lit pixels;
-    those with no stripe edge (for the pairs' relation); those the decoder accepts (at most
-    one partial bit, for the order); the bit planes (bits×h×w, most significant first); per
-    pair where pattern + inverse is far from white + black; the lit pixels that relation
-    can judge (white not saturated). The compiled kernel reads a stack of grey frames as it
-    is; otherwise only those lines of the axis's frames are converted to float."""
+    start at frame ``first``: ``(lit, clean, usable, code, off_counts, n_judged)`` — the lit
+    pixels (h×w bool); those with no stripe edge (for the pairs' relation); those the
+    decoder accepts (at most one partial bit, for the order); the observed codes (h×w
+    int32, the bit planes most significant first); per pair, how many of the judged pixels
+    have a pattern + inverse far from white + black (``bits`` int64), and how many pixels
+    that relation can judge (lit, white not saturated). The compiled kernel reads a stack of
+    grey frames as it is; otherwise only those lines of the axis's frames are converted to
+    float."""
     min_lit = max(codec.min_contrast, 0.02)
     if (
         use_compiled(_order_planes)
@@ -224,24 +232,46 @@ def _axis_relations(codec: GrayCode, frames, first: int, bits: int, along: int) 
     off = np.abs(pattern + inverse - white - black) > 0.7 * contrast
     # Where white saturates, a half-lit edge pixel can too: the sum says nothing there.
     judged = lit & (white < 0.98)
-    return lit, clean, usable, (diffs > 0).astype(np.uint8), off, judged
+    off_counts = np.count_nonzero(off & judged, axis=(1, 2)).astype(np.int64)
+    code = np.zeros(lit.shape, np.int32)
+    for diff in diffs:
+        code = (code << 1) | (diff > 0)
+    return lit, clean, usable, code, off_counts, int(np.count_nonzero(judged))
 
 
-def _flip_scores(planes, bits, score) -> list[float]:
+TRIAL_LINES = 128  # lines enough for a trial's statistics (a 1280×1024 view has 512)
+
+
+def _explained(codec, bits, size, usable, clean, along, direction, code) -> bool:
+    """Whether flipping one bit plane, or swapping two, brings backward + jumps + outside to
+    under 0.3 of the map's backward + jumps (stopping at the first that does). The trials
+    run on every few lines of the half-resolution grid (at least :data:`TRIAL_LINES`)."""
+    n_lines = code.shape[0] if along == 1 else code.shape[1]
+    step = max(1, n_lines // TRIAL_LINES)
+    lines = (
+        (slice(None, None, step), slice(None))
+        if along == 1
+        else (slice(None), slice(None, None, step))
+    )
+    code, usable, clean = code[lines], usable[lines], clean[lines]
+    score = partial(_score, codec, bits, size, usable, clean, along, direction)
+    backward, jumps, _ = score(code)
+    limit = 0.3 * (backward + jumps)
+    trials = [partial(_flipped, code, bits, b) for b in range(bits)]
+    trials += [partial(_swapped, code, bits, a, b) for a in range(bits) for b in range(a + 1, bits)]
+    return any(sum(score(trial())) <= limit for trial in trials)
+
+
+def _flip_scores(code, bits, score) -> list[float]:
     """backward + jumps + outside after flipping each bit plane in turn."""
-    out = []
-    for b in range(bits):
-        trial = planes.copy()
-        trial[b] ^= 1
-        out.append(sum(score(trial)))
-    return out
+    return [sum(score(_flipped(code, bits, b))) for b in range(bits)]
 
 
-def _locate(planes, bits, axis, pair_frames, names, score) -> tuple[str, list[int]]:
+def _locate(code, bits, axis, pair_frames, names, score) -> tuple[str, list[int]]:
     """The flips or swaps of bit planes that restore a regular map, and the frames they name
     (several when the view cannot tell them apart); ``pair_frames``: the capture's numbers
     of the planes' frames (pattern, inverse, most significant first)."""
-    back, jumps, outside = score(planes)
+    back, jumps, outside = score(code)
     if outside > MAX_OUTSIDE:
         said = f"{axis}: {outside:.0%} of the decoded values lie beyond the projector"
     elif back <= MAX_BACKWARD and jumps <= MAX_JUMPS:
@@ -255,12 +285,11 @@ def _locate(planes, bits, axis, pair_frames, names, score) -> tuple[str, list[in
             f"image and jump in {jumps:.0%} (a correct capture: a few %)"
         )
     trials: list[tuple[float, list[int]]] = []
-    for b, total in enumerate(_flip_scores(planes, bits, score)):
+    for b, total in enumerate(_flip_scores(code, bits, score)):
         trials.append((total, pair_frames[2 * b : 2 * b + 2]))
     for a in range(bits):
         for b in range(a + 1, bits):
-            trial = planes.copy()
-            trial[[a, b]] = trial[[b, a]]
+            trial = _swapped(code, bits, a, b)
             pairs = [*pair_frames[2 * a : 2 * a + 2], *pair_frames[2 * b : 2 * b + 2]]
             trials.append((sum(score(trial)), pairs))
     best = min(t[0] for t in trials)

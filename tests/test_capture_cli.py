@@ -476,6 +476,10 @@ def test_one_error_type_for_bad_input_and_bugs_keep_their_traceback(monkeypatch,
         ("two column bit planes", [(14, 16), (15, 17)], ["14", "15", "16", "17"]),
         ("pattern and inverse of a row bit", [(30, 31)], ["30", "31"]),
         ("patterns of two bits", [(6, 12)], ["6", "7", "12", "13"]),
+        # Neighbouring planes swapped move whole blocks, as a depth edge does: only undoing
+        # the swap tells (passed as regular before the check tried swaps there).
+        ("two neighbouring column bit planes", [(6, 8), (7, 9)], ["6", "7", "8", "9"]),
+        ("two row bit planes", [(28, 30), (29, 31)], ["28", "29", "30", "31"]),
     ],
 )
 def test_frames_out_of_order_are_refused_naming_them(
