@@ -40,6 +40,7 @@ def deferring_interrupts(*kernels: Callable[..., Any]) -> Any:
 
 _skip_blas_probe = False  # set by the command line: see skip_numba_blas_probe
 _numba_prepared = False
+_prepare_lock = threading.Lock()
 
 
 def skip_numba_blas_probe() -> None:
@@ -59,15 +60,68 @@ def skip_numba_blas_probe() -> None:
 
 def _prepare_numba() -> None:
     global _numba_prepared
-    _numba_prepared = True
-    blas = "scipy.linalg.cython_blas"
-    if blas in sys.modules or "numba.np.arraymath" in sys.modules:
+    # The warm-up's thread and a first kernel call may both get here; the flag is set once
+    # the work is done, so a kernel call waits for it rather than compiling beside it.
+    with _prepare_lock:
+        if _numba_prepared:
+            return
+        if "scipy.linalg.cython_blas" not in sys.modules:
+            _load_arraymath_without_blas()
+        _numba_prepared = True
+
+
+def _load_arraymath_without_blas() -> None:
+    if "numba.np.arraymath" in sys.modules:
         return
-    sys.modules[blas] = None  # type: ignore[assignment]  # importing it raises ImportError
+    import numba.np.linalg as numba_linalg
+
+    # arraymath binds Numba's ensure_blas when it is imported and calls it once to probe;
+    # a stand-in that answers "no BLAS" for that import only. Numba's own attribute is put
+    # back (its linear algebra still finds SciPy), and no other thread's import of SciPy is
+    # affected, which hiding scipy.linalg in sys.modules would do (the warm-up below runs
+    # this on a thread beside the command's own imports).
+    ensure_blas = numba_linalg.ensure_blas
+    numba_linalg.ensure_blas = _no_blas
     try:
         import numba.np.arraymath  # noqa: F401
     finally:
-        del sys.modules[blas]
+        numba_linalg.ensure_blas = ensure_blas
+
+
+def _no_blas() -> None:
+    raise ImportError("slscan's kernels call no BLAS")
+
+
+def warm_up_in_background() -> None:
+    """Start Numba in a background thread: import it and load its CPU target's typing and
+    lowering registries, the start-up every process pays on its first compiled call (0.9 s
+    of CPU here, half of a 1280×1024 decode command's own work). A command calls this
+    before it reads frames: PNG decoding releases the GIL, so the two overlap on a second
+    core. Only a head start: a kernel called before it is done waits for it (Numba's
+    compiler lock), and any failure here leaves the first call to do the work as before."""
+    if os.environ.get("SLSCAN_NO_NUMBA") or "numba" in sys.modules:
+        return
+    threading.Thread(target=_warm_up, name="slscan-numba-start", daemon=True).start()
+
+
+def _warm_up() -> None:
+    try:
+        from numba.core.compiler_lock import global_compiler_lock
+        from numba.core.registry import cpu_target
+
+        # Numba's lock order: its contexts are created (each under its own lock, which then
+        # takes the compiler lock) before anything holds the compiler lock. Taking the
+        # compiler lock first and creating them inside deadlocks with a thread that creates
+        # a dispatcher meanwhile.
+        typing_context = cpu_target.typing_context
+        target_context = cpu_target.target_context
+        if _skip_blas_probe:
+            _prepare_numba()
+        with global_compiler_lock:  # as a first compile refreshes them, never two at once
+            typing_context.refresh()
+            target_context.refresh()
+    except Exception:  # a head start only: the first kernel call does the work then
+        pass
 
 
 def _deferring(kernel: Callable[..., Any]) -> Callable[..., Any]:

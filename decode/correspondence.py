@@ -10,10 +10,17 @@ import numpy as np
 from ..compiled import use_compiled
 from ..errors import SlscanError
 
-try:  # the compiled end of a decode (the same values, one pass); NumPy otherwise
-    from .correspondence_kernel import finish as _kernel
-except ImportError:  # pragma: no cover - depends on the environment
-    _kernel = None
+
+def _finish_kernel():
+    """The compiled end of a decode (the same values, one pass), None where Numba is
+    missing. Imported at first use, not with this module: every command that reads a
+    capture imports this one, and Numba's start-up then runs beside the frame reading
+    (:func:`slscan.compiled.warm_up_in_background`) instead of before it."""
+    try:
+        from .correspondence_kernel import finish
+    except ImportError:  # pragma: no cover - depends on the environment
+        return None
+    return finish
 
 
 @dataclass
@@ -116,8 +123,9 @@ def assemble(
         a = np.full(mask.shape, np.nan, np.float32) if a is None else np.asarray(a, np.float32)
         out.append(np.ascontiguousarray(a))
     u, v, su, sv = out
-    if use_compiled(_kernel):
-        conf = _kernel(np.ascontiguousarray(mask), u, v, su, sv, SIGMA_REF)
+    kernel = _finish_kernel()
+    if use_compiled(kernel):
+        conf = kernel(np.ascontiguousarray(mask), u, v, su, sv, SIGMA_REF)
     else:
         for a in out:
             a[~mask] = np.nan

@@ -509,7 +509,9 @@ def _view_motions(args: argparse.Namespace, scene):
 
 def _read(args: argparse.Namespace):
     from ..acquisition.capture_folder import open_capture
+    from ..compiled import warm_up_in_background
 
+    warm_up_in_background()  # Numba starts while the frames are read (decoders need it next)
     return open_capture(args.capture, args.layout, args.projector)
 
 

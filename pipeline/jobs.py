@@ -12,7 +12,6 @@ from ..acquisition.capture_folder import Capture, CaptureError, read_capture
 from ..decode import CodecError, Correspondence, make_codec
 from ..decode.frames import FrameError
 from ..simulate.ground_truth import GroundTruth
-from ..triangulate.rangemap import RangeMap
 from ..triangulate.rig import Rig, RigFileError
 from .progress import progress_bar
 
@@ -20,6 +19,7 @@ if TYPE_CHECKING:
     from ..decode import Codec
     from ..simulate.renderer import RenderSettings
     from ..simulate.scene import Scene
+    from ..triangulate.rangemap import RangeMap
 
 
 def simulate_capture(*args, **kwargs) -> Path:
@@ -310,6 +310,8 @@ def reconstruct(
             f"rig's projector is {rig.projector.width}x{rig.projector.height}"
         )
     corr = decode_capture(capture, rig)
+    from ..triangulate.rangemap import RangeMap  # with its kernels: after the frames are read
+
     rangemap = RangeMap.from_correspondence(rig, corr, method, reject=reject)
     if rangemap.count == 0:
         raise CaptureError(

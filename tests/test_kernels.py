@@ -294,3 +294,46 @@ def test_noise_sampling_kernel_matches_numpy(sphere_rig, bits, monkeypatch):
     slow = noise_from_pairs(stack[2:], white, black, scale)
     assert fast == slow
     assert 0 < fast.a < 1e-3 and 0 < fast.b < 1e-2
+
+
+WARM_UP_PROBE = """
+import hashlib, sys, time
+import numpy as np
+import slscan.compiled as compiled
+compiled.skip_numba_blas_probe()  # as the command line does
+compiled.warm_up_in_background()
+time.sleep(float(sys.argv[1]))
+from slscan.decode.gray import GrayCode
+codec = GrayCode(64, 32)
+frames = [np.asarray(p * 200 + 20, np.uint8) for p in codec.patterns()]
+corr = codec.decode(frames)
+import numba.np.arraymath, numba.np.linalg
+print(int(corr.mask.sum()), hashlib.sha1(corr.u.tobytes()).hexdigest(),
+      numba.np.arraymath._HAVE_BLAS, numba.np.linalg.ensure_blas.__name__,
+      "scipy.linalg" in sys.modules)
+"""
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.05, 0.3, 1.0])
+def test_numba_started_beside_the_first_kernel_call(delay):
+    """Numba's start-up on a background thread (while a command reads frames) meets the
+    command's first kernel call at any point of it: no deadlock (Numba's own locks and
+    Python's import locks taken in Numba's order), the decode as without it, Numba's
+    BLAS probe skipped in slscan's own process and Numba's linear algebra left as it was."""
+    import subprocess
+    import sys
+
+    codec = GrayCode(64, 32)
+    frames = [np.asarray(p * 200 + 20, np.uint8) for p in codec.patterns()]
+    corr = codec.decode(frames)
+    import hashlib
+
+    expected = f"{int(corr.mask.sum())} {hashlib.sha1(corr.u.tobytes()).hexdigest()}"
+    run = subprocess.run(
+        [sys.executable, "-c", WARM_UP_PROBE, str(delay)],
+        capture_output=True,
+        text=True,
+        timeout=180,  # a deadlock would hang here
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == [*expected.split(), "False", "ensure_blas", "False"]
