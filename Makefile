@@ -13,7 +13,14 @@ APT_PACKAGES := libllvm19 xserver-xorg-core xserver-xorg-video-dummy x11-xserver
 	x11-apps x11-utils openbox libgomp1
 BENCH_APT_PACKAGES := libusb-1.0-0
 
-.PHONY: demo test bench lint format system-deps apt-install clean
+.PHONY: demo test bench lint format system-deps apt-install bytecode clean
+
+# The package's own modules, compiled to bytecode before each run: an editable install gets
+# none from pip, and where PYTHONDONTWRITEBYTECODE is set (CI images) every slscan command
+# would compile some 60 modules again (0.13 s of a 2 s decode command). Up-to-date files are
+# skipped; a stale one is only recompiled in memory, as without this.
+PACKAGE_SOURCES := __init__.py _lazy.py compiled.py errors.py acquisition decode triangulate \
+	registration simulate pipeline
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,15 +42,18 @@ apt-install:
 	  fi; \
 	fi
 
-demo: system-deps $(STAMP)
+bytecode: $(STAMP)
+	@$(BIN)/python -m compileall -q -j 0 $(PACKAGE_SOURCES)
+
+demo: system-deps $(STAMP) bytecode
 	$(BIN)/slscan demo --out demo-out
 
 # Test files run in parallel, one process per core (each file's tests in one process, so
 # their module fixtures are built once).
-test: system-deps $(STAMP)
+test: system-deps $(STAMP) bytecode
 	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
-bench: system-deps $(STAMP)
+bench: system-deps $(STAMP) bytecode
 	@$(MAKE) --no-print-directory apt-install PACKAGES="$(BENCH_APT_PACKAGES)"
 	$(BIN)/python -m pip install --quiet -e '.[bench]'
 	$(BIN)/python benchmarks/run.py
