@@ -263,6 +263,7 @@ class GrayCode:
         refine_mask = usable[0] & usable[1]
         results: list[np.ndarray | None] = []
         sigmas: list[np.ndarray | None] = []
+        variance = None
         for axis, item in enumerate(decoded):
             if item is None:
                 results.append(None)
@@ -271,10 +272,11 @@ class GrayCode:
             value, first, bits = item
             if self.subpixel:
                 if compiled:
+                    if variance is None:  # both axes' edges read the same pixels' noise
+                        variance = _kernels.difference_variance(white, black, noise.a, noise.b)
                     refined, done, sigma = _kernels.refine_lines(
-                        value, refine_mask, stack, scale, first, bits,
-                        noise.a, noise.b, 12.0, axis == 0,
-                    )  # fmt: skip
+                        value, refine_mask, stack, scale, first, bits, variance, 12.0, axis == 0
+                    )
                 else:
                     diffs = np.stack([_bit_diff(stack, scale, first + 2 * i) for i in range(bits)])
                     levels = 0.5 * (white + black)

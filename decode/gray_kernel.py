@@ -124,18 +124,51 @@ def _index(line, i, along_rows):  # pragma: no cover - compiled
     return (a, b) if along_rows else (b, a)
 
 
+@njit(inline="always")
+def _flipped_plane(hi, first, bits):  # pragma: no cover - compiled
+    """The frame of the bit plane Gray code flips between ``hi − 1`` and ``hi``: ``hi``'s
+    trailing zeros (at most ``bits``) counted from the most significant plane at ``first``."""
+    t = 0
+    while ((hi >> t) & 1) == 0 and t < bits:
+        t += 1
+    return np.uint64(first + 2 * (bits - 1 - t))
+
+
+@njit(parallel=True, cache=True)
+def difference_variance(white, black, noise_a, noise_b):  # pragma: no cover - compiled
+    """The noise variance of a pattern − inverse difference, 2σ²(level) with σ² = ``noise_a
+    + noise_b·level`` and level the pair's mean, (white + black) / 2 (H×W float32 each, in
+    [0, 1]): once per decode for both axes' :func:`refine_lines`."""
+    H, W = white.shape
+    out = np.empty((H, W), np.float32)
+    a32 = np.float32(noise_a)
+    b32 = np.float32(noise_b)
+    half = np.float32(0.5)
+    for y in prange(H):
+        for x in range(W):
+            level = half * (white[y, x] + black[y, x])
+            out[y, x] = np.float32(2.0) * (a32 + b32 * max(level, np.float32(0.0)))
+    return out
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def refine_lines(
-    value, mask, stack, scale, first, bits, noise_a, noise_b, max_span, along_rows
+    value, mask, stack, scale, first, bits, variance, max_span, along_rows
 ):  # pragma: no cover - compiled
     """Sub-pixel refinement of one axis, as :func:`slscan.decode.subpixel.refine_rows` but
     reading each bit's pattern − inverse difference from ``stack`` (bit planes at ``first,
-    first + 2, …``) and the noise variance of a difference, 2σ²(level), from the white and
-    black frames (σ² = ``noise_a + noise_b·level``). Along camera rows (``along_rows``, for
-    projector columns) or along camera columns; lines run in parallel.
+    first + 2, …``) and each pixel's noise variance of a difference from ``variance``
+    (:func:`difference_variance`). Along camera rows (``along_rows``, for projector columns)
+    or along camera columns; lines run in parallel.
 
     Returns refined coordinate (float32), refined mask and σ (float32 projector px)."""
     H, W = value.shape
+    # The bit Gray code flips between v − 1 and v: v's trailing zeros, from a table (the
+    # loop that counted them mispredicted a branch at most edges).
+    n_codes = 1 << bits
+    flipped = np.empty(n_codes, np.uint64)
+    for v in range(n_codes):
+        flipped[v] = _flipped_plane(v, first, bits)
     n_lines = H if along_rows else W
     length = W if along_rows else H
     # Camera columns go in blocks of adjacent columns, row by row inside a block, so that the
@@ -145,9 +178,6 @@ def refine_lines(
     ok = np.empty((H, W), np.bool_)
     sigma = np.empty((H, W), np.float32)
     fallback = np.float32(np.sqrt(1.0 / 12.0))
-    a32 = np.float32(noise_a)
-    b32 = np.float32(noise_b)
-    half = np.float32(0.5)
     n_blocks = (n_lines + group - 1) // group
     for block in prange(n_blocks):
         l0 = np.int64(block) * group  # prange's index is unsigned: mixed with i it is a float
@@ -176,10 +206,7 @@ def refine_lines(
                 if abs(a - b) != 1:
                     continue
                 hi = max(a, b)
-                t = 0
-                while ((hi >> t) & 1) == 0 and t < bits:
-                    t += 1
-                plane = np.uint64(first + 2 * (bits - 1 - t))
+                plane = flipped[np.uint64(hi)] if hi < n_codes else _flipped_plane(hi, first, bits)
                 d0 = np.float32(stack[plane, y0, x0]) * scale - (
                     np.float32(stack[plane + np.uint64(1), y0, x0]) * scale
                 )
@@ -188,14 +215,8 @@ def refine_lines(
                 )
                 if d0 * d1 >= 0:
                     continue
-                level0 = half * (
-                    np.float32(stack[0, y0, x0]) * scale + np.float32(stack[1, y0, x0]) * scale
-                )
-                level1 = half * (
-                    np.float32(stack[0, y1, x1]) * scale + np.float32(stack[1, y1, x1]) * scale
-                )
-                var0 = np.float32(2.0) * (a32 + b32 * max(level0, np.float32(0.0)))
-                var1 = np.float32(2.0) * (a32 + b32 * max(level1, np.float32(0.0)))
+                var0 = variance[y0, x0]
+                var1 = variance[y1, x1]
                 f = d0 / (d0 - d1)
                 step = abs(d0 - d1)
                 xl, bl, sl, il = last_pos[g], last_bound[g], last_sig[g], last_idx[g]
@@ -226,4 +247,6 @@ def refine_lines(
 
 
 # Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
-axis_codes, refine_lines = deferring_interrupts(axis_codes, refine_lines)
+axis_codes, refine_lines, difference_variance = deferring_interrupts(
+    axis_codes, refine_lines, difference_variance
+)
