@@ -257,14 +257,18 @@ def _explained(codec, bits, size, usable, clean, along, direction, code) -> bool
     score = partial(_score, codec, bits, size, usable, clean, along, direction)
     backward, jumps, _ = score(code)
     limit = 0.3 * (backward + jumps)
-    trials = [partial(_flipped, code, bits, b) for b in range(bits)]
-    trials += [partial(_swapped, code, bits, a, b) for a in range(bits) for b in range(a + 1, bits)]
-    return any(sum(score(trial())) <= limit for trial in trials)
+    return any(sum(score(trial)) <= limit for _, trial in _corrections(code, bits))
 
 
-def _flip_scores(code, bits, score) -> list[float]:
-    """backward + jumps + outside after flipping each bit plane in turn."""
-    return [sum(score(_flipped(code, bits, b))) for b in range(bits)]
+def _corrections(code: np.ndarray, bits: int):
+    """Each correction the check tries, as ``(planes, corrected code)``: every bit plane
+    flipped (``planes`` = (b,)), then every two planes swapped ((a, b), a < b); made one at a
+    time, so a caller may stop at the first that fits."""
+    for b in range(bits):
+        yield (b,), _flipped(code, bits, b)
+    for a in range(bits):
+        for b in range(a + 1, bits):
+            yield (a, b), _swapped(code, bits, a, b)
 
 
 def _locate(code, bits, axis, pair_frames, names, score) -> tuple[str, list[int]]:
@@ -284,14 +288,10 @@ def _locate(code, bits, axis, pair_frames, names, score) -> tuple[str, list[int]
             f"{axis}: the decoded values run backwards in {back:.0%} of the steps along the "
             f"image and jump in {jumps:.0%} (a correct capture: a few %)"
         )
-    trials: list[tuple[float, list[int]]] = []
-    for b, total in enumerate(_flip_scores(code, bits, score)):
-        trials.append((total, pair_frames[2 * b : 2 * b + 2]))
-    for a in range(bits):
-        for b in range(a + 1, bits):
-            trial = _swapped(code, bits, a, b)
-            pairs = [*pair_frames[2 * a : 2 * a + 2], *pair_frames[2 * b : 2 * b + 2]]
-            trials.append((sum(score(trial)), pairs))
+    trials = [
+        (sum(score(trial)), [f for p in planes for f in pair_frames[2 * p : 2 * p + 2]])
+        for planes, trial in _corrections(code, bits)
+    ]
     best = min(t[0] for t in trials)
     if best > (MAX_BACKWARD + MAX_JUMPS) / 2 + outside or best > 0.5 * (back + jumps) + outside:
         return said + ": check the frame order", []
