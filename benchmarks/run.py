@@ -49,6 +49,11 @@ def main() -> int:
     parser.add_argument("--only", choices=sorted(BENCHMARKS), nargs="*")
     args = parser.parse_args()
     shutil.rmtree(HERE / "out", ignore_errors=True)
+    # As the command line does: freed arrays' pages reused, not faulted in again (see
+    # slscan.allocator; the library's and its peers' rows alike, all in this process).
+    from slscan.allocator import reuse_freed_memory
+
+    reuse_freed_memory()
     rows, sections = [], []
     for name in args.only or BENCHMARKS:
         print(f"benchmark {name} ...", file=sys.stderr, flush=True)

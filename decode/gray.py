@@ -25,7 +25,7 @@ import numpy as np
 
 from ..compiled import use_compiled
 from ..errors import SlscanError
-from .correspondence import Correspondence, assemble
+from .correspondence import SIGMA_REF, Correspondence, assemble
 from .frames import frame_stack, to_float_stack, white_and_black
 from .layout import lit_mask, lit_pixels
 from .noise import noise_from_pairs
@@ -210,6 +210,8 @@ class GrayCode:
         compiled = use_compiled(_kernels)
         if compiled:
             stack, scale = frame_stack(frames, self.frame_count)
+            if not self.subpixel:
+                return self._decode_integer_compiled(stack, scale)
         else:
             stack, scale = to_float_stack(frames, self.frame_count), np.float32(1.0)
         white, black = white_and_black(stack, scale)
@@ -291,6 +293,26 @@ class GrayCode:
             results.append(refined)
             sigmas.append(sigma)
         return assemble(refine_mask, *results, *sigmas, white=white, black=black)
+
+    def _decode_integer_compiled(self, stack: np.ndarray, scale: np.float32) -> Correspondence:
+        """The integer decode by one compiled pass (:func:`gray_kernel.integer_decode`) instead
+        of per-axis codes, masks and :func:`assemble` (the same result: the tests hold it to
+        the NumPy path)."""
+        axes = np.zeros((2, 4), np.int64)
+        first = 2
+        for axis, (bits, size) in enumerate(
+            ((self.column_bits, self.width), (self.row_bits, self.height))
+        ):
+            base = self._base_bit(bits) if bits else None
+            axes[axis] = (first, bits, size, -1 if base is None else base)
+            first += 2 * bits
+        u, v, su, sv, conf, mask, white, black, n_lit = _kernels.integer_decode(
+            stack, scale, axes, np.float32(self.min_contrast), np.float32(self.edge_margin),
+            np.float32(XOR_BASE_MARGIN), self.robust, SIGMA_REF,
+        )  # fmt: skip
+        if n_lit == 0:
+            lit_mask(white, black, self.min_contrast)  # raises its FrameError
+        return Correspondence(u, v, mask, conf, white=white, black=black, sigma_u=su, sigma_v=sv)
 
     def _axis_codes_compiled(
         self, stack, scale, first, bits, size, white, black

@@ -50,6 +50,84 @@ def _popcount(x):  # pragma: no cover - compiled
     return n
 
 
+@njit(inline="always")
+def _axis_row(
+    stack,
+    scale,
+    first,
+    bits,
+    size,
+    edge_margin,
+    base,
+    base_margin,
+    robust,
+    y,
+    contrast,
+    lit,
+    value,
+    flags,
+):  # pragma: no cover - compiled
+    """Row ``y`` of one encoded axis (see :func:`axis_codes`) into ``value`` (W int32) and
+    ``flags`` (W uint8), from the row's white − black ``contrast`` (W float32) and whether
+    each pixel is ``lit`` (W bool)."""
+    W = contrast.shape[0]
+    full = (1 << bits) - 1
+    others = full & ~(1 << base) if base >= 0 else 0
+    base_plane = bits - 1 - base
+    # Bit planes outer, pixels inner: the inner loops vectorise.
+    threshold = np.empty(W, np.float32)
+    code = np.zeros(W, np.int32)
+    partial_bit = np.zeros(W, np.int32)
+    base_diff = np.zeros(W, np.float32)
+    for x in range(W):
+        threshold[x] = edge_margin * contrast[x]
+    for i in range(bits):
+        p = stack[first + 2 * i, y]
+        q = stack[first + 2 * i + 1, y]
+        for x in range(W):
+            d = np.float32(p[x]) * scale - np.float32(q[x]) * scale
+            code[x] = (code[x] << 1) | np.int32(d > 0)
+            partial_bit[x] = (partial_bit[x] << 1) | np.int32(abs(d) < threshold[x])
+        if i == base_plane:
+            for x in range(W):
+                base_diff[x] = np.float32(p[x]) * scale - np.float32(q[x]) * scale
+    for x in range(W):
+        c = contrast[x]
+        cx = code[x]
+        pb = partial_bit[x]
+        partial = _popcount(pb)
+        flag = np.uint8(0)
+        if base >= 0:
+            cx ^= ((cx >> base) & 1) * others
+            inv = np.float32(1.0) / c if lit[x] else np.float32(0.0)
+            if abs(base_diff[x]) * inv < base_margin:
+                flag |= ON_EDGE
+            if (pb >> base) & 1:
+                pb = 1 << base
+                partial = 1
+        v = gray_decode(cx, bits)
+        to_next = ((v + 1) ^ ((v + 1) >> 1)) ^ cx
+        to_prev = ((v - 1) ^ ((v - 1) >> 1)) ^ cx if v > 0 else 0
+        edge_ok = partial == 0 or (partial == 1 and (pb == to_next or pb == to_prev))
+        if lit[x] and (edge_ok or not robust) and v < size:
+            flag |= VALID
+        value[x] = v
+        flags[x] = flag
+
+
+@njit(inline="always")
+def _contrast_row(stack, scale, min_contrast, y, contrast, lit):  # pragma: no cover - compiled
+    """Row ``y``'s white − black (frames 0 and 1) into ``contrast`` and whether it reaches
+    ``min_contrast`` into ``lit``; returns how many do."""
+    n = 0
+    for x in range(contrast.shape[0]):
+        c = np.float32(stack[0, y, x]) * scale - np.float32(stack[1, y, x]) * scale
+        contrast[x] = c
+        lit[x] = c >= min_contrast
+        n += lit[x]
+    return n
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def axis_codes(
     stack, scale, first, bits, size, min_contrast, edge_margin, base, base_margin, robust
@@ -65,54 +143,77 @@ def axis_codes(
     _, H, W = stack.shape
     value = np.empty((H, W), np.int32)
     flags = np.zeros((H, W), np.uint8)
-    full = (1 << bits) - 1
-    others = full & ~(1 << base) if base >= 0 else 0
-    base_plane = bits - 1 - base
     for y in prange(H):
-        # Bit planes outer, pixels inner: the inner loops vectorise.
         contrast = np.empty(W, np.float32)
-        threshold = np.empty(W, np.float32)
-        code = np.zeros(W, np.int32)
-        partial_bit = np.zeros(W, np.int32)
-        base_diff = np.zeros(W, np.float32)
-        for x in range(W):
-            c = np.float32(stack[0, y, x]) * scale - np.float32(stack[1, y, x]) * scale
-            contrast[x] = c
-            threshold[x] = edge_margin * c
-        for i in range(bits):
-            p = stack[first + 2 * i, y]
-            q = stack[first + 2 * i + 1, y]
-            for x in range(W):
-                d = np.float32(p[x]) * scale - np.float32(q[x]) * scale
-                code[x] = (code[x] << 1) | np.int32(d > 0)
-                partial_bit[x] = (partial_bit[x] << 1) | np.int32(abs(d) < threshold[x])
-            if i == base_plane:
-                for x in range(W):
-                    base_diff[x] = np.float32(p[x]) * scale - np.float32(q[x]) * scale
-        for x in range(W):
-            c = contrast[x]
-            lit = c >= min_contrast
-            cx = code[x]
-            pb = partial_bit[x]
-            partial = _popcount(pb)
-            flag = np.uint8(0)
-            if base >= 0:
-                cx ^= ((cx >> base) & 1) * others
-                inv = np.float32(1.0) / c if lit else np.float32(0.0)
-                if abs(base_diff[x]) * inv < base_margin:
-                    flag |= ON_EDGE
-                if (pb >> base) & 1:
-                    pb = 1 << base
-                    partial = 1
-            v = gray_decode(cx, bits)
-            to_next = ((v + 1) ^ ((v + 1) >> 1)) ^ cx
-            to_prev = ((v - 1) ^ ((v - 1) >> 1)) ^ cx if v > 0 else 0
-            edge_ok = partial == 0 or (partial == 1 and (pb == to_next or pb == to_prev))
-            if lit and (edge_ok or not robust) and v < size:
-                flag |= VALID
-            value[y, x] = v
-            flags[y, x] = flag
+        lit = np.empty(W, np.bool_)
+        _contrast_row(stack, scale, min_contrast, y, contrast, lit)
+        _axis_row(
+            stack, scale, first, bits, size, edge_margin, base, base_margin, robust, y,
+            contrast, lit, value[y], flags[y],
+        )  # fmt: skip
     return value, flags
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def integer_decode(
+    stack, scale, axes, min_contrast, edge_margin, base_margin, robust, sigma_ref
+):  # pragma: no cover - compiled
+    """The whole integer decode in one pass over the frames: per pixel the white and black
+    levels, both axes' codes as :func:`axis_codes` decodes them (``axes``: one row per axis,
+    ``first, bits, size, base``; bits 0 for an axis not encoded), the mask (lit and every
+    encoded axis VALID, off an XOR base-plane edge), the coordinates as float32 with σ =
+    1/√12 and the confidence of :func:`slscan.decode.correspondence_kernel.finish` (NaN and
+    0 outside the mask; NaN everywhere for an axis not encoded).
+
+    Returns ``(u, v, sigma_u, sigma_v, confidence, mask, white, black, n_lit)``."""
+    _, H, W = stack.shape
+    u = np.empty((H, W), np.float32)
+    v = np.empty((H, W), np.float32)
+    sigma_u = np.empty((H, W), np.float32)
+    sigma_v = np.empty((H, W), np.float32)
+    conf = np.empty((H, W), np.float32)
+    mask = np.empty((H, W), np.bool_)
+    white = np.empty((H, W), np.float32)
+    black = np.empty((H, W), np.float32)
+    nan = np.float32(np.nan)
+    sigma = np.float32(np.sqrt(1.0 / 12.0))
+    ref = np.float32(sigma_ref)
+    confident = ref / (ref + sigma)
+    col_bits, row_bits = axes[0, 1], axes[1, 1]
+    col_base, row_base = axes[0, 3], axes[1, 3]
+    n_lit = 0
+    for y in prange(H):
+        contrast = np.empty(W, np.float32)
+        lit = np.empty(W, np.bool_)
+        n_lit += _contrast_row(stack, scale, min_contrast, y, contrast, lit)
+        col = np.zeros(W, np.int32)
+        row = np.zeros(W, np.int32)
+        # Where an axis is not encoded, its flags pass every pixel (and its coordinate is NaN).
+        col_flags = np.full(W, VALID, np.uint8)
+        row_flags = np.full(W, VALID, np.uint8)
+        if col_bits > 0:
+            _axis_row(
+                stack, scale, axes[0, 0], col_bits, axes[0, 2], edge_margin, col_base,
+                base_margin, robust, y, contrast, lit, col, col_flags,
+            )  # fmt: skip
+        if row_bits > 0:
+            _axis_row(
+                stack, scale, axes[1, 0], row_bits, axes[1, 2], edge_margin, row_base,
+                base_margin, robust, y, contrast, lit, row, row_flags,
+            )  # fmt: skip
+        for x in range(W):
+            white[y, x] = np.float32(stack[0, y, x]) * scale
+            black[y, x] = np.float32(stack[1, y, x]) * scale
+            # VALID includes lit; XOR codes drop pixels on a base-plane edge.
+            ok = (col_flags[x] & row_flags[x] & VALID) != 0
+            ok &= ((col_flags[x] | row_flags[x]) & ON_EDGE) == 0
+            mask[y, x] = ok
+            conf[y, x] = confident if ok else np.float32(0.0)
+            u[y, x] = np.float32(col[x]) if ok and col_bits > 0 else nan
+            v[y, x] = np.float32(row[x]) if ok and row_bits > 0 else nan
+            sigma_u[y, x] = sigma if ok and col_bits > 0 else nan
+            sigma_v[y, x] = sigma if ok and row_bits > 0 else nan
+    return u, v, sigma_u, sigma_v, conf, mask, white, black, n_lit
 
 
 @njit(inline="always")
@@ -247,6 +348,6 @@ def refine_lines(
 
 
 # Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
-axis_codes, refine_lines, difference_variance = deferring_interrupts(
-    axis_codes, refine_lines, difference_variance
+axis_codes, integer_decode, refine_lines, difference_variance = deferring_interrupts(
+    axis_codes, integer_decode, refine_lines, difference_variance
 )

@@ -9,16 +9,21 @@ holds only a few residual samples.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..compiled import use_compiled
 
-try:  # the compiled sampling (the same samples); NumPy otherwise
+try:  # the compiled sampling and binning (the same samples and bins); NumPy otherwise
+    from .noise_kernel import binned_levels as _binned_levels
     from .noise_kernel import pair_samples as _pair_samples
 except ImportError:  # pragma: no cover - depends on the environment
-    _pair_samples = None
+    _pair_samples = _binned_levels = None
+
+BIN_QUANTILES = np.linspace(0, 1, 21)  # the fit's 20 bins, equally filled
+MIN_BIN = 20  # samples for a bin's level to count
 
 
 @dataclass(frozen=True)
@@ -95,25 +100,16 @@ def fit_noise_model(
 
     if x.size < 100:
         return NoiseModel(level(y) if x.size else 1e-6, 0.0)
-    if x.size > max_samples:  # an evenly spaced sample (a random one cost 10 ms per decode)
-        idx = np.linspace(0, x.size - 1, max_samples).astype(np.int64)
-        x, y = x[idx], y[idx]
-        codes = None if codes is None else codes[idx]
-    # Sorted by intensity once, each bin is a slice (np.quantile of 21 levels of unsorted
-    # data took 24 ms, and 20 boolean selections another 9); sorted, a bin's median is its
-    # middle and its first sample a binary search.
-    order = np.argsort(x if codes is None else codes, kind="stable")
-    x, y = x[order], y[order]
-    edges = np.quantile(x, np.linspace(0, 1, 21))
-    # Bin k holds edges[k] <= x < edges[k + 1] (the last one the rest).
-    starts = np.concatenate([[0], np.searchsorted(x, edges[1:20], side="left"), [x.size]])
-    xm, ym = [], []
-    for k in range(20):
-        lo, hi = int(starts[k]), int(starts[k + 1])
-        if hi - lo >= 20:
-            mid = (lo + hi) // 2
-            xm.append(x[mid] if (hi - lo) % 2 else 0.5 * (x[mid - 1] + x[mid]))
-            ym.append(level(y[lo:hi]))
+    binned = None
+    if codes is not None and use_compiled(_binned_levels) and codes.dtype == np.uint16:
+        # The same bins compiled (30 ms → 8 here); refused where levels do not follow codes.
+        binned = _binned_levels(x, y, codes, max_samples, BIN_QUANTILES, keep, MIN_BIN, trim_factor)
+    if binned is not None and binned[0]:
+        _, medians, means, y = binned
+        found = np.isfinite(means)
+        xm, ym = list(medians[found]), list(means[found])
+    else:
+        xm, ym, y = _bins(x, y, codes, max_samples, level)
 
     def constant() -> NoiseModel:
         return NoiseModel(max(level(y), 1e-12), 0.0)
@@ -124,6 +120,40 @@ def fit_noise_model(
     if a < 0 or b < 0:
         return constant()
     return NoiseModel(float(a), float(b))
+
+
+def _bins(
+    x: np.ndarray,
+    y: np.ndarray,
+    codes: np.ndarray | None,
+    max_samples: int,
+    level: Callable[[np.ndarray], float],
+) -> tuple[list[float], list[float], np.ndarray]:
+    """:func:`fit_noise_model`'s bins in NumPy (the compiled ``binned_levels``' reference):
+    at most ``max_samples`` evenly spaced samples sorted by level (or by ``codes``), cut at
+    :data:`BIN_QUANTILES`; per bin of :data:`MIN_BIN` samples or more its median level and
+    ``level`` of its residuals. Returns those and the residuals in sorted order."""
+    if x.size > max_samples:  # an evenly spaced sample (a random one cost 10 ms per decode)
+        idx = np.linspace(0, x.size - 1, max_samples).astype(np.int64)
+        x, y = x[idx], y[idx]
+        codes = None if codes is None else codes[idx]
+    # Sorted by intensity once, each bin is a slice (np.quantile of 21 levels of unsorted
+    # data took 24 ms, and 20 boolean selections another 9); sorted, a bin's median is its
+    # middle and its first sample a binary search.
+    order = np.argsort(x if codes is None else codes, kind="stable")
+    x, y = x[order], y[order]
+    edges = np.quantile(x, BIN_QUANTILES)
+    n_bins = BIN_QUANTILES.size - 1
+    # Bin k holds edges[k] <= x < edges[k + 1] (the last one the rest).
+    starts = np.concatenate([[0], np.searchsorted(x, edges[1:n_bins], side="left"), [x.size]])
+    xm, ym = [], []
+    for k in range(n_bins):
+        lo, hi = int(starts[k]), int(starts[k + 1])
+        if hi - lo >= MIN_BIN:
+            mid = (lo + hi) // 2
+            xm.append(x[mid] if (hi - lo) % 2 else 0.5 * (x[mid - 1] + x[mid]))
+            ym.append(level(y[lo:hi]))
+    return xm, ym, y
 
 
 def noise_from_pairs(

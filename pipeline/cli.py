@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..allocator import reuse_freed_memory  # light: ctypes
 from ..compiled import skip_numba_blas_probe  # light: os, signal, threading
 from ..errors import SlscanError
 from .progress import progress_bar, stage_progress  # light: sys and time only
@@ -1474,6 +1475,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = next((a for a in argv if not a.startswith("-")), "")
     args = build_parser(command).parse_args(argv)
     skip_numba_blas_probe()  # slscan's own process: no compiled code of it needs BLAS
+    reuse_freed_memory()  # its arrays reuse freed pages instead of faulting fresh ones in
     try:
         args.func(args)
     except SlscanError as exc:

@@ -54,15 +54,26 @@ def _assert_same(fast, slow, atol: float, sigma_rtol: float = 1e-5) -> None:
         {"code": "xor02"},
         {"axes": "rows"},
         {"robust": False},
+        {"subpixel": False, "code": "xor04"},
+        {"subpixel": False, "axes": "rows"},
+        {"subpixel": False, "robust": False},
     ],
-    ids=["gray", "integer", "xor04", "xor02", "rows", "plain"],
-)
+    ids=[
+        "gray", "integer", "xor04", "xor02", "rows", "plain",
+        "integer-xor04", "integer-rows", "integer-plain",
+    ],
+)  # fmt: skip
 def test_gray_kernels_match_numpy(sphere_rig, options, monkeypatch):
     rig, vr = sphere_rig
     codec = GrayCode(*rig.projector.size, **options)
     fast, slow = _both(codec, vr.capture(codec.patterns()), monkeypatch)
     # The NumPy refinement keeps edge positions in float32 (1e-4 px at x ≈ 1000).
     _assert_same(fast, slow, atol=2e-4, sigma_rtol=1e-4)
+    if not codec.subpixel:  # the integer decode's one compiled pass: every array identical
+        for name in ("u", "v", "sigma_u", "sigma_v", "confidence", "white", "black"):
+            a, b = getattr(fast, name), getattr(slow, name)
+            assert a.dtype == b.dtype == np.float32
+            assert np.array_equal(a, b, equal_nan=True), name
 
 
 def test_gray_kernel_reads_uint16_and_stacks(sphere_rig):
@@ -294,6 +305,58 @@ def test_noise_sampling_kernel_matches_numpy(sphere_rig, bits, monkeypatch):
     slow = noise_from_pairs(stack[2:], white, black, scale)
     assert fast == slow
     assert 0 < fast.a < 1e-3 and 0 < fast.b < 1e-2
+
+
+def test_noise_binning_kernel_matches_numpy(monkeypatch):
+    """The compiled bins of the noise fit (trimmed means in NumPy's quantile and summation
+    order) give the NumPy fit to the last bit: many or few distinct codes, ties among the
+    residuals, more samples than the fit keeps and fewer, bins under the minimum, and levels
+    that do not follow the codes (which the kernel hands back to the NumPy sort)."""
+    from slscan.decode.noise import BIN_QUANTILES, fit_noise_model
+    from slscan.decode.noise_kernel import binned_levels
+
+    rng = np.random.default_rng(7)
+    cases = []
+    for n, n_codes, max_samples in [
+        (300_000, 256, 200_000), (150, 3, 200_000), (50_000, 65_536, 1000),
+        (120_000, 30, 200_000), (5_000, 4096, 150), (400_000, 1024, 200_000),
+    ]:  # fmt: skip
+        codes = rng.integers(0, n_codes, n).astype(np.uint16)
+        levels = codes / 65535.0 * (65535 / max(n_codes - 1, 1)) * 0.8
+        residuals = rng.chisquare(1, n) * 2 * (1e-5 + 1e-4 * levels)
+        cases.append((levels, residuals, codes, max_samples))
+    levels, residuals, codes, _ = cases[0]
+    cases.append((levels, np.round(residuals * 1e6) / 1e6, codes, 200_000))  # ties
+    cases.append((np.sort(levels), residuals, np.sort(codes), 200_000))  # sorted input
+    cases.append((levels + rng.normal(0, 1e-4, levels.size), residuals, codes, 200_000))
+    cases.append((1 - levels, residuals, codes, 200_000))  # falling with the code
+    followed = [binned_levels(x, y, c, m, BIN_QUANTILES, 0.99, 20, 1.0)[0] for x, y, c, m in cases]
+    assert followed == [True] * 8 + [False] * 2  # the last two sorted by NumPy
+    for levels, residuals, codes, max_samples in cases:
+        args = (levels, residuals)
+        kwargs = {"dof": 1, "scale": 2.0, "codes": codes, "max_samples": max_samples}
+        monkeypatch.delenv("SLSCAN_NO_NUMBA", raising=False)
+        fast = fit_noise_model(*args, **kwargs)
+        monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+        slow = fit_noise_model(*args, **kwargs)
+        assert fast == slow
+        assert fast.a > 0
+
+
+def test_noise_kernel_sums_and_quantiles_as_numpy():
+    """Its pieces against NumPy over many sizes: the pairwise sum (bit for bit), the trimmed
+    mean (quantile, selection and sum) and the even sample of ``np.linspace``."""
+    from slscan.decode.noise_kernel import _even_sample, _pairwise_sum, _trimmed_mean
+
+    rng = np.random.default_rng(11)
+    for n in [*range(1, 300, 7), 1000, 1023, 1024, 4097, 65_537, 200_000]:
+        a = rng.exponential(size=n) * 10.0 ** rng.integers(-8, 3)
+        assert _pairwise_sum(a, 0, n) == np.sum(a)
+        if n >= 20:
+            b = np.round(a, 2) if n % 2 else a
+            assert _trimmed_mean(b, 0.99) == b[b <= np.quantile(b, 0.99)].mean()
+    for n, m in [(459_624, 200_000), (200_001, 200_000), (10**6, 777)]:
+        assert np.array_equal(_even_sample(n, m), np.linspace(0, n - 1, m).astype(np.int64))
 
 
 WARM_UP_PROBE = """
