@@ -92,6 +92,35 @@ def _no_blas() -> None:
     raise ImportError("slscan's kernels call no BLAS")
 
 
+def drop_stale_cache(kernel_file: str, *inlined_from: str) -> None:
+    """Numba keys a cached kernel on its own source file alone: a helper it inlines from
+    another module (``inlined_from``) that changed leaves the old machine code in use, with
+    the old helper's results. A kernel module calls this as it is imported (before its
+    kernels load): where those files' sizes and times differ from the ones recorded beside
+    its cache, its cache files (``__pycache__/<module>.*.nbi|nbc``) are removed, so that its
+    kernels compile afresh, and the new record is written. Does nothing where the cache
+    folder cannot be written (Numba then caches elsewhere, as it does for a fresh install)."""
+    from pathlib import Path
+
+    source = Path(kernel_file)
+    cache = source.parent / "__pycache__"
+    record = cache / f"{source.stem}.inlined"
+    try:
+        stamp = " ".join(
+            f"{Path(f).name}:{st.st_size}:{st.st_mtime_ns}"
+            for f in inlined_from
+            for st in [os.stat(f)]
+        )
+        if record.is_file() and record.read_text() == stamp:
+            return
+        for stale in [*cache.glob(f"{source.stem}.*.nbi"), *cache.glob(f"{source.stem}.*.nbc")]:
+            stale.unlink(missing_ok=True)
+        cache.mkdir(exist_ok=True)
+        record.write_text(stamp)
+    except OSError:  # a read-only install: nothing of ours to drop
+        pass
+
+
 def warm_up_in_background() -> None:
     """Start Numba in a background thread: import it and load its CPU target's typing and
     lowering registries, the start-up every process pays on its first compiled call (0.9 s

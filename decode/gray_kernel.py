@@ -18,11 +18,16 @@ ON_EDGE = np.uint8(2)
 
 @njit(inline="always")
 def gray_decode(code, bits):  # pragma: no cover - compiled
+    """The value of a Gray ``code`` of at most 64 ``bits``: the XOR of all its right shifts,
+    in six fixed steps (shifts beyond ``bits`` add zeros). Without a loop of its own, the
+    pixel loop around it vectorises (a loop until ``shift ≥ bits`` kept it scalar)."""
     value = code
-    shift = 1
-    while shift < bits:
-        value ^= value >> shift
-        shift <<= 1
+    value ^= value >> 1
+    value ^= value >> 2
+    value ^= value >> 4
+    value ^= value >> 8
+    value ^= value >> 16
+    value ^= value >> 32
     return value
 
 
@@ -43,11 +48,12 @@ def gray_bits_row(stack, scale, first, bits, y, code):  # pragma: no cover - com
 
 @njit(inline="always")
 def _popcount(x):  # pragma: no cover - compiled
-    n = 0
-    while x:
-        x &= x - 1
-        n += 1
-    return n
+    """Set bits of a non-negative int32, by the parallel bit count (no loop: the pixel loop
+    around it vectorises)."""
+    x = x - ((x >> 1) & 0x55555555)
+    x = (x & 0x33333333) + ((x >> 2) & 0x33333333)
+    x = (x + (x >> 4)) & 0x0F0F0F0F
+    return (x * 0x01010101) >> 24 & 0xFF
 
 
 @njit(inline="always")

@@ -11,8 +11,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..compiled import deferring_interrupts
+from ..compiled import deferring_interrupts, drop_stale_cache
+from . import gray_kernel
 from .gray_kernel import gray_bits_row, gray_decode
+
+# This module's kernels inline gray_kernel's helpers: compiled afresh when those change.
+drop_stale_cache(__file__, gray_kernel.__file__)
 
 MODULATED = np.uint8(1)
 VALID = np.uint8(2)

@@ -400,3 +400,34 @@ def test_numba_started_beside_the_first_kernel_call(delay):
     )
     assert run.returncode == 0, run.stderr
     assert run.stdout.split() == [*expected.split(), "False", "ensure_blas", "False"]
+
+
+def test_stale_kernel_cache_dropped_when_an_inlined_helper_changes(tmp_path):
+    """Numba keys a cached kernel on its own file: a kernel module whose helpers come from
+    another file drops its cache files when that file changes, and only then."""
+    import os
+
+    from slscan.compiled import drop_stale_cache
+
+    kernel, helper = tmp_path / "phase_kernel.py", tmp_path / "gray_kernel.py"
+    kernel.write_text("# kernels\n")
+    helper.write_text("# helpers\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    mine = [cache / "phase_kernel.axis-59.py311.nbi", cache / "phase_kernel.axis-59.py311.1.nbc"]
+    other = cache / "gray_kernel.axis_codes-131.py311.nbi"
+
+    def write_cache() -> None:
+        for f in (*mine, other):
+            f.write_bytes(b"cached")
+
+    write_cache()
+    drop_stale_cache(str(kernel), str(helper))  # no record yet: dropped
+    assert not any(f.exists() for f in mine) and other.exists()
+    write_cache()
+    drop_stale_cache(str(kernel), str(helper))  # helper unchanged: kept
+    assert all(f.exists() for f in mine)
+    helper.write_text("# helpers, changed\n")
+    os.utime(helper, ns=(1, 1))
+    drop_stale_cache(str(kernel), str(helper))
+    assert not any(f.exists() for f in mine) and other.exists()
