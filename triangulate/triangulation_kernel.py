@@ -31,15 +31,22 @@ def optimal_points(
     nan = np.nan
     floor2 = sigma_floor * sigma_floor
     for y in prange(H):
+        # Three passes over the row, each pixels inner and without branches (every pixel is
+        # computed; the invalid ones are dropped at the end), so that each vectorises: the
+        # start, the Gauss–Newton steps, the points. One pixel at a time, with a `continue`
+        # and the steps' loop inside, ran scalar (30 divisions per pixel, one after another).
+        ok = np.empty(W, np.bool_)
+        depth = np.empty(W, np.float64)
+        tx_row = np.empty(W, np.float64)
+        ty_row = np.empty(W, np.float64)
+        wx_row = np.empty(W, np.float64)
+        wy_row = np.empty(W, np.float64)
+        a0_row = np.empty(W, np.float64)
+        a1_row = np.empty(W, np.float64)
+        a2_row = np.empty(W, np.float64)
         for x in range(W):
-            points[y, x, 0] = nan
-            points[y, x, 1] = nan
-            points[y, x, 2] = nan
-            sigma_out[y, x] = nan
             pu = np.float64(u[y, x])
             pv = np.float64(v[y, x])
-            if not mask[y, x] or not np.isfinite(pu) or not np.isfinite(pv):
-                continue
             d0, d1, d2 = rays[y, x, 0], rays[y, x, 1], rays[y, x, 2]
             if has_xy:
                 tx, ty = xy[y, x, 0], xy[y, x, 1]
@@ -58,39 +65,52 @@ def optimal_points(
             den = a * e - b * b
             s = (dc * e - b * dp) / den
             q = (b * dc - a * dp) / den
-            if not np.isfinite(s) or s <= 0 or den < 1e-12 * a * e:
-                continue
+            ok[x] = (
+                mask[y, x]
+                and np.isfinite(pu)
+                and np.isfinite(pv)
+                and np.isfinite(s)
+                and s > 0
+                and not den < 1e-12 * a * e
+            )
             m0 = 0.5 * (s * d0 + center[0] + q * p0)
             m1 = 0.5 * (s * d1 + center[1] + q * p1)
             m2 = 0.5 * (s * d2 + center[2] + q * p2)
-            s = m0 * d0 + m1 * d1 + m2 * d2
+            depth[x] = m0 * d0 + m1 * d1 + m2 * d2
             wx, wy = focal[0], focal[1]
             if has_sigma:
                 qu = np.sqrt(np.float64(sigma_u[y, x]) ** 2 + floor2)
                 qv = np.sqrt(np.float64(sigma_v[y, x]) ** 2 + floor2)
                 wx = wx / (qu if np.isfinite(qu) and qu > 0 else 1.0)
                 wy = wy / (qv if np.isfinite(qv) and qv > 0 else 1.0)
+            tx_row[x], ty_row[x], wx_row[x], wy_row[x] = tx, ty, wx, wy
             # The ray in the projector frame: P(s) = s·a + t.
-            a0 = R[0, 0] * d0 + R[0, 1] * d1 + R[0, 2] * d2
-            a1 = R[1, 0] * d0 + R[1, 1] * d1 + R[1, 2] * d2
-            a2 = R[2, 0] * d0 + R[2, 1] * d1 + R[2, 2] * d2
-            cx = a0 * t[2] - a2 * t[0]
-            cy = a1 * t[2] - a2 * t[1]
-            for _ in range(iterations):
+            a0_row[x] = R[0, 0] * d0 + R[0, 1] * d1 + R[0, 2] * d2
+            a1_row[x] = R[1, 0] * d0 + R[1, 1] * d1 + R[1, 2] * d2
+            a2_row[x] = R[2, 0] * d0 + R[2, 1] * d1 + R[2, 2] * d2
+        for _ in range(iterations):
+            for x in range(W):
+                a0, a1, a2, s = a0_row[x], a1_row[x], a2_row[x], depth[x]
+                wx, wy = wx_row[x], wy_row[x]
+                cx = a0 * t[2] - a2 * t[0]
+                cy = a1 * t[2] - a2 * t[1]
                 dn = a2 * s + t[2]
-                rx = wx * ((a0 * s + t[0]) / dn - tx)
-                ry = wy * ((a1 * s + t[1]) / dn - ty)
+                rx = wx * ((a0 * s + t[0]) / dn - tx_row[x])
+                ry = wy * ((a1 * s + t[1]) / dn - ty_row[x])
                 jx = wx * cx / dn**2
                 jy = wy * cy / dn**2
-                s = s - (jx * rx + jy * ry) / (jx * jx + jy * jy)
+                depth[x] = s - (jx * rx + jy * ry) / (jx * jx + jy * jy)
+        for x in range(W):
+            a0, a1, a2, s = a0_row[x], a1_row[x], a2_row[x], depth[x]
+            cx = a0 * t[2] - a2 * t[0]
+            cy = a1 * t[2] - a2 * t[1]
             dn = a2 * s + t[2]
-            sig = 1.0 / np.sqrt((wx * cx / dn**2) ** 2 + (wy * cy / dn**2) ** 2)
-            if not np.isfinite(s) or s <= 0 or not np.isfinite(sig):
-                continue
-            points[y, x, 0] = s * d0
-            points[y, x, 1] = s * d1
-            points[y, x, 2] = s * d2
-            sigma_out[y, x] = sig
+            sig = 1.0 / np.sqrt((wx_row[x] * cx / dn**2) ** 2 + (wy_row[x] * cy / dn**2) ** 2)
+            good = ok[x] and np.isfinite(s) and s > 0 and np.isfinite(sig)
+            points[y, x, 0] = s * rays[y, x, 0] if good else nan
+            points[y, x, 1] = s * rays[y, x, 1] if good else nan
+            points[y, x, 2] = s * rays[y, x, 2] if good else nan
+            sigma_out[y, x] = sig if good else nan
     return points, sigma_out
 
 
