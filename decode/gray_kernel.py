@@ -296,12 +296,19 @@ def refine_lines(
         last_sig = np.empty(group, np.float64)
         last_idx = np.empty(group, np.int64)
         seen = np.zeros(group, np.bool_)
-        for i in range(length):
-            for g in range(g_n):
-                y, x = _index(l0 + g, i, along_rows)
+        if along_rows:  # one image row: its own loop, which vectorises (a loop of one does not)
+            y = np.uint64(l0)
+            for x in range(length):
                 refined[y, x] = value[y, x]
                 sigma[y, x] = fallback
                 ok[y, x] = False
+        else:
+            for i in range(length):
+                for g in range(g_n):
+                    y, x = _index(l0 + g, i, along_rows)
+                    refined[y, x] = value[y, x]
+                    sigma[y, x] = fallback
+                    ok[y, x] = False
         for i in range(length - 1):
             for g in range(g_n):
                 y0, x0 = _index(l0 + g, i, along_rows)
