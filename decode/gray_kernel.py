@@ -258,6 +258,61 @@ def difference_variance(white, black, noise_a, noise_b):  # pragma: no cover - c
     return out
 
 
+@njit(inline="always")
+def _refine_row(
+    value, mask, stack, scale, flipped, first, bits, variance, max_span, y, refined, ok, sigma
+):  # pragma: no cover - compiled
+    """:func:`refine_lines` along image row ``y`` (whose start values are written), with the
+    last edge's state in scalars (registers) rather than a block's arrays."""
+    W = value.shape[1]
+    n_codes = flipped.shape[0]
+    row_value, row_mask, row_var = value[y], mask[y], variance[y]
+    xl = bl = sl = 0.0
+    il = 0
+    seen = False
+    for i in range(W - 1):
+        if not (row_mask[i] and row_mask[i + 1]):
+            continue
+        a = row_value[i]
+        b = row_value[i + 1]
+        if abs(a - b) != 1:
+            continue
+        hi = max(a, b)
+        plane = flipped[np.uint64(hi)] if hi < n_codes else _flipped_plane(hi, first, bits)
+        p = stack[plane, y]
+        q = stack[plane + np.uint64(1), y]
+        d0 = np.float32(p[i]) * scale - np.float32(q[i]) * scale
+        d1 = np.float32(p[i + 1]) * scale - np.float32(q[i + 1]) * scale
+        if d0 * d1 >= 0:
+            continue
+        var0 = row_var[i]
+        var1 = row_var[i + 1]
+        f = d0 / (d0 - d1)
+        step = abs(d0 - d1)
+        xr = i + f
+        br = hi - 0.5
+        sr = (var0 * (1 - f) ** 2 + var1 * f * f) / (step * step)
+        first_edge = not seen
+        seen = True
+        x_left, b_left, s_left, i_left = xl, bl, sl, il
+        xl, bl, sl, il = xr, br, sr, i
+        if first_edge:
+            continue
+        span = xr - x_left
+        if abs(br - b_left) != 1 or span <= 0 or span > max_span:
+            continue
+        low = min(b_left, br) + 0.5
+        inv_span = 1.0 / span
+        for j in range(i_left + 1, i + 1):
+            if not row_mask[j] or row_value[j] != low:
+                continue
+            w = (j - x_left) * inv_span
+            refined[y, j] = b_left + w * (br - b_left)
+            var = (1 - w) * (1 - w) * s_left + w * w * sr
+            sigma[y, j] = np.sqrt(var) * inv_span
+            ok[y, j] = True
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def refine_lines(
     value, mask, stack, scale, first, bits, variance, max_span, along_rows
@@ -309,6 +364,12 @@ def refine_lines(
                     refined[y, x] = value[y, x]
                     sigma[y, x] = fallback
                     ok[y, x] = False
+        if along_rows:
+            _refine_row(
+                value, mask, stack, scale, flipped, first, bits, variance, max_span,
+                np.uint64(l0), refined, ok, sigma,
+            )  # fmt: skip
+            continue
         for i in range(length - 1):
             for g in range(g_n):
                 y0, x0 = _index(l0 + g, i, along_rows)
