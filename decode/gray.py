@@ -215,9 +215,9 @@ class GrayCode:
         else:
             stack, scale = to_float_stack(frames, self.frame_count), np.float32(1.0)
         white, black = white_and_black(stack, scale)
-        lit = lit_mask(white, black, self.min_contrast)
-        mask = lit.copy()
-        noise = noise_from_pairs(stack[2:], white, black, scale) if self.subpixel else None
+        # Lit pixels: the compiled axes' validity includes them (and counts them, for the
+        # same error where there are none); the NumPy path starts from them.
+        mask = np.ones(white.shape, bool) if compiled else lit_mask(white, black, self.min_contrast)
         decoded = []
         weak: list[np.ndarray | None] = []  # per axis: pixels on an XOR base-plane edge
         k = 2
@@ -240,6 +240,7 @@ class GrayCode:
                 weak.append(None)
             decoded.append((value, k, bits))
             k += 2 * bits
+        noise = noise_from_pairs(stack[2:], white, black, scale) if self.subpixel else None
         # A pixel on an XOR base-plane edge has no code of its own, but the edge is where the
         # base plane's pattern − inverse crosses zero: such a pixel between two decoded
         # neighbours one column (row) apart across that edge takes the value of the side its
@@ -319,12 +320,14 @@ class GrayCode:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Decoded value, validity and XOR on-edge flag of one axis, by the compiled kernel."""
         base = self._base_bit(bits)
-        value, flags = _kernels.axis_codes(
+        value, valid, on_edge, n_lit = _kernels.axis_codes(
             stack, scale, first, bits, size,
             np.float32(self.min_contrast), np.float32(self.edge_margin),
             -1 if base is None else base, np.float32(XOR_BASE_MARGIN), self.robust,
         )  # fmt: skip
-        return value, (flags & _kernels.VALID) != 0, (flags & _kernels.ON_EDGE) != 0
+        if n_lit == 0:
+            lit_mask(white, black, self.min_contrast)  # raises its FrameError
+        return value, valid, on_edge
 
     def _axis_codes_numpy(
         self, stack, scale, first, bits, size, white, black

@@ -141,23 +141,29 @@ def axis_codes(
     """One encoded axis: bits ``first, first + 2, …`` (pattern, inverse; most significant
     first) of ``stack`` (N×H×W, values × ``scale`` in [0, 1]).
 
-    Returns the decoded projector coordinate (H×W int32) and flags (uint8): VALID where the
-    pixel is lit (white − black ≥ ``min_contrast``), its code is below ``size`` and (with
-    ``robust``) at most one bit is partial, the one Gray code flips towards a neighbouring
-    value; ON_EDGE where the XOR base plane (``base`` ≥ 0) keeps less than ``base_margin`` of
-    the contrast."""
+    Returns the decoded projector coordinate (H×W int32); where it is valid (bool: the pixel
+    is lit, white − black ≥ ``min_contrast``, its code is below ``size`` and, with
+    ``robust``, at most one bit is partial, the one Gray code flips towards a neighbouring
+    value); where it is on an edge of the XOR base plane (bool: ``base`` ≥ 0 keeps less than
+    ``base_margin`` of the contrast); and how many pixels are lit."""
     _, H, W = stack.shape
     value = np.empty((H, W), np.int32)
-    flags = np.zeros((H, W), np.uint8)
+    valid = np.empty((H, W), np.bool_)
+    on_edge = np.empty((H, W), np.bool_)
+    n_lit = 0
     for y in prange(H):
         contrast = np.empty(W, np.float32)
         lit = np.empty(W, np.bool_)
-        _contrast_row(stack, scale, min_contrast, y, contrast, lit)
+        flags = np.empty(W, np.uint8)
+        n_lit += _contrast_row(stack, scale, min_contrast, y, contrast, lit)
         _axis_row(
             stack, scale, first, bits, size, edge_margin, base, base_margin, robust, y,
-            contrast, lit, value[y], flags[y],
+            contrast, lit, value[y], flags,
         )  # fmt: skip
-    return value, flags
+        for x in range(W):
+            valid[y, x] = (flags[x] & VALID) != 0
+            on_edge[y, x] = (flags[x] & ON_EDGE) != 0
+    return value, valid, on_edge, n_lit
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
