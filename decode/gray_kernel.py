@@ -350,6 +350,17 @@ def refine_lines(
     for block in prange(n_blocks):
         l0 = np.int64(block) * group  # prange's index is unsigned: mixed with i it is a float
         g_n = min(group, n_lines - l0)
+        if along_rows:  # one image row: loops of its own, which vectorise (a loop of one did not)
+            y = np.uint64(l0)
+            for x in range(length):
+                refined[y, x] = value[y, x]
+                sigma[y, x] = fallback
+                ok[y, x] = False
+            _refine_row(
+                value, mask, stack, scale, flipped, first, bits, variance, max_span, y,
+                refined, ok, sigma,
+            )  # fmt: skip
+            continue
         # Each line's pixels start as the integer decode; the stretch between two consecutive
         # edges is interpolated as soon as its second edge is found (the last edge per line).
         last_pos = np.empty(group, np.float64)
@@ -357,25 +368,12 @@ def refine_lines(
         last_sig = np.empty(group, np.float64)
         last_idx = np.empty(group, np.int64)
         seen = np.zeros(group, np.bool_)
-        if along_rows:  # one image row: its own loop, which vectorises (a loop of one does not)
-            y = np.uint64(l0)
-            for x in range(length):
+        for i in range(length):
+            for g in range(g_n):
+                y, x = _index(l0 + g, i, along_rows)
                 refined[y, x] = value[y, x]
                 sigma[y, x] = fallback
                 ok[y, x] = False
-        else:
-            for i in range(length):
-                for g in range(g_n):
-                    y, x = _index(l0 + g, i, along_rows)
-                    refined[y, x] = value[y, x]
-                    sigma[y, x] = fallback
-                    ok[y, x] = False
-        if along_rows:
-            _refine_row(
-                value, mask, stack, scale, flipped, first, bits, variance, max_span,
-                np.uint64(l0), refined, ok, sigma,
-            )  # fmt: skip
-            continue
         for i in range(length - 1):
             for g in range(g_n):
                 y0, x0 = _index(l0 + g, i, along_rows)
