@@ -265,6 +265,40 @@ def difference_variance(white, black, noise_a, noise_b):  # pragma: no cover - c
 
 
 @njit(inline="always")
+def _crossing(d0, d1, var0, var1):  # pragma: no cover - compiled
+    """Where a pattern − inverse difference crosses zero between two neighbours (``d0``,
+    ``d1`` of opposite sign; noise variances ``var0``, ``var1``): the fraction of the way from
+    the first, and its variance (px²; one square root per pixel later, not one per edge too)."""
+    f = d0 / (d0 - d1)
+    step = abs(d0 - d1)
+    return f, (var0 * (1 - f) ** 2 + var1 * f * f) / (step * step)
+
+
+@njit(inline="always")
+def _fill_stretch(
+    value, mask, line, along_rows, il, xl, bl, sl, i, xr, br, sr, max_span, refined, ok, sigma
+):  # pragma: no cover - compiled
+    """Interpolate the pixels ``il + 1 … i`` of a line between two consecutive edges (at
+    positions ``xl``, ``xr``, bounds ``bl``, ``br``, variances ``sl``, ``sr``) where the
+    edges bound one projector pixel less than ``max_span`` camera pixels apart, for the
+    pixels decoded as that projector pixel."""
+    span = xr - xl
+    if abs(br - bl) != 1 or span <= 0 or span > max_span:
+        return
+    low = min(bl, br) + 0.5
+    inv_span = 1.0 / span
+    for j in range(il + 1, i + 1):
+        y, x = _index(line, j, along_rows)
+        if not mask[y, x] or value[y, x] != low:
+            continue
+        w = (j - xl) * inv_span
+        refined[y, x] = bl + w * (br - bl)
+        var = (1 - w) * (1 - w) * sl + w * w * sr
+        sigma[y, x] = np.sqrt(var) * inv_span
+        ok[y, x] = True
+
+
+@njit(inline="always")
 def _refine_row(
     value, mask, stack, scale, flipped, first, bits, variance, max_span, y, refined, ok, sigma
 ):  # pragma: no cover - compiled
@@ -291,32 +325,18 @@ def _refine_row(
         d1 = np.float32(p[i + 1]) * scale - np.float32(q[i + 1]) * scale
         if d0 * d1 >= 0:
             continue
-        var0 = row_var[i]
-        var1 = row_var[i + 1]
-        f = d0 / (d0 - d1)
-        step = abs(d0 - d1)
+        f, sr = _crossing(d0, d1, row_var[i], row_var[i + 1])
         xr = i + f
         br = hi - 0.5
-        sr = (var0 * (1 - f) ** 2 + var1 * f * f) / (step * step)
         first_edge = not seen
         seen = True
         x_left, b_left, s_left, i_left = xl, bl, sl, il
         xl, bl, sl, il = xr, br, sr, i
-        if first_edge:
-            continue
-        span = xr - x_left
-        if abs(br - b_left) != 1 or span <= 0 or span > max_span:
-            continue
-        low = min(b_left, br) + 0.5
-        inv_span = 1.0 / span
-        for j in range(i_left + 1, i + 1):
-            if not row_mask[j] or row_value[j] != low:
-                continue
-            w = (j - x_left) * inv_span
-            refined[y, j] = b_left + w * (br - b_left)
-            var = (1 - w) * (1 - w) * s_left + w * w * sr
-            sigma[y, j] = np.sqrt(var) * inv_span
-            ok[y, j] = True
+        if not first_edge:
+            _fill_stretch(
+                value, mask, y, True, i_left, x_left, b_left, s_left, i, xr, br, sr, max_span,
+                refined, ok, sigma,
+            )  # fmt: skip
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -394,34 +414,19 @@ def refine_lines(
                 )
                 if d0 * d1 >= 0:
                     continue
-                var0 = variance[y0, x0]
-                var1 = variance[y1, x1]
-                f = d0 / (d0 - d1)
-                step = abs(d0 - d1)
+                f, sr = _crossing(d0, d1, variance[y0, x0], variance[y1, x1])
                 xl, bl, sl, il = last_pos[g], last_bound[g], last_sig[g], last_idx[g]
-                # The edge's variance: one square root per pixel later, not one per edge too.
                 last_pos[g] = i + f
                 last_bound[g] = hi - 0.5
-                last_sig[g] = (var0 * (1 - f) ** 2 + var1 * f * f) / (step * step)
+                last_sig[g] = sr
                 last_idx[g] = i
                 if not seen[g]:
                     seen[g] = True
                     continue
-                xr, br, sr = last_pos[g], last_bound[g], last_sig[g]
-                span = xr - xl
-                if abs(br - bl) != 1 or span <= 0 or span > max_span:
-                    continue
-                low = min(bl, br) + 0.5
-                inv_span = 1.0 / span
-                for j in range(il + 1, i + 1):
-                    y, x = _index(l0 + g, j, along_rows)
-                    if not mask[y, x] or value[y, x] != low:
-                        continue
-                    w = (j - xl) * inv_span
-                    refined[y, x] = bl + w * (br - bl)
-                    var = (1 - w) * (1 - w) * sl + w * w * sr
-                    sigma[y, x] = np.sqrt(var) * inv_span
-                    ok[y, x] = True
+                _fill_stretch(
+                    value, mask, l0 + g, along_rows, il, xl, bl, sl, i, last_pos[g],
+                    last_bound[g], sr, max_span, refined, ok, sigma,
+                )  # fmt: skip
     return refined, ok, sigma
 
 
