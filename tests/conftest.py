@@ -19,16 +19,25 @@ from slscan.decode import Correspondence, GrayCode
 from slscan.pipeline.demo_model import BUNNY_ON_TURNTABLE
 from slscan.simulate import GroundTruth, RenderSettings, VirtualRig, plane_scene, sphere_scene
 from slscan.triangulate import Rig, default_rig
+from worker_crashes import (  # noqa: F401 - hooks: a crashed worker's stacks, one rerun
+    pytest_runtest_logreport,
+    pytest_sessionfinish,
+    pytest_terminal_summary,
+    record_worker_crashes,
+)
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
+@pytest.hookimpl(trylast=True)  # after pytest's own fault handler, which a worker's replaces
 def pytest_configure(config: pytest.Config) -> None:
     """Ctrl-C as a terminal sends it, also where the suite was started in the background:
     a shell starts background jobs with SIGINT ignored, Python then installs no handler, and
-    the commands the interrupt tests start would inherit the ignored signal."""
+    the commands the interrupt tests start would inherit the ignored signal. A worker's
+    fault handler writes to a file of its own (see :mod:`worker_crashes`)."""
     if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+    record_worker_crashes(config)
 
 
 # The ten Stanford bunny scans at half resolution, in the repository (tests/data/…/README.md).
