@@ -51,8 +51,10 @@ def _sdl():
 
 
 def _init_video(sdl2) -> None:
-    if sdl2.SDL_WasInit(sdl2.SDL_INIT_VIDEO):
-        return
+    """Open SDL's video subsystem: a connection to the display named now (DISPLAY). SDL
+    counts these; each call is balanced by ``SDL_QuitSubSystem``, so that no connection
+    outlives its use: one left open to a display server that later goes away makes Xlib end
+    the process at the next call (a fatal IO error), and a later DISPLAY would be ignored."""
     sdl2.SDL_SetHint(sdl2.SDL_HINT_VIDEO_MINIMIZE_ON_FOCUS_LOSS, b"0")
     sdl2.SDL_SetHint(sdl2.SDL_HINT_RENDER_SCALE_QUALITY, b"nearest")
     if sdl2.SDL_InitSubSystem(sdl2.SDL_INIT_VIDEO) != 0:
@@ -67,6 +69,13 @@ def list_monitors() -> list[Monitor]:
     """The monitors SDL sees, in its order (the index ``screen:N`` names)."""
     sdl2 = _sdl()
     _init_video(sdl2)
+    try:
+        return _monitors(sdl2)
+    finally:
+        sdl2.SDL_QuitSubSystem(sdl2.SDL_INIT_VIDEO)
+
+
+def _monitors(sdl2) -> list[Monitor]:
     monitors = []
     for i in range(sdl2.SDL_GetNumVideoDisplays()):
         r = sdl2.SDL_Rect()
@@ -105,7 +114,22 @@ class ScreenProjector:
         geometry_timeout: float = 5.0,
     ) -> None:
         self._sdl2 = sdl2 = _sdl()
-        monitors = list_monitors()
+        _init_video(sdl2)  # held until close()
+        try:
+            self._open(monitor, size, clock, geometry_timeout)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(
+        self,
+        monitor: int,
+        size: tuple[int, int] | None,
+        clock: Clock | None,
+        geometry_timeout: float,
+    ) -> None:
+        sdl2 = self._sdl2
+        monitors = _monitors(sdl2)
         if not 0 <= monitor < len(monitors):
             known = "; ".join(m.describe() for m in monitors) or "none"
             raise DeviceError(f"no monitor {monitor}: the monitors are {known}")
@@ -130,7 +154,6 @@ class ScreenProjector:
             self._window, -1, sdl2.SDL_RENDERER_ACCELERATED | sdl2.SDL_RENDERER_PRESENTVSYNC
         ) or sdl2.SDL_CreateRenderer(self._window, -1, sdl2.SDL_RENDERER_PRESENTVSYNC)
         if not self._renderer:
-            self.close()
             raise DeviceError(f"cannot draw in the window: {sdl2.SDL_GetError().decode()}")
         sdl2.SDL_ShowCursor(sdl2.SDL_DISABLE)
         self._textures: list = []
@@ -178,7 +201,11 @@ class ScreenProjector:
         return self.clock.now()
 
     def close(self) -> None:
+        """Close the window and this projector's connection to the display (once)."""
         sdl2 = self._sdl2
+        if getattr(self, "_closed", False):
+            return
+        self._closed = True
         self._free_textures()
         if getattr(self, "_renderer", None):
             sdl2.SDL_DestroyRenderer(self._renderer)

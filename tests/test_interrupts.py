@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -35,14 +34,19 @@ def test_ctrl_c_during_a_kernel_is_raised_when_it_returns():
     start = time.perf_counter()
     kernel(3_000_000)
     alone = time.perf_counter() - start  # about a second
-    timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
+    # What the test needs of its process: Python's own handler, the signal not blocked.
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    # Ctrl-C from outside, 50 ms into the kernel: a thread of this process could not send it
+    # then (the kernel holds the GIL), only once the kernel had returned, a race with it.
+    sender = subprocess.Popen(["sh", "-c", f"sleep 0.05; kill -INT {os.getpid()}"])
     slept = []
     start = time.perf_counter()
     with pytest.raises(KeyboardInterrupt):
-        timer.start()
         kernel(3_000_000)
         slept.append(True)
         time.sleep(5)  # (had the kernel been quicker, the signal would land here)
+    sender.wait(timeout=10)
     assert not slept  # raised by the kernel's call: once it had run to its end
     assert time.perf_counter() - start > 0.5 * alone
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -50,9 +50,11 @@ def record_worker_crashes(config: pytest.Config) -> None:
     folder = os.environ.get(LOG_DIR_ENV)
     if folder and Path(folder).is_dir():
         worker = config.workerinput.get("workerid", "worker")
-        log = open(Path(folder) / f"{worker}-{os.getpid()}.log", "w")
-        _state["log"] = log
-        faulthandler.enable(log, all_threads=True)
+        path = Path(folder) / f"{worker}-{os.getpid()}.log"
+        # A descriptor, not a file object: open for the process's life, without the
+        # ResourceWarning an unclosed file object gets at exit.
+        _state["log"] = fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        faulthandler.enable(fd, all_threads=True)
 
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
