@@ -134,3 +134,50 @@ def test_capture_command_refuses_bad_monitors(display, tmp_path, capsys):
     assert main(["devices", "--max-index", "1"]) == 0
     out = capsys.readouterr().out
     assert "1: DUMMY1 1280x800 at +1920+0, 60 Hz" in out
+
+
+SERVER_GONE_SCRIPT = """
+import os, sys
+from pathlib import Path
+sys.path.insert(0, {tests!r})
+from xserver import XServer
+from slscan.acquisition.screen import ScreenProjector, list_monitors
+
+first = XServer(Path({tmp!r}) / "a")
+os.environ["DISPLAY"] = first.display
+from slscan.acquisition.devices import DeviceError
+ScreenProjector(1).close()
+list_monitors()
+try:
+    ScreenProjector(7)
+except DeviceError:
+    pass  # no such monitor (the window was never made)
+first.stop()
+second = XServer(Path({tmp!r}) / "b")  # another display number: the first one's lock stays
+os.environ["DISPLAY"] = second.display
+print(len(list_monitors()), "monitors")
+ScreenProjector(1).close()
+print("a window on the second server")
+second.stop()
+"""
+
+
+def test_a_display_server_that_went_away_is_not_used_again(tmp_path):
+    """A window opened, monitors listed and an unknown monitor refused on one X server,
+    that server stopped: a new one on another display serves the next listing and window
+    (the connection SDL kept open to the first made Xlib end the process with a fatal IO
+    error: a test-suite crash where these tests shared a worker with a later one)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if missing_tools():
+        pytest.skip(f"no X server tools here ({', '.join(missing_tools())})")
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    script = SERVER_GONE_SCRIPT.format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
+    run = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.splitlines() == ["2 monitors", "a window on the second server"]
