@@ -38,8 +38,14 @@ def test_ctrl_c_during_a_kernel_is_raised_when_it_returns():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])
     # Ctrl-C from outside, 50 ms into the kernel: a thread of this process could not send it
-    # then (the kernel holds the GIL), only once the kernel had returned, a race with it.
-    sender = subprocess.Popen(["sh", "-c", f"sleep 0.05; kill -INT {os.getpid()}"])
+    # then (the kernel holds the GIL), only once the kernel had returned, a race with it. The
+    # kernel starts once the sender runs, so that a slow process start cannot delay it.
+    sender = subprocess.Popen(
+        ["sh", "-c", f"echo ready; sleep 0.05; kill -INT {os.getpid()}"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert sender.stdout.readline() == "ready\n"
     slept = []
     start = time.perf_counter()
     with pytest.raises(KeyboardInterrupt):
@@ -47,6 +53,7 @@ def test_ctrl_c_during_a_kernel_is_raised_when_it_returns():
         slept.append(True)
         time.sleep(5)  # (had the kernel been quicker, the signal would land here)
     sender.wait(timeout=10)
+    sender.stdout.close()
     assert not slept  # raised by the kernel's call: once it had run to its end
     assert time.perf_counter() - start > 0.5 * alone
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
