@@ -4,6 +4,13 @@ manager; a scaled pattern fails the same comparison; bad monitors are refused.""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from slscan.acquisition.devices import DeviceError
@@ -144,6 +151,7 @@ from xserver import XServer
 from slscan.acquisition.screen import ScreenProjector, list_monitors
 
 first = XServer(Path({tmp!r}) / "a")
+print("xorg", first.proc.pid, flush=True)  # for the test to stop, should this process die
 os.environ["DISPLAY"] = first.display
 from slscan.acquisition.devices import DeviceError
 ScreenProjector(1).close()
@@ -153,7 +161,8 @@ try:
 except DeviceError:
     pass  # no such monitor (the window was never made)
 first.stop()
-second = XServer(Path({tmp!r}) / "b")  # another display number: the first one's lock stays
+second = XServer(Path({tmp!r}) / "b")
+print("xorg", second.proc.pid, flush=True)
 os.environ["DISPLAY"] = second.display
 print(len(list_monitors()), "monitors")
 ScreenProjector(1).close()
@@ -167,10 +176,6 @@ def test_a_display_server_that_went_away_is_not_used_again(tmp_path):
     that server stopped: a new one on another display serves the next listing and window
     (the connection SDL kept open to the first made Xlib end the process with a fatal IO
     error: a test-suite crash where these tests shared a worker with a later one)."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
     if missing_tools():
         pytest.skip(f"no X server tools here ({', '.join(missing_tools())})")
     (tmp_path / "a").mkdir()
@@ -179,5 +184,11 @@ def test_a_display_server_that_went_away_is_not_used_again(tmp_path):
     run = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
     )
+    # Stop the servers of a script that died (Xlib's exit skips its clean-up).
+    for line in run.stdout.splitlines():
+        if line.startswith("xorg "):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(int(line.split()[1]), signal.SIGTERM)
     assert run.returncode == 0, run.stderr[-2000:]
-    assert run.stdout.splitlines() == ["2 monitors", "a window on the second server"]
+    lines = [line for line in run.stdout.splitlines() if not line.startswith("xorg")]
+    assert lines == ["2 monitors", "a window on the second server"]
