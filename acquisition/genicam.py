@@ -13,6 +13,8 @@ read back; a camera without them gets a warning.
 from __future__ import annotations
 
 import os
+import signal
+import threading
 import warnings
 from pathlib import Path
 
@@ -63,6 +65,22 @@ def list_genicam(cti: str | None = None) -> list[str]:
         h.reset()
 
 
+def _create_keeping_ctrl_c(harvester, index: int):
+    """``harvester.create(index)`` with the process's SIGINT handler put back: harvesters'
+    image acquirer, made on the main thread, installs a handler of its own that destroys
+    the acquirer on Ctrl-C and stays after it is gone, so Ctrl-C never again raised
+    KeyboardInterrupt (a capture would not stop with its ``interrupted`` line and its
+    resumable folder; the whole process lost Ctrl-C)."""
+    if threading.current_thread() is not threading.main_thread():
+        return harvester.create(index)  # harvesters installs nothing off the main thread
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        return harvester.create(index)
+    finally:
+        if before is not None:  # None: a handler not installed from Python, left as it is
+            signal.signal(signal.SIGINT, before)
+
+
 class GenICamCamera:
     """Camera ``index`` of the GenTL producers (``cti``, or ``GENICAM_GENTL64_PATH``'s).
 
@@ -80,7 +98,7 @@ class GenICamCamera:
             raise DeviceError(f"no GenICam camera {index}: the producers see {len(cameras)}")
         self.grey = grey
         self.clock = clock or MonotonicClock()
-        self._ia = self._h.create(index)
+        self._ia = _create_keeping_ctrl_c(self._h, index)
         self._nodes = self._ia.remote_device.node_map
         self._triggered = self._set("TriggerMode", "On") and self._set("TriggerSource", "Software")
         self._ia.num_buffers = 2

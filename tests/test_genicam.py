@@ -5,6 +5,9 @@ features)."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import time
 import warnings
 from pathlib import Path
 
@@ -71,3 +74,23 @@ def test_capture_command_with_a_genicam_camera(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith(
         "slscan: error: no GenICam camera 9: the producers see"
     )
+
+
+def test_ctrl_c_still_interrupts_with_a_genicam_camera_open():
+    """harvesters' image acquirer installs a SIGINT handler of its own (it destroys the
+    acquirer and never gives Ctrl-C back); the camera keeps the process's handler, so Ctrl-C
+    raises KeyboardInterrupt with the camera open and after it is closed."""
+    from slscan.acquisition.genicam import GenICamCamera
+
+    before = signal.getsignal(signal.SIGINT)
+    cam = GenICamCamera(0, str(VIKY))
+    try:
+        assert signal.getsignal(signal.SIGINT) is before
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(500):  # (each pass lets Python run the handler)
+                time.sleep(0.01)
+        assert cam.read(2.0).image.shape == (400, 400)  # the camera is still there
+    finally:
+        cam.close()
+    assert signal.getsignal(signal.SIGINT) is before
