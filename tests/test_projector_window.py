@@ -148,12 +148,12 @@ import os, sys
 from pathlib import Path
 sys.path.insert(0, {tests!r})
 from xserver import XServer
+from slscan.acquisition.devices import DeviceError
 from slscan.acquisition.screen import ScreenProjector, list_monitors
 
 first = XServer(Path({tmp!r}) / "a")
 print("xorg", first.proc.pid, flush=True)  # for the test to stop, should this process die
 os.environ["DISPLAY"] = first.display
-from slscan.acquisition.devices import DeviceError
 ScreenProjector(1).close()
 list_monitors()
 try:
@@ -173,7 +173,7 @@ second.stop()
 
 def test_a_display_server_that_went_away_is_not_used_again(tmp_path):
     """A window opened, monitors listed and an unknown monitor refused on one X server,
-    that server stopped: a new one on another display serves the next listing and window
+    that server stopped: a new one (on the first free display) serves the next listing and window
     (the connection SDL kept open to the first made Xlib end the process with a fatal IO
     error: a test-suite crash where these tests shared a worker with a later one)."""
     if missing_tools():

@@ -33,7 +33,7 @@ from pathlib import Path
 def test_fine():
     assert True
 
-def test_crashes(tmp_path_factory):
+def test_crashes():
     flag = Path(__file__).with_name("crashed_once")
     if {always} or not flag.exists():
         flag.write_text("")

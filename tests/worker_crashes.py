@@ -32,7 +32,7 @@ LOG_DIR_ENV = "SLSCAN_TEST_CRASH_LOGS"  # the folder the controller makes for it
 CRASH_MARK = "crashed while running"  # in xdist's report of a crashed test
 LOG_HEAD_CHARS = 8000  # of each crash's stacks: the crashing thread comes first
 
-_state: dict = {"log": None, "crashed": [], "other_failures": 0, "rerun": None}
+_state: dict = {"crashed": [], "other_failures": 0, "rerun": None}
 
 
 def _is_worker(config: pytest.Config) -> bool:
@@ -53,7 +53,7 @@ def record_worker_crashes(config: pytest.Config) -> None:
         path = Path(folder) / f"{worker}-{os.getpid()}.log"
         # A descriptor, not a file object: open for the process's life, without the
         # ResourceWarning an unclosed file object gets at exit.
-        _state["log"] = fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         faulthandler.enable(fd, all_threads=True)
 
 
@@ -61,13 +61,14 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     if not report.failed:
         return
     if isinstance(report.longrepr, str) and CRASH_MARK in report.longrepr:
-        _state["crashed"].append(report.nodeid)
+        if report.nodeid not in _state["crashed"]:
+            _state["crashed"].append(report.nodeid)
     else:
         _state["other_failures"] += 1
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
-    crashed = list(dict.fromkeys(_state["crashed"]))
+    crashed = _state["crashed"]
     if _is_worker(session.config) or not crashed or _state["other_failures"]:
         return
     print(f"\nrunning the {len(crashed)} test(s) that crashed a worker once more:", flush=True)
@@ -95,7 +96,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
         )
     rerun = _state["rerun"]
     if rerun is not None:
-        tests = ", ".join(dict.fromkeys(_state["crashed"]))
+        tests = ", ".join(_state["crashed"])
         if rerun == 0:
             verdict = (
                 "passed when run again in a fresh process: the run passes (the crash is a defect)"
