@@ -62,18 +62,28 @@ def triangle(s: np.ndarray) -> np.ndarray:
 
 def region_models(steps: int) -> tuple[np.ndarray, np.ndarray]:
     """Per region ρ (2N of them) and pattern i, ``t_i(s) = a[ρ, i] + b[ρ, i]·s`` on
-    ``s ∈ [ρ/2N, (ρ+1)/2N)``."""
+    ``s ∈ [ρ/2N, (ρ+1)/2N)``.
+
+    For even N the triangles' corners fall on multiples of 1/N only, so regions 2m and
+    2m + 1 lie on one line: their models are computed at that line's middle and are equal
+    to the bit (the compiled kernel evaluates each line once for both of its regions)."""
     n_reg = 2 * steps
+    span = region_span(steps)
     a = np.zeros((n_reg, steps))
     b = np.zeros((n_reg, steps))
     for rho in range(n_reg):
-        mid = (rho + 0.5) / n_reg
+        mid = (rho // span + 0.5) * span / n_reg
         for i in range(steps):
             phase = np.mod(mid - i / steps, 1.0)
             slope = 2.0 if phase < 0.5 else -2.0
             b[rho, i] = slope
             a[rho, i] = triangle(mid - i / steps) - slope * mid
     return a, b
+
+
+def region_span(steps: int) -> int:
+    """Consecutive regions on one line of every pattern: 2 for even N, 1 for odd N."""
+    return 2 if steps % 2 == 0 else 1
 
 
 def region_sums(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -30,6 +30,45 @@ def _tie_position(q, p):  # pragma: no cover - compiled
     return across if abs(p - q) > 0.5 else 0.5 * (p + q)
 
 
+@njit(inline="always")
+def _dot3(samples, x, c0, c1, c2):  # pragma: no cover - compiled
+    """Σ c_k·samples[k, x] over the first three sample rows, in float64, k = 0, 1, 2."""
+    return (
+        c0 * np.float64(samples[0, x])
+        + c1 * np.float64(samples[1, x])
+        + c2 * np.float64(samples[2, x])
+    )
+
+
+@njit(inline="always")
+def _dot6(samples, x, c0, c1, c2, c3, c4, c5):  # pragma: no cover - compiled
+    """Σ c_k·samples[k, x] over the six sample rows, in float64, in the order k = 0 … 5 (the
+    order of :func:`_dot3` for the first three: rows of zeros beyond them add exactly 0)."""
+    return (
+        _dot3(samples, x, c0, c1, c2)
+        + c3 * np.float64(samples[3, x])
+        + c4 * np.float64(samples[4, x])
+        + c5 * np.float64(samples[5, x])
+    )
+
+
+@njit(inline="always")
+def _fit_region(base, fit, num, nb, lo, hi, best_s, best_r, x):  # pragma: no cover
+    """One region's least-squares position ``fit`` clamped to ``[lo, hi]`` and its residual
+    ``base − 2p·num + p²·nb`` for pixel ``x`` (``base = Σs² − 2·Σa·s + Σa²``, ``fit =
+    num/nb``: both shared by the regions of a line), kept in ``best_s``/``best_r`` where it
+    fits better (or ties: the boundary)."""
+    p = min(max(fit, lo), hi)
+    r = base - 2.0 * p * num + p * p * nb
+    r = max(r, 0.0)  # an exact fit can round below zero
+    # Selects and unconditional stores, not branches: the loop vectorises.
+    q, r0 = best_s[x], best_r[x]
+    better = r < r0 - TIE
+    tie = r <= r0 + TIE
+    best_s[x] = p if better else (_tie_position(q, p) if tie else q)
+    best_r[x] = r if better else r0
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def ratio_axis(
     stack, scale, first, bits, steps, a, b, sums, pitch, size, max_offset, sigma_scale,
@@ -47,21 +86,25 @@ def ratio_axis(
     sigma_out = np.empty((H, W), np.float32)
     flags = np.zeros((H, W), np.uint8)
     n_reg = 2 * steps
+    span = 2 if steps % 2 == 0 else 1  # regions per line: see triangular.region_models
     norm, sum_aa, sum_ab = sums[0], sums[1], sums[2]
     tri0 = first + 2 * bits
+    # The models padded to six patterns with zeros (the region loop is written for six).
+    a6 = np.zeros((n_reg, 6))
+    b6 = np.zeros((n_reg, 6))
+    a6[:, :steps] = a
+    b6[:, :steps] = b
     a32 = np.float32(noise_a)
     b32 = np.float32(noise_b)
     for y in prange(H):
         code = np.zeros(W, np.int64)
-        samples = np.empty((steps, W), np.float32)
+        samples = np.zeros((6, W), np.float32)  # rows beyond ``steps`` stay zero
         inv_c = np.empty(W, np.float32)
         var_sum = np.zeros(W, np.float32)
         saturated = np.zeros(W, np.bool_)
         best_s = np.zeros(W, np.float64)
         best_r = np.full(W, np.inf)
         sq = np.empty(W, np.float64)
-        dot_a = np.empty(W, np.float64)
-        dot_b = np.empty(W, np.float64)
         # Frames (and regions) outer, pixels inner: the inner loops vectorise.
         gray_bits_row(stack, scale, first, bits, y, code)
         for x in range(W):
@@ -77,36 +120,35 @@ def ratio_axis(
                 samples[k, x] = (t - black) * inv_c[x]
         if steps > 2:
             # Each region's least-squares position and residual from two dot products per
-            # pixel (Σ(s − a − b·p)² = Σ(s − a)² − 2p·Σb(s − a) + p²·Σb²: one pass over the
-            # samples per region instead of two), as row vectors (an inner loop over the
-            # steps would not vectorise).
-            sq[:] = 0.0
-            for k in range(steps):
-                for x in range(W):
-                    sk = np.float64(samples[k, x])
-                    sq[x] += sk * sk
-            for rho in range(n_reg):
-                lo, hi = rho / n_reg, (rho + 1) / n_reg
-                dot_a[:] = 0.0
-                dot_b[:] = 0.0
-                for k in range(steps):
-                    ak, bk = a[rho, k], b[rho, k]
-                    for x in range(W):
-                        sk = np.float64(samples[k, x])
-                        dot_a[x] += ak * sk
-                        dot_b[x] += bk * sk
+            # pixel (Σ(s − a − b·p)² = Σ(s − a)² − 2p·Σb(s − a) + p²·Σb²), one pass over the
+            # row per line of the patterns (two regions share one for even N) with six
+            # samples (zeros beyond ``steps``, which add exactly nothing): the products stay
+            # in registers, and the loop vectorises.
+            for x in range(W):
+                s0, s1, s2 = samples[0, x], samples[1, x], samples[2, x]
+                sq[x] = _dot6(samples, x, s0, s1, s2, samples[3, x], samples[4, x], samples[5, x])
+            for line in range(n_reg // span):
+                rho = line * span
+                a0, a1, a2, a3, a4, a5 = a6[rho]
+                b0, b1, b2, b3, b4, b5 = b6[rho]
                 nb, aa, ab = norm[rho], sum_aa[rho], sum_ab[rho]
-                for x in range(W):
-                    num = dot_b[x] - ab
-                    p = min(max(num / nb, lo), hi)
-                    r = sq[x] - 2.0 * dot_a[x] + aa - 2.0 * p * num + p * p * nb
-                    r = max(r, 0.0)  # an exact fit can round below zero
-                    # Selects and unconditional stores, not branches: the loop vectorises.
-                    s0, r0 = best_s[x], best_r[x]
-                    better = r < r0 - TIE
-                    tie = r <= r0 + TIE
-                    best_s[x] = p if better else (_tie_position(s0, p) if tie else s0)
-                    best_r[x] = r if better else r0
+                lo, mid, hi = rho / n_reg, (rho + 1) / n_reg, (rho + span) / n_reg
+                # Regions in order (ties resolve as in the NumPy path); a line's second
+                # region (even N) from the same products. Two loops, not a branch in one:
+                # each vectorises. Odd N is N = 3 (three samples), even N is 4 or 6 (six,
+                # the last two zero for N = 4).
+                if span == 1:
+                    for x in range(W):
+                        base = sq[x] - 2.0 * _dot3(samples, x, a0, a1, a2) + aa
+                        num = _dot3(samples, x, b0, b1, b2) - ab
+                        _fit_region(base, num / nb, num, nb, lo, hi, best_s, best_r, x)
+                else:
+                    for x in range(W):
+                        base = sq[x] - 2.0 * _dot6(samples, x, a0, a1, a2, a3, a4, a5) + aa
+                        num = _dot6(samples, x, b0, b1, b2, b3, b4, b5) - ab
+                        fit = num / nb
+                        _fit_region(base, fit, num, nb, lo, mid, best_s, best_r, x)
+                        _fit_region(base, fit, num, nb, mid, hi, best_s, best_r, x)
         for x in range(W):
             white = np.float32(stack[0, y, x]) * scale
             black = np.float32(stack[1, y, x]) * scale
