@@ -210,6 +210,44 @@ def test_range_map_kernels_match_numpy(monkeypatch):
     np.testing.assert_allclose(fast[1][np.isfinite(fast[1])], slow[1][np.isfinite(slow[1])])
 
 
+@pytest.mark.parametrize("reject", [True, False], ids=["reject", "keep-all"])
+def test_range_map_products_match_numpy(sphere_rig, reject, monkeypatch):
+    """A range map from a decoded sphere with its grid products by the compiled kernels (the
+    finite points, σ, colours, confidence and rejection in one pass) and by NumPy: equal; a
+    texture with NaN and out-of-range values, and no texture or no σ at all."""
+    from dataclasses import replace
+
+    from slscan.triangulate import RangeMap, outliers
+
+    rig, vr = sphere_rig
+    gray = GrayCode(*rig.projector.size)
+    corr = gray.decode(vr.capture(gray.patterns()))
+    white = corr.white.copy()
+    white[::7, ::5] = np.nan
+    white[1::9, ::3] = 1.7
+    white[2::11, ::4] = -0.2
+    variants = [
+        replace(corr, white=white),
+        replace(corr, white=None),
+        replace(corr, sigma_u=None, sigma_v=None),
+    ]
+    fast = [RangeMap.from_correspondence(rig, c, reject=reject) for c in variants]
+    monkeypatch.setattr(outliers, "compiled", lambda: False)
+    slow = [RangeMap.from_correspondence(rig, c, reject=reject) for c in variants]
+    for a, b in zip(fast, slow, strict=True):
+        for name in ("points", "colors", "mask", "confidence", "sigma", "rejected"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype and x.shape == y.shape, name
+            assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), name
+        assert np.array_equal(np.isnan(a.normals), np.isnan(b.normals))
+        finite = np.isfinite(a.normals)
+        np.testing.assert_allclose(a.normals[finite], b.normals[finite], atol=1e-12)
+    assert fast[0].mask.mean() > 0.3
+    assert fast[0].rejected.any() == reject
+    assert np.isnan(fast[2].sigma).all() and not fast[1].colors.any()
+    assert {0, 255} <= set(np.unique(fast[0].colors[fast[0].mask]))
+
+
 @pytest.mark.parametrize(
     "settings",
     [

@@ -1,9 +1,11 @@
 """Compiled (Numba) kernels of the range-map products on the pixel grid: neighbour
 continuity (:func:`slscan.triangulate.outliers.continuity`), flying pixels, the sizes of
 continuity components (union–find instead of a sparse graph of every pixel), normals
-(:func:`slscan.triangulate.rangemap.grid_normals`) and the mesh's triangles
-(:func:`~slscan.triangulate.rangemap.grid_faces`). The same tests and arithmetic as the NumPy
-versions, which the tests hold them equal to. Import fails cleanly where Numba is missing.
+(:func:`slscan.triangulate.rangemap.grid_normals`), the mesh's triangles
+(:func:`~slscan.triangulate.rangemap.grid_faces`), and a range map's finite points and
+per-pixel outputs (:meth:`~slscan.triangulate.rangemap.RangeMap.from_correspondence`). The
+same tests and arithmetic as the NumPy versions, which the tests hold them equal to. Import
+fails cleanly where Numba is missing.
 """
 
 from __future__ import annotations
@@ -227,7 +229,59 @@ def grid_faces(points, mask, fx, ratio):  # pragma: no cover - compiled
     return faces
 
 
+@njit(parallel=True, cache=True)
+def finite_points(points):  # pragma: no cover - compiled
+    """H×W bool: the pixels of an H×W×3 point map whose three coordinates are finite."""
+    H, W, _ = points.shape
+    out = np.empty((H, W), np.bool_)
+    for y in prange(H):
+        for x in range(W):
+            out[y, x] = (
+                np.isfinite(points[y, x, 0])
+                and np.isfinite(points[y, x, 1])
+                and np.isfinite(points[y, x, 2])
+            )
+    return out
+
+
+@njit(parallel=True, cache=True)
+def finish_map(points, triangulated, keep, sigma, white, confidence):  # pragma: no cover
+    """The range map's per-pixel outputs in one pass (``RangeMap.from_correspondence``'s
+    NumPy lines, which the tests hold it equal to): ``points`` set to NaN in place where
+    ``triangulated`` but not ``keep`` (rejected); returns that rejected mask, σ as float32
+    (NaN where not kept), grey colours (H×W×3 uint8, the white frame × 255 clipped, NaN
+    black; black everywhere where ``white`` is empty) and confidence as float32 (0 where
+    not kept)."""
+    H, W = keep.shape
+    rejected = np.empty((H, W), np.bool_)
+    sigma32 = np.empty((H, W), np.float32)
+    colors = np.zeros((H, W, 3), np.uint8)
+    conf32 = np.empty((H, W), np.float32)
+    grey = white.shape[0] == H
+    for y in prange(H):
+        for x in range(W):
+            k = keep[y, x]
+            r = triangulated[y, x] and not k
+            rejected[y, x] = r
+            if r:
+                points[y, x, 0] = np.nan
+                points[y, x, 1] = np.nan
+                points[y, x, 2] = np.nan
+            sigma32[y, x] = np.float32(sigma[y, x]) if k else np.float32(np.nan)
+            conf32[y, x] = confidence[y, x] if k else np.float32(0.0)
+            if grey:
+                w = white[y, x]
+                level = min(max(w * np.float32(255.0), np.float32(0.0)), np.float32(255.0))
+                g = np.uint8(0) if np.isnan(w) else np.uint8(level)
+                colors[y, x, 0] = g
+                colors[y, x, 1] = g
+                colors[y, x, 2] = g
+    return rejected, sigma32, colors, conf32
+
+
 # Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
-continuity, flying, component_sizes, normals, grid_faces = deferring_interrupts(
-    continuity, flying, component_sizes, normals, grid_faces
+continuity, flying, component_sizes, normals, grid_faces, finite_points, finish_map = (
+    deferring_interrupts(
+        continuity, flying, component_sizes, normals, grid_faces, finite_points, finish_map
+    )
 )

@@ -121,6 +121,12 @@ class RangeMap:
                 raise SlscanError("ray-plane triangulation needs projector columns (u)")
             points = triangulate_ray_plane(rig, corr.u, corr.mask)
             sigma = ray_plane_sigma(rig, corr.u, corr.mask, points, corr.sigma_u)
+        if corr.sigma_u is None:
+            sigma = None  # no decoder σ: no calibrated uncertainty
+        if outliers.compiled():
+            return cls._finish_compiled(
+                rig, corr, points, sigma, max_edge_ratio, reject, min_component
+            )
         finite = np.isfinite(points)  # (an all() over the last axis of 3 is 4× slower)
         mask = finite[..., 0] & finite[..., 1] & finite[..., 2]
         rejected = np.zeros_like(mask)
@@ -132,8 +138,8 @@ class RangeMap:
             rejected = mask & ~keep
             mask = keep
             points[rejected] = np.nan  # the triangulation's own array
-        if corr.sigma_u is None:
-            sigma = np.full(mask.shape, np.nan)  # no decoder σ: no calibrated uncertainty
+        if sigma is None:
+            sigma = np.full(mask.shape, np.nan)
         sigma = np.where(mask, sigma, np.nan).astype(np.float32)
         if corr.white is not None:
             grey = np.clip(np.nan_to_num(corr.white) * 255, 0, 255).astype(np.uint8)
@@ -143,6 +149,36 @@ class RangeMap:
         confidence = np.where(mask, corr.confidence, 0).astype(np.float32)
         normals = grid_normals(points, mask, rig.camera.fx, max_edge_ratio, edges)
         return cls(points, normals, colors, mask, confidence, rig.camera, sigma, rejected)
+
+    @classmethod
+    def _finish_compiled(
+        cls,
+        rig: Rig,
+        corr: Correspondence,
+        points: np.ndarray,
+        sigma: np.ndarray | None,
+        max_edge_ratio: float,
+        reject: bool,
+        min_component: int,
+    ) -> RangeMap:
+        """:meth:`from_correspondence`'s products after the triangulation by the compiled
+        grid kernels: the finite points, rejection, and σ, colours and confidence in one pass
+        (the NumPy lines above are its reference)."""
+        kernels = outliers._kernels
+        triangulated = kernels.finite_points(points)
+        keep, edges = triangulated, None
+        if reject:
+            keep, edges = reject_outliers_with_continuity(
+                points, triangulated, rig.camera.fx, max_edge_ratio, min_component
+            )
+        if sigma is None:
+            sigma = np.full(triangulated.shape, np.nan)
+        white = corr.white if corr.white is not None else np.zeros((0, 0), np.float32)
+        rejected, sigma32, colors, confidence = kernels.finish_map(
+            points, triangulated, keep, sigma, white, corr.confidence
+        )
+        normals = grid_normals(points, keep, rig.camera.fx, max_edge_ratio, edges)
+        return cls(points, normals, colors, keep, confidence, rig.camera, sigma32, rejected)
 
     def save_npz(self, path: str | Path) -> None:
         """The organised map as ``.npz`` (written to a temporary file, then renamed): ``points``
