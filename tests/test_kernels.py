@@ -210,6 +210,28 @@ def test_range_map_kernels_match_numpy(monkeypatch):
     np.testing.assert_allclose(fast[1][np.isfinite(fast[1])], slow[1][np.isfinite(slow[1])])
 
 
+@pytest.mark.parametrize("link", [0.45, 0.6, 0.9], ids=["fragments", "mixed", "surface"])
+def test_component_sizes_match_scipy(link, monkeypatch):
+    """Small components by the compiled union–find over row runs and by SciPy's connected
+    components, on random masks and links: from many small fragments to one large surface
+    with holes (links given where the mask is off too: they join, only masked pixels
+    count)."""
+    from slscan.triangulate import outliers
+
+    rng = np.random.default_rng(7)
+    H, W = 96, 128
+    mask = rng.random((H, W)) > 0.2
+    right = rng.random((H, W - 1)) < link
+    down = rng.random((H - 1, W)) < link
+    for min_component in (2, 20, 200):
+        fast = outliers.small_components(None, mask, 1.0, min_component, edges=(right, down))
+        monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+        slow = outliers.small_components(None, mask, 1.0, min_component, edges=(right, down))
+        monkeypatch.delenv("SLSCAN_NO_NUMBA")
+        assert np.array_equal(fast, slow)
+        assert 0 < slow.sum() < mask.sum() or min_component == 2
+
+
 @pytest.mark.parametrize("reject", [True, False], ids=["reject", "keep-all"])
 def test_range_map_products_match_numpy(sphere_rig, reject, monkeypatch):
     """A range map from a decoded sphere with its grid products by the compiled kernels (the

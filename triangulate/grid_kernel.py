@@ -89,39 +89,59 @@ def _root(parent, i):  # pragma: no cover - compiled
     return i
 
 
-@njit(cache=True)
+@njit(parallel=True, cache=True)
 def component_sizes(mask, right, down):  # pragma: no cover - compiled
     """Per pixel, the size of its 4-connected component through the continuous pairs
-    (``right``, ``down``) among ``mask`` pixels (0 outside the mask)."""
+    (``right``, ``down``) among ``mask`` pixels (0 outside the mask).
+
+    Union–find over runs, not pixels: each row splits into runs of pixels joined by
+    ``right`` (rows in parallel), and only the ``down`` pairs join runs — a pair that joins
+    the same two runs as the pair before it (most, on a surface) is skipped without a
+    look-up."""
     H, W = mask.shape
+    n = H * W
     # Unsigned: every access goes through an index read from the array, and Numba guards a
     # signed one against negative wrap-around (a quarter of the time).
-    parent = np.arange(H * W).astype(np.uint64)
-    one, width = np.uint64(1), np.uint64(W)
-    for y in range(H):
+    run = np.empty(n, np.uint64)  # each pixel's run: the flat index of its first pixel
+    parent = np.empty(n, np.uint64)
+    count = np.zeros(n, np.int64)  # at each run's first pixel: its pixels in the mask
+    width = np.uint64(W)
+    for y in prange(H):
+        row = np.uint64(y) * width
+        start = row
         for x in range(W):
-            i = np.uint64(y) * width + np.uint64(x)
-            if x < W - 1 and right[y, x]:
-                a, b = _root(parent, i), _root(parent, i + one)
-                if a != b:
-                    parent[max(a, b)] = min(a, b)
-            if y < H - 1 and down[y, x]:
-                a, b = _root(parent, i), _root(parent, i + width)
-                if a != b:
-                    parent[max(a, b)] = min(a, b)
-    # Every link points to a smaller index: one forward pass leaves each pixel its root.
-    for i in range(H * W):
-        parent[i] = parent[parent[i]]
+            i = row + np.uint64(x)
+            start = start if x > 0 and right[y, x - 1] else i
+            run[i] = start
+            parent[i] = i
+            count[start] += mask[y, x]
+    last_a = last_b = np.uint64(n)
+    for y in range(H - 1):
+        row = np.uint64(y) * width
+        for x in range(W):
+            if not down[y, x]:
+                continue
+            i = row + np.uint64(x)
+            a, b = run[i], run[i + width]
+            if a == last_a and b == last_b:
+                continue
+            last_a, last_b = a, b
+            a, b = _root(parent, a), _root(parent, b)
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+    # Every link points to a smaller index: one forward pass leaves each run its root, and
+    # adds the run's pixels to the root's.
+    size = np.zeros(n, np.int64)
+    for i in range(n):
+        root = parent[parent[i]]
+        parent[i] = root
+        size[root] += count[i]
     flat = mask.reshape(-1)
-    size = np.zeros(H * W, np.int64)
-    for i in range(H * W):
-        if flat[i]:
-            size[parent[i]] += 1
     out = np.zeros((H, W), np.int64)
     flat_out = out.reshape(-1)
-    for i in range(H * W):
+    for i in prange(n):
         if flat[i]:
-            flat_out[i] = size[parent[i]]
+            flat_out[i] = size[parent[run[i]]]
     return out
 
 
