@@ -219,20 +219,26 @@ def row_edges(img, full, window, min_edge, channels):  # pragma: no cover - comp
         for c in range(3):
             for i in range(L):
                 ext[i] = rgb[y, _reflect(i - before, W), c]
+            # The position within its block, ``i % window``, counted along (an integer
+            # division per pixel and channel was two thirds of this kernel's time).
+            k = 0
             for i in range(L):
-                if i % window == 0:
+                if k == 0:
                     g_lo[i] = ext[i]
                     g_hi[i] = ext[i]
                 else:
                     g_lo[i] = min(g_lo[i - 1], ext[i])
                     g_hi[i] = max(g_hi[i - 1], ext[i])
+                k = 0 if k == window - 1 else k + 1
+            k = (L - 1) % window
             for i in range(L - 1, -1, -1):
-                if i % window == window - 1 or i == L - 1:
+                if k == window - 1 or i == L - 1:
                     h_lo[i] = ext[i]
                     h_hi[i] = ext[i]
                 else:
                     h_lo[i] = min(h_lo[i + 1], ext[i])
                     h_hi[i] = max(h_hi[i + 1], ext[i])
+                k = window - 1 if k == 0 else k - 1
             for x in range(W):
                 low[y, x, c] = min(h_lo[x], g_lo[x + window - 1])
                 high[y, x, c] = max(h_hi[x], g_hi[x + window - 1])
