@@ -169,6 +169,38 @@ def _align_row(
             i -= 1
 
 
+@njit(cache=True)
+def median_level(samples, lsb, rank):  # pragma: no cover - compiled
+    """For ``samples`` (flat, finite, ≥ 0) quantised in levels of ``lsb``: the level of the
+    ``rank``-th smallest sample, ``round(s / lsb)`` in float64, which is the rank-th smallest
+    level (rounding keeps the order), from a histogram of the levels instead of a partial
+    sort; then how many samples lie below ``lower`` and below ``upper`` (float32), the two
+    bounds :func:`slscan.decode.debruijn._noise_from_samples` derives from that level.
+    Returns ``(level, below_lower, below_upper)`` with the bounds given as functions of the
+    level: ``lower = (level − 0.5)·lsb`` (none below where the level is 0), ``upper =
+    (level + 0.5)·lsb``."""
+    n = samples.shape[0]
+    top = 0
+    for i in range(n):
+        top = max(top, np.int64(np.rint(np.float64(samples[i]) / lsb)))
+    counts = np.zeros(top + 1, np.int64)
+    for i in range(n):
+        counts[np.int64(np.rint(np.float64(samples[i]) / lsb))] += 1
+    level = 0
+    seen = counts[0]
+    while seen <= rank:
+        level += 1
+        seen += counts[level]
+    lower = np.float32((level - 0.5) * lsb)
+    upper = np.float32((level + 0.5) * lsb)
+    below_lower = 0
+    below_upper = 0
+    for i in range(n):
+        below_lower += samples[i] < lower
+        below_upper += samples[i] < upper
+    return level, (below_lower if level > 0 else 0), below_upper
+
+
 @njit(inline="always")
 def _reflect(i, n):  # pragma: no cover - compiled
     """SciPy's ``reflect`` boundary (d c b a | a b c d | d c b a) for index ``i`` of ``n``."""
@@ -449,6 +481,6 @@ def _segment_curvature(xs, kept, y, i, x0, x1, reach, m, sw32, edge_noise):  # p
 
 
 # Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
-align_rows, row_edges, interpolate_rows = deferring_interrupts(
-    align_rows, row_edges, interpolate_rows
+align_rows, row_edges, interpolate_rows, median_level = deferring_interrupts(
+    align_rows, row_edges, interpolate_rows, median_level
 )

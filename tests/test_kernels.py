@@ -210,6 +210,33 @@ def test_range_map_kernels_match_numpy(monkeypatch):
     np.testing.assert_allclose(fast[1][np.isfinite(fast[1])], slow[1][np.isfinite(slow[1])])
 
 
+@pytest.mark.parametrize("bits", [8, 16])
+def test_quantised_median_kernel_matches_partition(bits, monkeypatch):
+    """The De Bruijn noise's interpolated median of quantised neighbour differences, from a
+    histogram of the levels (compiled) and from a partial sort (NumPy): the same σ to the
+    bit, from well below one camera level of noise to several, and all-zero samples."""
+    from slscan.decode.debruijn import _noise_from_samples
+
+    rng = np.random.default_rng(5)
+    full = 2**bits - 1
+    lsb = 1.0 / full
+    sigmas = []
+    for noise in (0.3, 0.6, 1.0, 2.5, 6.0):
+        level = rng.integers(0, full - 50, 100_000).astype(np.float32)
+        noisy = np.clip(level + np.round(rng.normal(0, noise, level.size)), 0, full)
+        samples = np.abs(noisy.astype(np.float32) / np.float32(full) - level / np.float32(full))
+        fast = _noise_from_samples(samples, lsb)
+        monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+        slow = _noise_from_samples(samples, lsb)
+        monkeypatch.delenv("SLSCAN_NO_NUMBA")
+        assert fast == slow
+        sigmas.append(float(fast) * full)
+    # One noisy sample against its exact level: σ / √2 of what two noisy neighbours give.
+    assert sigmas == sorted(sigmas) and 0.15 < sigmas[0] < 0.5
+    assert 6.0 / np.sqrt(2) * 0.9 < sigmas[-1] < 6.0 / np.sqrt(2) * 1.1
+    assert _noise_from_samples(np.zeros(1001, np.float32), lsb) > 0  # half a level, spread
+
+
 @pytest.mark.parametrize("link", [0.45, 0.6, 0.9], ids=["fragments", "mixed", "surface"])
 def test_component_sizes_match_scipy(link, monkeypatch):
     """Small components by the compiled union–find over row runs and by SciPy's connected
