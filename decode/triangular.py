@@ -248,7 +248,8 @@ class Triangular(AxisPatterns):
         for axis, size in self._axes():
             code = PeriodCode(size, self.pitch)
             x, sigma, flags = _kernel(
-                stack, scale, k, code.bits, self.steps, a, b, sums, float(self.pitch), size,
+                stack, scale, k, code.bits, self.steps, a, b, sums, region_span(self.steps),
+                float(self.pitch), size,
                 0.25 + UNWRAP_TOLERANCE, self._sigma_scale, pattern_floor(self, size),
                 self.max_misfit, self.max_sigma, noise.a, noise.b,
                 np.float32(self.min_contrast),

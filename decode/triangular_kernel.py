@@ -71,22 +71,23 @@ def _fit_region(base, fit, num, nb, lo, hi, best_s, best_r, x):  # pragma: no co
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def ratio_axis(
-    stack, scale, first, bits, steps, a, b, sums, pitch, size, max_offset, sigma_scale,
-    floor, max_misfit, max_sigma, noise_a, noise_b, min_contrast,
+    stack, scale, first, bits, steps, a, b, sums, span, pitch, size, max_offset,
+    sigma_scale, floor, max_misfit, max_sigma, noise_a, noise_b, min_contrast,
 ):  # fmt: skip  # pragma: no cover - compiled
     """One axis: Gray bits at frames ``first, first + 2, …`` (pattern, inverse), then
     ``steps`` triangular frames; ``a``, ``b`` (2N × N) the regions' linear models
     (:func:`slscan.decode.triangular.region_models`) and ``sums`` their Σb², Σa², Σab
-    (:func:`~slscan.decode.triangular.region_sums`, 3 × 2N). Returns the projector coordinate and
-    its σ (H×W float32) and flags: VALID where the pixel is lit and unsaturated, fits the
-    model within the misfit allowed, unwraps consistently onto the projector and has
-    σ ≤ ``max_sigma``."""
+    (:func:`~slscan.decode.triangular.region_sums`, 3 × 2N); ``span`` the consecutive
+    regions on one line of the models (:func:`~slscan.decode.triangular.region_span`: 2 for
+    N = 4 and 6, fitted together; 1 for N = 3). Returns the projector coordinate and its σ
+    (H×W float32) and flags: VALID where the pixel is lit and unsaturated, fits the model
+    within the misfit allowed, unwraps consistently onto the projector and has σ ≤
+    ``max_sigma``."""
     _, H, W = stack.shape
     x_out = np.empty((H, W), np.float32)
     sigma_out = np.empty((H, W), np.float32)
     flags = np.zeros((H, W), np.uint8)
     n_reg = 2 * steps
-    span = 2 if steps % 2 == 0 else 1  # regions per line: see triangular.region_models
     norm, sum_aa, sum_ab = sums[0], sums[1], sums[2]
     tri0 = first + 2 * bits
     # The models padded to six patterns with zeros (the region loop is written for six).
