@@ -588,20 +588,14 @@ def _noise_from_samples(samples: np.ndarray, lsb: float, in_place: bool = False)
     if not in_place:
         samples = samples.copy()
     half = samples.size // 2
-    if lsb > 0 and use_compiled(_median_level) and samples.dtype == np.float32:
-        # The same level and counts from a histogram of the levels (3.5 M samples: 4× faster
-        # than the partition).
-        level, below, inside = _median_level(samples, float(lsb), half)
+    if lsb > 0:
+        # The level of the middle sample and the counts below its two bounds: from a
+        # histogram of the levels (compiled: 3.7 M samples, −35 %) or a partial sort.
+        compiled = use_compiled(_median_level) and samples.dtype == np.float32
+        level_counts = _median_level if compiled else _median_level_numpy
+        level, below, inside = level_counts(samples, float(lsb), half)
         lower = (level - 0.5) * lsb if level > 0 else 0.0
         inside -= below
-    elif lsb > 0:
-        samples.partition(half)
-        level = round(float(samples[half]) / lsb)
-        lower = (level - 0.5) * lsb if level > 0 else 0.0
-        upper = np.float32((level + 0.5) * lsb)
-        below = int(np.count_nonzero(samples < np.float32(lower))) if level > 0 else 0
-        inside = int(np.count_nonzero(samples < upper)) - below
-    if lsb > 0:
         width = lsb if level > 0 else 0.5 * lsb
         median = lower + width * (samples.size / 2 - below) / max(inside, 1)
     else:
@@ -609,3 +603,14 @@ def _noise_from_samples(samples: np.ndarray, lsb: float, in_place: bool = False)
         samples.partition(middle)
         median = samples[middle[0] : half + 1].mean()  # as np.median: the float32 mean
     return np.float32(median / (0.6745 * np.sqrt(2.0)))
+
+
+def _median_level_numpy(samples: np.ndarray, lsb: float, rank: int) -> tuple[int, int, int]:
+    """:func:`slscan.decode.debruijn_kernel.median_level` by a partial sort (reorders
+    ``samples``): the level ``round(s / lsb)`` of the ``rank``-th smallest sample and the
+    samples below ``(level − 0.5)·lsb`` (0 at level 0) and below ``(level + 0.5)·lsb``."""
+    samples.partition(rank)
+    level = round(float(samples[rank]) / lsb)
+    lower = np.float32((level - 0.5) * lsb)
+    below = int(np.count_nonzero(samples < lower)) if level > 0 else 0
+    return level, below, int(np.count_nonzero(samples < np.float32((level + 0.5) * lsb)))

@@ -180,9 +180,10 @@ def median_level(samples, lsb, rank):  # pragma: no cover - compiled
     level: ``lower = (level − 0.5)·lsb`` (none below where the level is 0), ``upper =
     (level + 0.5)·lsb``."""
     n = samples.shape[0]
-    top = 0
+    largest = np.float32(0.0)
     for i in range(n):
-        top = max(top, np.int64(np.rint(np.float64(samples[i]) / lsb)))
+        largest = max(largest, samples[i])
+    top = np.int64(np.rint(np.float64(largest) / lsb))  # the top level: rounding keeps order
     counts = np.zeros(top + 1, np.int64)
     for i in range(n):
         counts[np.int64(np.rint(np.float64(samples[i]) / lsb))] += 1
