@@ -15,13 +15,71 @@ once the kernel is done (a second or two at most), so the command line ends with
 
 from __future__ import annotations
 
+import atexit
 import functools
+import importlib
 import os
 import signal
 import sys
 import threading
 from collections.abc import Callable
 from typing import Any
+
+# The modules of compiled kernels (names relative to the package), built ahead of time by
+# slscan.build_kernels; a kernel's helpers come from these modules only.
+KERNEL_MODULES = (
+    "decode.gray_kernel",
+    "decode.noise_kernel",
+    "decode.frame_order_kernel",
+    "decode.correspondence_kernel",
+    "decode.phase_kernel",
+    "decode.triangular_kernel",
+    "decode.debruijn_kernel",
+    "triangulate.triangulation_kernel",
+    "triangulate.grid_kernel",
+)
+
+_prefer_ahead = False  # set by the command line: see prefer_ahead_of_time
+
+
+def prefer_ahead_of_time() -> None:
+    """In this process, run the kernels compiled ahead of time (:mod:`slscan.compiled_ahead`)
+    where they are built and current, instead of Numba's: a short command then never pays
+    Numba's start-up (1.9 s of CPU). Called by the command line before it imports a decoder;
+    ``SLSCAN_NO_AOT=1`` keeps Numba's kernels."""
+    global _prefer_ahead
+    _prefer_ahead = not os.environ.get("SLSCAN_NO_AOT")
+
+
+def prefers_ahead_of_time() -> bool:
+    """Whether this process runs the kernels built ahead of time (where they are built)."""
+    if not _prefer_ahead:
+        return False
+    from .compiled_ahead import ahead_of_time_module
+
+    return ahead_of_time_module(KERNEL_MODULES[0]) is not None
+
+
+def kernels(module: str) -> Any | None:
+    """The compiled kernels of ``slscan.<module>`` (one of :data:`KERNEL_MODULES`): the
+    build made ahead of time where :func:`prefer_ahead_of_time` asked for it and it is
+    current, else the Numba module itself; None where neither is available (no Numba)."""
+    if _prefer_ahead:
+        from .compiled_ahead import ahead_of_time_module
+
+        ahead = ahead_of_time_module(module)
+        if ahead is not None:
+            return ahead
+    try:
+        return importlib.import_module(f"{__package__}.{module}")
+    except ImportError:  # pragma: no cover - depends on the environment
+        return None
+
+
+def kernel(module: str, name: str) -> Any | None:
+    """One kernel of :func:`kernels` (None where no compiled kernels are available)."""
+    found = kernels(module)
+    return None if found is None else getattr(found, name)
 
 
 def use_compiled(kernel: object | None) -> bool:
@@ -177,3 +235,16 @@ def _deferring(kernel: Callable[..., Any]) -> Callable[..., Any]:
 
     call.kernel = kernel  # type: ignore[attr-defined]  # the compiled function itself
     return call
+
+
+def _record_kernel_signatures_at_exit() -> None:
+    if "numba" in sys.modules:
+        from .build_kernels import record_signatures
+
+        record_signatures(Path(os.environ["SLSCAN_RECORD_KERNELS"]))
+
+
+if os.environ.get("SLSCAN_RECORD_KERNELS"):  # a developer recording kernel_signatures.json
+    from pathlib import Path
+
+    atexit.register(_record_kernel_signatures_at_exit)

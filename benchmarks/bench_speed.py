@@ -104,6 +104,18 @@ def _process(args: list[str], reps: int) -> tuple[float, float]:
     return sorted(times)[len(times) // 2], peak
 
 
+def _alternated(commands: dict[str, tuple[list[str], dict]], reps: int) -> dict[str, float]:
+    """Median wall times of commands (arguments, extra environment) as fresh processes, run
+    in turn ``reps`` times so that this machine's drifting speed affects each alike."""
+    times: dict[str, list[float]] = {name: [] for name in commands}
+    for _ in range(reps):
+        for name, (args, env) in commands.items():
+            t0 = time.perf_counter()
+            subprocess.run(args, check=True, capture_output=True, env={**os.environ, **env})
+            times[name].append(time.perf_counter() - t0)
+    return {name: sorted(t)[len(t) // 2] for name, t in times.items()}
+
+
 def _peak_of(args: list[str]) -> float:
     """Peak resident memory (GB) of one run of a command, measured by /usr/bin/time-like
     accounting of a child that runs it (RUSAGE_CHILDREN keeps the largest child so far)."""
@@ -281,11 +293,19 @@ def run(quick: bool = False) -> list[Row]:
             [*SLSCAN, "simulate", "--out", str(Path(tmp) / "cap2"), "--codec", "gray"]
         )
         out = Path(tmp) / "corr.npz"
-        t_dec, _ = _process([*SLSCAN, "decode", str(capture), "--out", str(out)], reps)
-        dec_peak = _peak_of([*SLSCAN, "decode", str(capture), "--out", str(out)])
         script = Path(tmp) / "plain.py"
         script.write_text(PLAIN_SCRIPT)
-        t_plain, _ = _process([sys.executable, str(script), str(capture), str(out)], reps)
+        decode = [*SLSCAN, "decode", str(capture), "--out", str(out)]
+        timed = _alternated(
+            {
+                "ahead": (decode, {}),
+                "numba": (decode, {"SLSCAN_NO_AOT": "1"}),
+                "plain": ([sys.executable, str(script), str(capture), str(out)], {}),
+            },
+            reps,
+        )
+        t_dec, t_plain = timed["ahead"], timed["plain"]
+        dec_peak = _peak_of([*SLSCAN, "decode", str(capture), "--out", str(out)])
         plain_peak = _peak_of([sys.executable, str(script), str(capture), str(out)])
         # The process's own footprint (interpreter, libraries, compiled kernels): the peak
         # of decoding a 160×128 window of the capture (1/64 of its pixels).
@@ -318,7 +338,16 @@ def run(quick: bool = False) -> list[Row]:
             note=f"peak memory {dec_peak:.2f} GB = {dec_peak / frames_gb:.1f}× the frames "
             f"({frames_gb * 1000:.0f} MB as uint8), of it {footprint:.2f} GB the process "
             f"itself (a 160×128 decode): the data {(dec_peak - footprint) / frames_gb:.1f}× "
-            "the frames; includes the frame-order check",
+            "the frames; includes the frame-order check; kernels built ahead of time "
+            "(slscan.compiled_ahead: no Numba start-up, one thread)",
+        ),
+        Row(
+            group,
+            "slscan decode with Numba's kernels (SLSCAN_NO_AOT=1)",
+            timed["numba"],
+            reps,
+            baseline=base,
+            note="Numba's start-up beside the frame reading; the kernels on 2 threads",
         ),
         Row(
             group,

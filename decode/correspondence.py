@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..compiled import use_compiled
+from ..compiled import kernel, use_compiled
 from ..errors import SlscanError
 
 
@@ -16,11 +16,7 @@ def _finish_kernel():
     missing. Imported at first use, not with this module: every command that reads a
     capture imports this one, and Numba's start-up then runs beside the frame reading
     (:func:`slscan.compiled.warm_up_in_background`) instead of before it."""
-    try:
-        from .correspondence_kernel import finish
-    except ImportError:  # pragma: no cover - depends on the environment
-        return None
-    return finish
+    return kernel("decode.correspondence_kernel", "finish")
 
 
 @dataclass

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..compiled import use_compiled
+from ..compiled import kernel, use_compiled
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
 from .frames import FrameError, full_scale
@@ -36,13 +36,11 @@ from .parameters import DEBRUIJN, default
 # px at about one projector pixel per camera pixel, from two edges of 0.05 px each).
 EDGE_BIAS = np.float32(0.07)
 
-try:
-    from .debruijn_kernel import align_rows as _align_rows
-    from .debruijn_kernel import interpolate_rows as _interpolate_rows
-    from .debruijn_kernel import median_level as _median_level
-    from .debruijn_kernel import row_edges as _row_edges
-except ImportError:  # pragma: no cover - Numba is a dependency; the NumPy path is the fallback
-    _align_rows = _row_edges = _interpolate_rows = _median_level = None
+# the compiled kernels (None where unavailable: the NumPy path)
+_align_rows = kernel("decode.debruijn_kernel", "align_rows")
+_interpolate_rows = kernel("decode.debruijn_kernel", "interpolate_rows")
+_median_level = kernel("decode.debruijn_kernel", "median_level")
+_row_edges = kernel("decode.debruijn_kernel", "row_edges")
 
 
 def de_bruijn(k: int, n: int) -> list[int]:

@@ -25,13 +25,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..compiled import use_compiled
+from ..compiled import kernel, use_compiled
 from .frames import full_scale, to_float_stack
 
-try:  # the compiled first pass (the same masks and planes); NumPy otherwise
-    from .frame_order_kernel import order_planes as _order_planes
-except ImportError:  # pragma: no cover - depends on the environment
-    _order_planes = None
+# the compiled first pass (the same masks and planes); NumPy where None
+_order_planes = kernel("decode.frame_order_kernel", "order_planes")
 
 if TYPE_CHECKING:
     from .gray import GrayCode

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..compiled import use_compiled
+from ..compiled import kernels, use_compiled
 from ..errors import SlscanError
 from .correspondence import SIGMA_REF, Correspondence, assemble
 from .frames import frame_stack, to_float_stack, white_and_black
@@ -32,10 +32,8 @@ from .noise import noise_from_pairs
 from .parameters import GRAY, default
 from .subpixel import refine_from_edges
 
-try:  # compiled kernels (the same results, several times faster); NumPy otherwise
-    from . import gray_kernel as _kernels
-except ImportError:  # pragma: no cover - depends on the environment
-    _kernels = None
+# The compiled kernels (the same results, several times faster); NumPy where None.
+_kernels = kernels("decode.gray_kernel")
 
 AXES = ("both", "columns", "rows")
 CODES = ("gray", "xor02", "xor04")

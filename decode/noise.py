@@ -14,13 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..compiled import use_compiled
+from ..compiled import kernel, use_compiled
 
-try:  # the compiled sampling and binning (the same samples and bins); NumPy otherwise
-    from .noise_kernel import binned_levels as _binned_levels
-    from .noise_kernel import pair_samples as _pair_samples
-except ImportError:  # pragma: no cover - depends on the environment
-    _pair_samples = _binned_levels = None
+# the compiled sampling and binning (the same samples and bins); NumPy where None
+_binned_levels = kernel("decode.noise_kernel", "binned_levels")
+_pair_samples = kernel("decode.noise_kernel", "pair_samples")
 
 BIN_QUANTILES = np.linspace(0, 1, 21)  # the fit's 20 bins, equally filled
 MIN_BIN = 20  # samples for a bin's level to count

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..compiled import use_compiled
+from ..compiled import kernels, use_compiled
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
 from .frames import FrameError, frame_stack, to_float_stack, white_and_black
@@ -39,11 +39,9 @@ from .parameters import PHASE, default
 from .response import precompensate, response_lut
 from .temporal import UNWRAP_TOLERANCE, PeriodCode
 
-try:  # the compiled kernel for Gray unwrapping (the same results, faster); NumPy otherwise
-    from .phase_kernel import MODULATED, VALID
-    from .phase_kernel import gray_unwrapped_axis as _kernel
-except ImportError:  # pragma: no cover - depends on the environment
-    _kernel = None
+# the compiled kernel for Gray unwrapping (the same results, faster); NumPy where None
+_kernels = kernels("decode.phase_kernel")
+_kernel = None if _kernels is None else _kernels.gray_unwrapped_axis
 
 
 UNWRAPPINGS = ("gray", "heterodyne")
@@ -261,8 +259,8 @@ class PhaseShift(AxisPatterns):
                 float(self.max_sigma), noise.a, noise.b,
             )  # fmt: skip
             k += 2 * code.bits + self.steps
-            any_modulated |= bool(np.any(flags & MODULATED))
-            mask &= (flags & VALID) != 0
+            any_modulated |= bool(np.any(flags & _kernels.MODULATED))
+            mask &= (flags & _kernels.VALID) != 0
             results[axis], sigmas[axis] = x, sigma
         if not any_modulated:
             raise self._unmodulated()

@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..compiled import kernel
 from .noise import NoiseModel
 
-try:  # its compiled version, which the Gray decoder runs where Numba is installed
-    from .gray_kernel import refine_lines as _kernel
-except ImportError:  # pragma: no cover - depends on the environment
-    _kernel = None
+# its compiled version, which the Gray decoder runs where available (None: NumPy)
+_kernel = kernel("decode.gray_kernel", "refine_lines")
 
 
 def _trailing_zeros(x: np.ndarray, bits: int) -> np.ndarray:

@@ -35,7 +35,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..compiled import use_compiled
+from ..compiled import kernel, use_compiled
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
 from .frames import frame_stack, to_float_stack, white_and_black
@@ -45,10 +45,8 @@ from .parameters import TRIANGULAR, default
 from .response import precompensate, response_lut
 from .temporal import UNWRAP_TOLERANCE, PeriodCode
 
-try:  # the compiled kernel (the same results, many times faster); NumPy otherwise
-    from .triangular_kernel import ratio_axis as _kernel
-except ImportError:  # pragma: no cover - depends on the environment
-    _kernel = None
+# the compiled kernel (the same results, many times faster); NumPy where None
+_kernel = kernel("decode.triangular_kernel", "ratio_axis")
 
 
 STEPS = (2, 3, 4, 6)

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..allocator import reuse_freed_memory  # light: ctypes
-from ..compiled import skip_numba_blas_probe  # light: os, signal, threading
+from ..compiled import prefer_ahead_of_time, skip_numba_blas_probe  # light: os, signal, threading
 from ..errors import SlscanError
 from .progress import progress_bar, stage_progress  # light: sys and time only
 
@@ -510,9 +510,10 @@ def _view_motions(args: argparse.Namespace, scene):
 
 def _read(args: argparse.Namespace):
     from ..acquisition.capture_folder import open_capture
-    from ..compiled import warm_up_in_background
+    from ..compiled import prefers_ahead_of_time, warm_up_in_background
 
-    warm_up_in_background()  # Numba starts while the frames are read (decoders need it next)
+    if not prefers_ahead_of_time():  # without kernels built ahead, Numba's are needed next:
+        warm_up_in_background()  # it starts while the frames are read
     return open_capture(args.capture, args.layout, args.projector)
 
 
@@ -1475,6 +1476,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = next((a for a in argv if not a.startswith("-")), "")
     args = build_parser(command).parse_args(argv)
     skip_numba_blas_probe()  # slscan's own process: no compiled code of it needs BLAS
+    prefer_ahead_of_time()  # kernels built ahead of time where current: no Numba start-up
     reuse_freed_memory()  # its arrays reuse freed pages instead of faulting fresh ones in
     try:
         args.func(args)

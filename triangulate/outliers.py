@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..compiled import use_compiled
+from ..compiled import kernels, use_compiled
 
-try:  # compiled grid kernels (the same results, one pass each); NumPy and SciPy otherwise
-    from . import grid_kernel as _kernels
-except ImportError:  # pragma: no cover - depends on the environment
-    _kernels = None
+# compiled grid kernels (the same results, one pass each); NumPy and SciPy where None
+_kernels = kernels("triangulate.grid_kernel")
 
 
 def compiled() -> bool:

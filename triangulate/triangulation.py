@@ -20,15 +20,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..compiled import use_compiled
+from ..compiled import kernel, use_compiled
 from ..errors import SlscanError
 from .lens import cached_camera_rays, camera_rays, pixels_to_normalized, project
 from .rig import Rig
 
-try:  # the compiled triangulation (the same points, several times faster); NumPy otherwise
-    from .triangulation_kernel import optimal_points as _kernel
-except ImportError:  # pragma: no cover - depends on the environment
-    _kernel = None
+# the compiled triangulation (the same points, several times faster); NumPy where None
+_kernel = kernel("triangulate.triangulation_kernel", "optimal_points")
 
 
 class TriangulationError(SlscanError):
