@@ -53,7 +53,12 @@ def encode_type(t: Any) -> Any:
 
     if isinstance(t, types.Array):
         layout, readonly = t.layout, not t.mutable
-        return {"array": str(t.dtype), "ndim": t.ndim, "layout": layout, "readonly": readonly}
+        dtype = (
+            {"record": _record_fields(t.dtype)}
+            if isinstance(t.dtype, types.Record)
+            else str(t.dtype)
+        )
+        return {"array": dtype, "ndim": t.ndim, "layout": layout, "readonly": readonly}
     if isinstance(t, (types.Integer, types.Float, types.Boolean)):
         return str(t)
     if isinstance(t, types.NoneType):
@@ -63,11 +68,22 @@ def encode_type(t: Any) -> Any:
     raise TypeError(f"no ahead-of-time build for arguments of type {t}")
 
 
+def _record_fields(record: Any) -> list[list[str]]:
+    """A Numba record type's fields as NumPy's (name, type string) list."""
+    from numba.np.numpy_support import as_dtype
+
+    return [list(field) for field in as_dtype(record).descr]
+
+
 def decode_type(encoded: Any) -> Any:
     """The Numba type of :func:`encode_type`'s JSON."""
     from numba.core import types
 
-    def scalar(name: str) -> Any:
+    def scalar(name: Any) -> Any:
+        if isinstance(name, dict):  # a structured dtype's fields
+            from numba.np.numpy_support import from_dtype
+
+            return from_dtype(np.dtype([tuple(field) for field in name["record"]]))
         return types.boolean if name == "bool" else getattr(types, name)
 
     if isinstance(encoded, str):
@@ -87,6 +103,9 @@ def type_key(t: Any) -> Any:
     from numba.core import types
 
     if isinstance(t, types.Array):
+        if isinstance(t.dtype, types.Record):
+            fields = str([tuple(f) for f in _record_fields(t.dtype)])
+            return ("array", fields, t.ndim, t.layout, not t.mutable)
         return ("array", str(t.dtype), t.ndim, t.layout, not t.mutable)
     if isinstance(t, types.BaseTuple):
         return ("tuple", *(type_key(e) for e in t))

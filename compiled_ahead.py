@@ -62,12 +62,14 @@ def cpu_features() -> list[str]:
 
 def argument_type(value: Any) -> Any:
     """The key of ``value``'s Numba type as the kernels see it (what Numba's ``typeof``
-    gives for the arguments slscan passes): arrays by dtype, dimensions, layout and
-    read-only flag; scalars by dtype name; tuples element by element; None for others."""
+    gives for the arguments slscan passes): arrays by dtype (a structured one by its fields),
+    dimensions, layout and read-only flag; scalars by dtype name; tuples element by element;
+    None for others."""
     if isinstance(value, np.ndarray):
         flags = value.flags
         layout = "C" if flags.c_contiguous else "F" if flags.f_contiguous else "A"
-        return ("array", value.dtype.name, value.ndim, layout, not flags.writeable)
+        dtype = value.dtype.name if value.dtype.fields is None else str(value.dtype.descr)
+        return ("array", dtype, value.ndim, layout, not flags.writeable)
     if isinstance(value, (bool, np.bool_)):
         return "bool"
     if isinstance(value, int):

@@ -297,6 +297,37 @@ def test_range_map_products_match_numpy(sphere_rig, reject, monkeypatch):
     assert {0, 255} <= set(np.unique(fast[0].colors[fast[0].mask]))
 
 
+def test_ply_vertices_match_numpy(sphere_rig, tmp_path, monkeypatch):
+    """A scan's PLY with its vertex records filled by the compiled pass and by NumPy's
+    gathers: the same bytes, with and without mesh faces, NaN and infinite normals among the
+    points (written as NumPy's ``nan_to_num`` writes them); a map without σ keeps NumPy's
+    writer and no ``sigma`` property."""
+    from dataclasses import replace
+
+    from slscan.triangulate import RangeMap, outliers, read_ply
+
+    rig, vr = sphere_rig
+    gray = GrayCode(*rig.projector.size)
+    scan = RangeMap.from_correspondence(rig, gray.decode(vr.capture(gray.patterns())))
+    ys, xs = np.nonzero(scan.mask)
+    scan.normals[ys[::50], xs[::50], 1] = np.nan
+    scan.normals[ys[7::60], xs[7::60], 0] = np.inf
+    scan.normals[ys[9::70], xs[9::70], 2] = -np.inf
+    for mesh in (False, True):
+        scan.save_ply(tmp_path / "fast.ply", mesh=mesh)
+        with monkeypatch.context() as m:
+            m.setattr(outliers, "compiled", lambda: False)
+            scan.save_ply(tmp_path / "slow.ply", mesh=mesh)
+        assert (tmp_path / "fast.ply").read_bytes() == (tmp_path / "slow.ply").read_bytes()
+    read = read_ply(tmp_path / "fast.ply")
+    assert len(read.points) == scan.count > 1000 and read.faces is not None
+    np.testing.assert_array_equal(read.points, scan.points[scan.mask].astype(np.float32))
+    assert np.isfinite(read.normals).all() and np.abs(read.normals).max() > 1e38
+    replace(scan, sigma=None).save_ply(tmp_path / "no_sigma.ply")
+    header = (tmp_path / "no_sigma.ply").read_bytes()[:600]
+    assert b"property float confidence" in header and b"sigma" not in header
+
+
 @pytest.mark.parametrize(
     "settings",
     [

@@ -5,6 +5,7 @@ for and when their sources change, and spare the command line Numba's start-up."
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -13,8 +14,17 @@ import numpy as np
 import pytest
 from conftest import roi_rig
 from slscan import compiled, compiled_ahead
-from slscan.decode import GrayCode, PhaseShift, correspondence, debruijn, frame_order, gray
-from slscan.decode import noise, phase_shift, subpixel, triangular
+from slscan.decode import (
+    GrayCode,
+    PhaseShift,
+    debruijn,
+    frame_order,
+    gray,
+    noise,
+    phase_shift,
+    subpixel,
+    triangular,
+)
 from slscan.decode.debruijn import DeBruijn
 from slscan.decode.triangular import Triangular
 from slscan.simulate import RenderSettings, SensorModel, VirtualRig, sphere_scene
@@ -171,6 +181,7 @@ def test_the_signature_list_covers_every_kernel():
         assert set(listed[module]) == set(kernels), module
 
 
+SIMULATE = [sys.executable, "-m", "slscan.pipeline.cli", "simulate"]
 COMMAND = """
 import sys
 from slscan.pipeline.cli import main
@@ -186,26 +197,26 @@ def test_commands_run_without_numba(tmp_path, codec):
     roi_rig(160, 128).save(rig_file)
     capture = tmp_path / "capture"
     subprocess.run(
-        [sys.executable, "-m", "slscan.pipeline.cli", "simulate", "--rig", str(rig_file)]
-        + ["--codec", codec, "--out", str(capture)],
+        [*SIMULATE, "--rig", str(rig_file), "--codec", codec, "--out", str(capture)],
         check=True,
         capture_output=True,
     )
     outputs = {}
     for label, env in (("ahead", {}), ("numba", {"SLSCAN_NO_AOT": "1"})):
-        for command, out in (("decode", "corr.npz"), ("reconstruct", "scan.npz")):
+        for command, out in (("decode", "corr.npz"), ("reconstruct", "scan.ply")):
             path = tmp_path / f"{label}_{out}"
             run = subprocess.run(
                 [sys.executable, "-c", COMMAND, command, str(capture), "--out", str(path)],
                 capture_output=True,
                 text=True,
-                env={**__import__("os").environ, **env},
+                env={**os.environ, **env},
             )
             assert run.returncode == 0, run.stderr
             assert f"numba imported: {label == 'numba'}" in run.stdout, (label, command)
-            outputs[label, out] = dict(np.load(path))
-    for out in ("corr.npz", "scan.npz"):
-        ahead, numba = outputs["ahead", out], outputs["numba", out]
-        assert ahead.keys() == numba.keys()
-        for name in ahead:
-            np.testing.assert_array_equal(ahead[name], numba[name], err_msg=f"{out} {name}")
+            outputs[label, out] = path
+    ahead, numba = (dict(np.load(outputs[label, "corr.npz"])) for label in ("ahead", "numba"))
+    assert ahead.keys() == numba.keys()
+    for name in ahead:
+        np.testing.assert_array_equal(ahead[name], numba[name], err_msg=name)
+    scans = [outputs[label, "scan.ply"].read_bytes() for label in ("ahead", "numba")]
+    assert scans[0] == scans[1] and len(scans[0]) > 100_000

@@ -2,8 +2,9 @@
 continuity (:func:`slscan.triangulate.outliers.continuity`), flying pixels, the sizes of
 continuity components (union–find instead of a sparse graph of every pixel), normals
 (:func:`slscan.triangulate.rangemap.grid_normals`), the mesh's triangles
-(:func:`~slscan.triangulate.rangemap.grid_faces`), and a range map's finite points and
-per-pixel outputs (:meth:`~slscan.triangulate.rangemap.RangeMap.from_correspondence`). The
+(:func:`~slscan.triangulate.rangemap.grid_faces`), a range map's finite points and
+per-pixel outputs (:meth:`~slscan.triangulate.rangemap.RangeMap.from_correspondence`) and
+its PLY vertex records (:meth:`~slscan.triangulate.rangemap.RangeMap.save_ply`). The
 same tests and arithmetic as the NumPy versions, which the tests hold them equal to. Import
 fails cleanly where Numba is missing.
 """
@@ -299,9 +300,67 @@ def finish_map(points, triangulated, keep, sigma, white, confidence):  # pragma:
     return rejected, sigma32, colors, conf32
 
 
+FLOAT32_MAX = np.float32(np.finfo(np.float32).max)
+
+
+@njit(inline="always")
+def _finite_normal(n):  # pragma: no cover - compiled
+    """NumPy's ``nan_to_num`` of a float32 normal component (NaN → 0, ±inf → ±max)."""
+    if np.isnan(n):
+        return np.float32(0.0)
+    if np.isinf(n):
+        return FLOAT32_MAX if n > 0 else -FLOAT32_MAX
+    return n
+
+
+@njit(cache=True)
+def ply_vertices(points, normals, colors, confidence, sigma, mask, vertex):  # pragma: no cover
+    """Fill ``vertex`` (``mask.sum()`` packed PLY records: x y z nx ny nz red green blue
+    confidence sigma quality, :func:`slscan.triangulate.ply.vertex_dtype`) from a range map's
+    grids in row-major pixel order: positions to float32, normals with NaN as 0, the
+    confidence twice (``quality`` is the scalar MeshLab reads). One pass, no gathered copies;
+    the pixels run in order (each record's place is the count before it), on one thread:
+    the pass is bound by its stores."""
+    H, W = mask.shape
+    i = 0
+    for y in range(H):
+        for x in range(W):
+            if mask[y, x]:
+                v = vertex[i]
+                v.x = points[y, x, 0]
+                v.y = points[y, x, 1]
+                v.z = points[y, x, 2]
+                v.nx = _finite_normal(np.float32(normals[y, x, 0]))
+                v.ny = _finite_normal(np.float32(normals[y, x, 1]))
+                v.nz = _finite_normal(np.float32(normals[y, x, 2]))
+                v.red = colors[y, x, 0]
+                v.green = colors[y, x, 1]
+                v.blue = colors[y, x, 2]
+                c = np.float32(confidence[y, x])
+                v.confidence = c
+                v.sigma = sigma[y, x]
+                v.quality = c
+                i += 1
+    return i
+
+
 # Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
-continuity, flying, component_sizes, normals, grid_faces, finite_points, finish_map = (
-    deferring_interrupts(
-        continuity, flying, component_sizes, normals, grid_faces, finite_points, finish_map
-    )
+(
+    continuity,
+    flying,
+    component_sizes,
+    normals,
+    grid_faces,
+    finite_points,
+    finish_map,
+    ply_vertices,
+) = deferring_interrupts(
+    continuity,
+    flying,
+    component_sizes,
+    normals,
+    grid_faces,
+    finite_points,
+    finish_map,
+    ply_vertices,
 )

@@ -60,6 +60,21 @@ class PlyData:
         return None
 
 
+PLY_TYPES = {"<f4": "float", "|u1": "uchar"}  # the vertex properties' NumPy → PLY types
+
+
+def vertex_dtype(normals: bool, colors: bool, scalars: list[str]) -> np.dtype:
+    """The packed record of :func:`write_ply`'s vertices: x, y, z, then nx, ny, nz, red,
+    green, blue where asked, then each scalar (float32)."""
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if colors:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    fields += [(name, "<f4") for name in scalars]
+    return np.dtype(fields)
+
+
 def write_ply(
     path: str | Path,
     points: np.ndarray,
@@ -71,36 +86,41 @@ def write_ply(
     """Write a binary little-endian PLY.
 
     Args:
-        points: N×3 positions (mm). normals: N×3. colors: N×3 uint8.
+        points: N×3 positions (mm). normals: N×3 (NaN written as 0). colors: N×3 uint8.
         scalars: name → N float arrays, written as float32 vertex properties.
         faces: F×3 vertex indices (triangles).
     """
     points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
     n = len(points)
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     columns: list[np.ndarray] = [points[:, 0], points[:, 1], points[:, 2]]
     if normals is not None:
         nrm = np.nan_to_num(np.asarray(normals, dtype=np.float32).reshape(-1, 3))
-        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
         columns += [nrm[:, 0], nrm[:, 1], nrm[:, 2]]
     if colors is not None:
         col = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
         columns += [col[:, 0], col[:, 1], col[:, 2]]
-    for name, values in (scalars or {}).items():
-        fields.append((name, "<f4"))
+    for values in (scalars or {}).values():
         columns.append(np.asarray(values, dtype=np.float32).reshape(n))
-    vertex = np.empty(n, dtype=fields)
-    for (name, _), col in zip(fields, columns, strict=True):
+    names = list(scalars or {})
+    vertex = np.empty(n, dtype=vertex_dtype(normals is not None, colors is not None, names))
+    for name, col in zip(vertex.dtype.names, columns, strict=True):
         vertex[name] = col
+    write_ply_vertices(path, vertex, faces)
+
+
+def write_ply_vertices(
+    path: str | Path, vertex: np.ndarray, faces: np.ndarray | None = None
+) -> None:
+    """Write a binary little-endian PLY of ``vertex`` records (:func:`vertex_dtype`) and
+    ``faces`` (F×3 vertex indices), through a ``.part`` file renamed when complete."""
     header = [
         "ply",
         "format binary_little_endian 1.0",
         "comment written by slscan (units: mm)",
-        f"element vertex {n}",
+        f"element vertex {len(vertex)}",
     ]
-    ply_names = {"<f4": "float", "u1": "uchar"}
-    header += [f"property {ply_names[t]} {name}" for name, t in fields]
+    fields = vertex.dtype.fields.items()
+    header += [f"property {PLY_TYPES[t.str]} {name}" for name, (t, _) in fields]
     face_data = None
     if faces is not None:
         f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)

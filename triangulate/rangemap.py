@@ -11,7 +11,7 @@ from ..decode.correspondence import Correspondence
 from ..errors import SlscanError
 from . import outliers
 from .outliers import neighbours_close, reject_outliers_with_continuity
-from .ply import write_ply
+from .ply import vertex_dtype, write_ply, write_ply_vertices
 from .rig import Device, Rig
 from .triangulation import (
     ray_plane_sigma,
@@ -21,6 +21,9 @@ from .triangulation import (
 )
 
 METHODS = ("auto", "ray-ray", "midpoint", "ray-plane")
+# A scan's PLY vertex scalars: ``quality`` repeats the confidence, the one vertex scalar
+# MeshLab and pymeshlab read (they skip other float properties, such as ``sigma``).
+PLY_SCALARS = ["confidence", "sigma", "quality"]
 _NPZ_FIELDS = ("points", "normals", "colors", "mask", "confidence", "camera_matrix")
 _NPZ_FIELDS += ("camera_distortion", "camera_size")
 
@@ -266,6 +269,19 @@ class RangeMap:
         NaN where unknown) scalar properties, and ``quality`` (the confidence again, which
         MeshLab and pymeshlab read as the vertex quality); ``mesh`` adds faces."""
         faces = self.mesh_faces(max_edge_ratio) if mesh else None
+        if outliers.compiled() and self.sigma is not None:  # the records in one pass
+            vertex = np.empty(self.count, vertex_dtype(True, True, PLY_SCALARS))
+            outliers._kernels.ply_vertices(
+                self.points,
+                self.normals,
+                self.colors,
+                self.confidence,
+                self.sigma,
+                np.ascontiguousarray(self.mask),
+                vertex,
+            )
+            write_ply_vertices(path, vertex, faces)
+            return
         write_ply(
             path,
             self.points[self.mask],
