@@ -42,8 +42,8 @@ from .compiled_ahead import (
 
 SIGNATURES = ROOT / "kernel_signatures.json"
 # Target options that carry over to an ahead-of-time build; parallel loops do not (they need
-# Numba's threading runtime), nor does releasing the GIL (a kernel then runs as one call that
-# Python's signals wait for, like any C function).
+# Numba's threading runtime). Every build releases the GIL while it runs, so that two of them
+# (or one and NumPy) run side by side on two threads (see slscan.compiled.runs_ahead_of_time).
 CARRIED_OPTIONS = ("nopython", "error_model", "fastmath", "boundscheck")
 
 
@@ -213,6 +213,7 @@ def _compile_part(
         key = [type_key(t) for t in args]
         exports.append({"symbol": symbol, "module": module_name, "kernel": name, "key": key})
         carried = {k: v for k, v in dispatcher.targetoptions.items() if k in CARRIED_OPTIONS}
+        carried["nogil"] = True
         options[dispatcher.py_func] = carried
     compile_extra = pycc_compiler.compile_extra
 

@@ -60,6 +60,13 @@ def prefers_ahead_of_time() -> bool:
     return ahead_of_time_module(KERNEL_MODULES[0]) is not None
 
 
+def runs_ahead_of_time() -> bool:
+    """Whether the next kernel call runs a build made ahead of time: preferred, built, and
+    Numba not started (then its parallel kernels run). Those builds run on one thread and
+    release the GIL, so independent work may run beside them on a second thread."""
+    return "numba" not in sys.modules and prefers_ahead_of_time()
+
+
 def kernels(module: str) -> Any | None:
     """The compiled kernels of ``slscan.<module>`` (one of :data:`KERNEL_MODULES`): the
     build made ahead of time where :func:`prefer_ahead_of_time` asked for it and it is

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -120,20 +121,41 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
             not one pixel decodes (with the likely cause: dark, saturated or flat frames).
     """
     codec = codec_for(capture)
+    order_check = _frame_order_beside(capture, codec, rig)
     try:
         corr = codec.decode(capture.frames)
     except FrameError as exc:
+        order_check.cancel() or order_check.exception()  # its frames are as bad: not its say
         raise CaptureError(f"capture {capture.folder}: {exc}") from None
+    order_check.result()  # frames out of order say so first
     if not corr.mask.any():
-        check_frame_order(capture, codec, rig)  # frames out of order say so first
         _check_channel_order(capture, codec, corr)
         raise CaptureError(
             f"capture {capture.folder}: not one pixel decoded ({capture.codec_name}): "
             f"{likely_cause(capture)}"
         )
-    check_frame_order(capture, codec, rig)
     _check_channel_order(capture, codec, corr)
     return corr
+
+
+def _frame_order_beside(capture: Capture, codec: Codec, rig: Rig | None) -> Future:
+    """:func:`check_frame_order` as a future: run on a second thread while the capture
+    decodes where the kernels are the one-thread builds made ahead of time (they release
+    the GIL); else run here, now (Numba's kernels use every core already)."""
+    from ..compiled import runs_ahead_of_time
+
+    if runs_ahead_of_time():
+        pool = ThreadPoolExecutor(1, thread_name_prefix="slscan-order-check")
+        future = pool.submit(check_frame_order, capture, codec, rig)
+        pool.shutdown(wait=False)
+        return future
+    future: Future = Future()
+    try:
+        check_frame_order(capture, codec, rig)
+        future.set_result(None)
+    except Exception as exc:  # raised where the result is asked for, as from the thread
+        future.set_exception(exc)
+    return future
 
 
 def _check_channel_order(capture: Capture, codec: Codec, corr: Correspondence) -> None:
