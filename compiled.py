@@ -246,12 +246,12 @@ def _deferring(kernel: Callable[..., Any]) -> Callable[..., Any]:
 
 def _record_kernel_signatures_at_exit() -> None:
     if "numba" in sys.modules:
+        from pathlib import Path
+
         from .build_kernels import record_signatures
 
         record_signatures(Path(os.environ["SLSCAN_RECORD_KERNELS"]))
 
 
 if os.environ.get("SLSCAN_RECORD_KERNELS"):  # a developer recording kernel_signatures.json
-    from pathlib import Path
-
     atexit.register(_record_kernel_signatures_at_exit)

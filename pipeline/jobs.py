@@ -125,9 +125,14 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
     try:
         corr = codec.decode(capture.frames)
     except FrameError as exc:
-        order_check.cancel() or order_check.exception()  # its frames are as bad: not its say
+        if order_check is not None:  # its frames are as bad: the decode's error is the one
+            order_check.cancel() or order_check.exception()
         raise CaptureError(f"capture {capture.folder}: {exc}") from None
-    order_check.result()  # frames out of order say so first
+    # Frames out of order say so first.
+    if order_check is None:
+        check_frame_order(capture, codec, rig)
+    else:
+        order_check.result()
     if not corr.mask.any():
         _check_channel_order(capture, codec, corr)
         raise CaptureError(
@@ -138,23 +143,18 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
     return corr
 
 
-def _frame_order_beside(capture: Capture, codec: Codec, rig: Rig | None) -> Future:
-    """:func:`check_frame_order` as a future: run on a second thread while the capture
-    decodes where the kernels are the one-thread builds made ahead of time (they release
-    the GIL); else run here, now (Numba's kernels use every core already)."""
+def _frame_order_beside(capture: Capture, codec: Codec, rig: Rig | None) -> Future | None:
+    """:func:`check_frame_order` started on a second thread, to run while the capture
+    decodes, where the kernels are the one-thread builds made ahead of time (they release
+    the GIL); None where Numba's kernels run (they use every core already: the check then
+    runs after the decode)."""
     from ..compiled import runs_ahead_of_time
 
-    if runs_ahead_of_time():
-        pool = ThreadPoolExecutor(1, thread_name_prefix="slscan-order-check")
-        future = pool.submit(check_frame_order, capture, codec, rig)
-        pool.shutdown(wait=False)
-        return future
-    future: Future = Future()
-    try:
-        check_frame_order(capture, codec, rig)
-        future.set_result(None)
-    except Exception as exc:  # raised where the result is asked for, as from the thread
-        future.set_exception(exc)
+    if not runs_ahead_of_time():
+        return None
+    pool = ThreadPoolExecutor(1, thread_name_prefix="slscan-order-check")
+    future = pool.submit(check_frame_order, capture, codec, rig)
+    pool.shutdown(wait=False)
     return future
 
 

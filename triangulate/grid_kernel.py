@@ -345,22 +345,9 @@ def ply_vertices(points, normals, colors, confidence, sigma, mask, vertex):  # p
 
 
 # Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
-(
-    continuity,
-    flying,
-    component_sizes,
-    normals,
-    grid_faces,
-    finite_points,
-    finish_map,
-    ply_vertices,
-) = deferring_interrupts(
-    continuity,
-    flying,
-    component_sizes,
-    normals,
-    grid_faces,
-    finite_points,
-    finish_map,
-    ply_vertices,
+continuity, flying, component_sizes, normals, grid_faces, finite_points, finish_map = (
+    deferring_interrupts(
+        continuity, flying, component_sizes, normals, grid_faces, finite_points, finish_map
+    )
 )
+ply_vertices = deferring_interrupts(ply_vertices)

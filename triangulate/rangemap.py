@@ -287,9 +287,7 @@ class RangeMap:
             self.points[self.mask],
             normals=self.normals[self.mask],
             colors=self.colors[self.mask],
-            # ``quality`` repeats the confidence: it is the one vertex scalar MeshLab and
-            # pymeshlab read (they skip other float properties, such as ``sigma``).
-            scalars={
+            scalars={  # PLY_SCALARS, σ where known
                 "confidence": self.confidence[self.mask],
                 **self._sigma_scalar(),
                 "quality": self.confidence[self.mask],
