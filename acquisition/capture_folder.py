@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from ..errors import SlscanError
+from .frame_file import frame_file, frames_in_memory_limit, release
 
 MANIFEST = "capture.json"
 RIG_FILE = "rig.yml"  # the rig, where the capture knows it
@@ -464,7 +465,9 @@ def read_frame_stack(
     """The frames at ``paths`` as one ``N×H×W`` (grey) or ``N×H×W×3`` (RGB) stack in their
     own type, each decoded straight into its slot, in parallel (PNG decoding releases the
     GIL, and a 44-frame capture spends most of a decode command there). A stack, not a list:
-    the decoders read it as it is, without a second copy of every frame.
+    the decoders read it as it is, without a second copy of every frame. Past
+    :func:`~slscan.acquisition.frame_file.frames_in_memory_limit` bytes the stack is a frame
+    file on disk (:mod:`slscan.acquisition.frame_file`), written frame by frame.
 
     Raises:
         Exception: ``problem(i, image, frame 0)`` for the first frame that cannot be read
@@ -475,7 +478,9 @@ def read_frame_stack(
     first = _read_image(paths[0])
     if first is None:
         raise problem(0, None, np.zeros((0, 0)))
-    stack = np.empty((len(paths), *first.shape), dtype=first.dtype)
+    shape = (len(paths), *first.shape)
+    on_disk = len(paths) * first.nbytes > frames_in_memory_limit()
+    stack = frame_file(shape, first.dtype) if on_disk else np.empty(shape, first.dtype)
     stack[0] = first
 
     def read(i: int) -> np.ndarray | None:
@@ -484,6 +489,7 @@ def read_frame_stack(
         if img is None or img.shape != first.shape or img.dtype != first.dtype:
             return img if img is not None else np.zeros(0)
         stack[i] = img
+        release(stack)  # a frame file's pages written so far leave this process's memory
         return None
 
     workers = max(1, min(8, os.cpu_count() or 1, len(paths)))
@@ -509,7 +515,10 @@ def expand_bit_depth(
     """
     if not len(frames) or frames[0].dtype != np.uint16:
         return frames
-    top = max(int(f.max()) for f in frames)
+    top = 0
+    for f in frames:  # frame by frame: a frame file's pages are released as they are read
+        top = max(top, int(f.max()))
+        release(frames)
     if isinstance(bits, int) and not isinstance(bits, bool) and 8 < bits < 16 and top < 2**bits:
         depth = bits
     else:  # no depth recorded, or values beyond it (then the record is wrong: infer)
@@ -518,7 +527,10 @@ def expand_bit_depth(
         return frames
     shift = 16 - depth
     if isinstance(frames, np.ndarray):  # a stack read for this capture: shifted in place
-        return np.left_shift(frames, shift, out=frames)
+        for f in frames:
+            np.left_shift(f, shift, out=f)
+            release(frames)
+        return frames
     return [np.left_shift(f, shift) for f in frames]
 
 

@@ -18,6 +18,7 @@ is rejected instead of decoding to a value that belongs to neither surface.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -28,7 +29,7 @@ from ..errors import SlscanError
 from .correspondence import SIGMA_REF, Correspondence, assemble
 from .frames import frame_stack, to_float_stack, white_and_black
 from .layout import lit_mask, lit_pixels
-from .noise import noise_from_pairs
+from .noise import NOISE_PAIRS, NoiseModel, noise_from_pairs
 from .parameters import GRAY, default
 from .subpixel import refine_from_edges
 
@@ -38,6 +39,8 @@ _kernels = kernels("decode.gray_kernel")
 AXES = ("both", "columns", "rows")
 CODES = ("gray", "xor02", "xor04")
 XOR_BASE_MARGIN = 0.3
+MAX_EDGE_SPAN = 12.0  # camera px: stripe edges further apart bound no sub-pixel stretch
+NOISE_FRAMES = 2 + 2 * NOISE_PAIRS  # white, black and the pairs the noise is read from
 
 
 def n_bits(size: int) -> int:
@@ -193,14 +196,40 @@ class GrayCode:
         return out
 
     # ------------------------------------------------------------------ decoder
-    def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+    @property
+    def band_halo(self) -> int:
+        """Rows of context above and below a band of rows that its decode needs to equal the
+        decode of the whole capture there (:mod:`slscan.decode.bands`): a pixel's sub-pixel
+        row lies between stripe edges at most :data:`MAX_EDGE_SPAN` rows apart, found after
+        the XOR codes' bridging, one row either way."""
+        return math.ceil(MAX_EDGE_SPAN) + 4 if self.subpixel else 0
+
+    def noise_model(self, frames: Sequence[np.ndarray] | np.ndarray) -> NoiseModel | None:
+        """The camera noise :meth:`decode` estimates from a capture (None without
+        ``subpixel``: the integer decode uses none), from its first :data:`NOISE_FRAMES`
+        frames alone, read once (those are all it reads): to pass to :meth:`decode` of bands
+        of the capture."""
+        if not self.subpixel:
+            return None
+        head = frames[: min(NOISE_FRAMES, len(frames))]
+        stack, scale = frame_stack(np.asarray(head), len(head))
+        if not use_compiled(_kernels):
+            stack, scale = to_float_stack(stack, len(head)), np.float32(1.0)
+        white, black = white_and_black(stack, scale)
+        return noise_from_pairs(stack[2:], white, black, scale)
+
+    def decode(
+        self, frames: Sequence[np.ndarray] | np.ndarray, noise: NoiseModel | None = None
+    ) -> Correspondence:
         """Decode a capture (frames in :meth:`pattern_names` order, uint8/uint16/float).
 
         With ``subpixel`` (the default), ``u``/``v`` are interpolated between stripe edges
         located by the pattern − inverse zero crossings (:mod:`slscan.decode.subpixel`);
         otherwise they are the integer centre of the decoded projector pixel. ``sigma_u`` and
         ``sigma_v`` predict their standard deviation (1/√12 px for integers); ``confidence``
-        is :func:`~slscan.decode.correspondence.confidence_from_sigma` of them.
+        is :func:`~slscan.decode.correspondence.confidence_from_sigma` of them. ``noise``
+        (default: estimated from ``frames``) is the camera noise behind σ, given where
+        ``frames`` are a band of a larger capture (:meth:`noise_model` of the whole).
 
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with projector contrast.
@@ -238,7 +267,8 @@ class GrayCode:
                 weak.append(None)
             decoded.append((value, k, bits))
             k += 2 * bits
-        noise = noise_from_pairs(stack[2:], white, black, scale) if self.subpixel else None
+        if noise is None and self.subpixel:  # (the same as noise_model: the frames it reads)
+            noise = noise_from_pairs(stack[2:], white, black, scale)
         # A pixel on an XOR base-plane edge has no code of its own, but the edge is where the
         # base plane's pattern − inverse crosses zero: such a pixel between two decoded
         # neighbours one column (row) apart across that edge takes the value of the side its
@@ -276,13 +306,21 @@ class GrayCode:
                     if variance is None:  # both axes' edges read the same pixels' noise
                         variance = _kernels.difference_variance(white, black, noise.a, noise.b)
                     refined, done, sigma = _kernels.refine_lines(
-                        value, refine_mask, stack, scale, first, bits, variance, 12.0, axis == 0
+                        value,
+                        refine_mask,
+                        stack,
+                        scale,
+                        first,
+                        bits,
+                        variance,
+                        MAX_EDGE_SPAN,
+                        axis == 0,
                     )
                 else:
                     diffs = np.stack([_bit_diff(stack, scale, first + 2 * i) for i in range(bits)])
                     levels = 0.5 * (white + black)
                     refined, done, sigma = refine_from_edges(
-                        value, refine_mask, diffs, bits, 1 - axis, noise, levels
+                        value, refine_mask, diffs, bits, 1 - axis, noise, levels, MAX_EDGE_SPAN
                     )
                 if weak[axis] is not None:
                     refine_mask &= ~weak[axis] | done  # bridged pixels only where refined

@@ -69,10 +69,16 @@ def lit_mask(white: np.ndarray, black: np.ndarray, min_contrast: float) -> np.nd
     return _checked_lit(white - black, min_contrast)
 
 
+class NoLitPixelError(FrameError):
+    """No pixel of the frames has projector contrast (a black capture, or the projector not
+    seen). A decoder reading a capture in bands (:mod:`slscan.decode.bands`) takes it as a
+    band the projector does not reach."""
+
+
 def _checked_lit(contrast: np.ndarray, min_contrast: float) -> np.ndarray:
     lit = contrast >= min_contrast
     if not np.any(lit):
-        raise FrameError(
+        raise NoLitPixelError(
             f"no pixel has white-black contrast above {min_contrast:.0%} of full scale "
             f"(largest is {float(contrast.max()):.1%}): the capture is black or the "
             "projector was not seen; check exposure, projector and frame order"

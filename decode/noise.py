@@ -22,6 +22,7 @@ _pair_samples = kernel("decode.noise_kernel", "pair_samples")
 
 BIN_QUANTILES = np.linspace(0, 1, 21)  # the fit's 20 bins, equally filled
 MIN_BIN = 20  # samples for a bin's level to count
+NOISE_PAIRS = 3  # pattern/inverse pairs noise_from_pairs reads (the first ones)
 
 
 @dataclass(frozen=True)
@@ -159,7 +160,7 @@ def noise_from_pairs(
     white: np.ndarray,
     black: np.ndarray,
     scale: float = 1.0,
-    max_pairs: int = 3,
+    max_pairs: int = NOISE_PAIRS,
     stride: int = 4,
 ) -> NoiseModel:
     """Noise model from binary pattern/inverse pairs (``2k × H × W``, pattern first) and the

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -123,7 +124,7 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
     codec = codec_for(capture)
     order_check = _frame_order_beside(capture, codec, rig)
     try:
-        corr = codec.decode(capture.frames)
+        corr = _decode(codec, capture.frames)
     except FrameError as exc:
         if order_check is not None:  # its frames are as bad: the decode's error is the one
             order_check.cancel() or order_check.exception()
@@ -141,6 +142,22 @@ def decode_capture(capture: Capture, rig: Rig | None = None) -> Correspondence:
         )
     _check_channel_order(capture, codec, corr)
     return corr
+
+
+def _decode(codec: Codec, frames: np.ndarray | list[np.ndarray]) -> Correspondence:
+    """``codec.decode(frames)``; for frames held in a frame file (a capture too large for
+    memory), in bands of rows where the codec can, else after reading them into memory."""
+    from ..acquisition.frame_file import is_frame_file, release
+
+    if not is_frame_file(frames):
+        return codec.decode(frames)
+    from ..decode.bands import decode_in_bands, decodes_in_bands
+
+    if decodes_in_bands(codec, frames):
+        return decode_in_bands(codec, frames, progress=progress_bar("decoding rows"))
+    whole = np.array(frames)
+    release(frames)
+    return codec.decode(whole)
 
 
 def _frame_order_beside(capture: Capture, codec: Codec, rig: Rig | None) -> Future | None:
@@ -204,11 +221,27 @@ def check_frame_order(capture: Capture, codec: Codec, rig: Rig | None = None) ->
     directions = None if rig is None else expected_directions(rig)
     names = capture.pattern_names
     names = names if len(names) == len(capture.frames) else None
-    report = check(codec, capture.frames, names, directions)
+    report = check(codec, _order_check_frames(capture.frames), names, directions)
     if not report.ok:
         raise CaptureError(
             f"capture {capture.folder}: the frames look out of order: {report.problem}"
         )
+
+
+ORDER_CHECK_PIXELS = 1.5e6  # pixels a frame file's frame-order check reads per frame
+
+
+def _order_check_frames(frames: np.ndarray | list[np.ndarray]) -> np.ndarray | list[np.ndarray]:
+    """The frames the frame-order check reads: all of them, but from a frame file (a capture
+    too large for memory) every k-th row and column, at most :data:`ORDER_CHECK_PIXELS`
+    per frame, in memory (the check's statistics are fractions of the pixels, and sampled so
+    the steps between neighbours are those of the captures its limits were measured on)."""
+    from ..acquisition.frame_file import decimated, is_frame_file
+
+    if not is_frame_file(frames):
+        return frames
+    height, width = frames.shape[1:3]
+    return decimated(frames, max(1, math.ceil(math.sqrt(height * width / ORDER_CHECK_PIXELS))))
 
 
 POOR_DECODE = 0.5  # decoded share of the lit pixels under which a decode is called poor
