@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -22,6 +23,7 @@ import numba
 import numpy as np
 from bench_decode import naive_gray
 from harness import Row, median_time
+from slscan.acquisition.frame_file import FRAMES_IN_MEMORY_VARIABLE
 from slscan.decode import DeBruijn, GrayCode, PhaseShift
 from slscan.decode.triangular import Triangular
 from slscan.simulate import RenderSettings, SensorModel, VirtualRig, default_scene
@@ -116,14 +118,20 @@ def _alternated(commands: dict[str, tuple[list[str], dict]], reps: int) -> dict[
     return {name: sorted(t)[len(t) // 2] for name, t in times.items()}
 
 
-def _peak_of(args: list[str]) -> float:
-    """Peak resident memory (GB) of one run of a command, measured by /usr/bin/time-like
-    accounting of a child that runs it (RUSAGE_CHILDREN keeps the largest child so far)."""
+def _peak_of(args: list[str], env: dict | None = None) -> float:
+    """Peak resident memory (GB) of one run of a command (with extra environment ``env``),
+    measured by /usr/bin/time-like accounting of a child that runs it (RUSAGE_CHILDREN keeps
+    the largest child so far)."""
     code = (
         "import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, "
         "capture_output=True); print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
     )
-    out = subprocess.run([sys.executable, "-c", code, *args], check=True, capture_output=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code, *args],
+        check=True,
+        capture_output=True,
+        env={**os.environ, **(env or {})},
+    )
     return int(out.stdout) / 1e6
 
 
@@ -312,15 +320,23 @@ def run(quick: bool = False) -> list[Row]:
         x0, y0 = (W - 160) // 2, (H - 128) // 2
         tiny = _copy_frames(capture, Path(tmp) / "tiny", lambda f: f[y0 : y0 + 128, x0 : x0 + 160])
         footprint = _peak_of([*SLSCAN, "decode", str(tiny), "--out", str(out)])
-        # 12 megapixels: the capture's frames scaled up to 4096×3000, read from disk.
-        big = _copy_frames(
-            capture, Path(tmp) / "big", lambda f: cv2.resize(f, (4096, 3000), cv2.INTER_LINEAR)
-        )
-        t_big, _ = _process([*SLSCAN, "decode", str(big), "--out", str(out)], 2)
-        big_peak = _peak_of([*SLSCAN, "decode", str(big), "--out", str(out)])
+        # 12 megapixels: the capture's frames scaled up to 4096×3000, at 8 and 16 bits: past
+        # 256 MB of frames, read into a frame file on disk and decoded in bands of rows;
+        # against the whole capture read into memory (the code before).
+        def scaled(f: np.ndarray) -> np.ndarray:
+            return cv2.resize(f, (4096, 3000), interpolation=cv2.INTER_LINEAR)
+
+        whole = {FRAMES_IN_MEMORY_VARIABLE: str(1 << 20)}
+        big = {}
+        for bits, change in ((8, scaled), (16, lambda f: scaled(f).astype(np.uint16) * 257)):
+            folder = _copy_frames(capture, Path(tmp) / f"big{bits}", change)
+            command = [*SLSCAN, "decode", str(folder), "--out", str(out)]
+            times = _alternated({"bands": (command, {}), "whole": (command, whole)}, 2)
+            peaks = {"bands": _peak_of(command), "whole": _peak_of(command, whole)}
+            big[bits] = times, peaks
+            shutil.rmtree(folder)
     frames_gb = stack.nbytes / 1e9
     megapixels = stack[0].size / 1e6  # the camera's (the projector's size is W×H)
-    big_gb = frames_gb * 12.288 / megapixels
     base = "slscan decode (44-frame capture folder → .npz)"
     rows += [
         Row(
@@ -349,15 +365,30 @@ def run(quick: bool = False) -> list[Row]:
             baseline=base,
             note="Numba's start-up beside the frame reading; the kernels on 2 threads",
         ),
-        Row(
-            group,
-            "slscan decode of a 4096×3000 44-frame capture",
-            t_big,
-            2,
-            note=f"{t_big / 12.288:.3f} s per megapixel against "
-            f"{t_dec / megapixels:.3f} for the 1280×1024 command; peak memory "
-            f"{big_peak:.2f} GB = {big_peak / big_gb:.1f}× the frames ({big_gb:.2f} GB)",
-        ),
+    ]
+    for bits, (times, peaks) in big.items():
+        big_gb = frames_gb * 12.288 / megapixels * bits / 8
+        name = f"slscan decode of a 4096×3000 44-frame capture, {bits}-bit"
+        rows += [
+            Row(
+                group,
+                f"{name}: frame file, bands of rows",
+                times["bands"],
+                2,
+                note=f"{times['bands'] / 12.288:.3f} s per megapixel against "
+                f"{t_dec / megapixels:.3f} for the 1280×1024 command; peak memory "
+                f"{peaks['bands']:.2f} GB ({big_gb:.2f} GB of frames)",
+            ),
+            Row(
+                group,
+                f"{name}: frames in memory, decoded whole (before)",
+                times["whole"],
+                2,
+                baseline=f"{name}: frame file, bands of rows",
+                note=f"peak memory {peaks['whole']:.2f} GB",
+            ),
+        ]
+    rows += [
         Row(
             group,
             "plain NumPy integer Gray script, same PNGs and .npz",
