@@ -19,7 +19,7 @@ import numpy as np
 
 from ..acquisition.frame_file import release, rows
 from .correspondence import Correspondence
-from .frames import frame_stack, white_and_black
+from .frames import _check_frames, frame_stack, white_and_black
 from .layout import NoLitPixelError, lit_mask
 from .noise import NoiseModel
 
@@ -35,6 +35,9 @@ class BandDecoder(Protocol):
     """A codec that decodes bands of rows as part of a whole capture."""
 
     min_contrast: float
+
+    @property
+    def frame_count(self) -> int: ...
 
     @property
     def band_halo(self) -> int: ...
@@ -71,6 +74,7 @@ def decode_in_bands(
         FrameError: as ``codec.decode`` (the same errors: a band the projector does not reach
             counts only where no band is reached).
     """
+    _check_frames(frames, codec.frame_count)  # the count first: the noise reads a few frames
     n, height, width = frames.shape
     halo = codec.band_halo
     band = band or band_rows(frames, halo)

@@ -106,6 +106,16 @@ def test_unlit_bands_decode_to_nothing(sphere):
     assert str(band_error.value) == str(whole_error.value)
 
 
+def test_a_wrong_frame_count_is_the_whole_decode_error(sphere):
+    rig, captures = sphere
+    codec = GrayCode(*rig.projector.size)
+    for frames in (captures["gray"][:1], captures["gray"][:43]):
+        with pytest.raises(
+            FrameError, match=f"expected 44 frames for this codec, got {len(frames)}"
+        ):
+            decode_in_bands(codec, on_disk(frames), 30)
+
+
 def test_band_rows_keep_the_frames_in_budget():
     frames = np.zeros((44, 3000, 4096), np.uint8)[:, :, :1]  # shape only
     frames = np.lib.stride_tricks.as_strided(frames, (44, 3000, 4096), (0, 0, 0))
