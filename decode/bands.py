@@ -6,8 +6,9 @@ from the whole capture once (``noise_model``); :func:`decode_in_bands` then read
 one band at a time (from a frame file on disk, :mod:`slscan.acquisition.frame_file`, or from
 memory), decodes each band with its halo, and keeps the band's own rows. The result equals
 the whole capture's decode array for array (the tests hold it so); memory holds one band of
-frames, its decode, and the full-size outputs. The Gray-code decoders do so
-(:class:`slscan.decode.gray.GrayCode`); other codecs decode a capture whole.
+frames, its decode, and the full-size outputs. Gray codes, phase shift with Gray unwrapping
+and triangular phase shift do so; heterodyne phase shift and De Bruijn decode a capture
+whole.
 """
 
 from __future__ import annotations
@@ -20,8 +21,7 @@ import numpy as np
 from ..acquisition.frame_file import release, rows
 from .correspondence import Correspondence
 from .frames import _check_frames, frame_stack, white_and_black
-from .layout import NoLitPixelError, lit_mask
-from .noise import NoiseModel
+from .layout import NoLitPixelError
 
 BAND_BYTES = 64 << 20  # frames of one band (with its halo), bytes
 FIELDS = ("u", "v", "mask", "confidence", "white", "black", "sigma_u", "sigma_v")
@@ -32,24 +32,24 @@ EMPTY |= {"sigma_u": np.nan, "sigma_v": np.nan}
 
 @runtime_checkable
 class BandDecoder(Protocol):
-    """A codec that decodes bands of rows as part of a whole capture."""
-
-    min_contrast: float
+    """A codec that decodes bands of rows as part of a whole capture: ``band_halo`` rows of
+    context either side (None: it cannot), ``noise_model`` of the whole capture passed to
+    each band's ``decode`` as ``noise``."""
 
     @property
     def frame_count(self) -> int: ...
 
     @property
-    def band_halo(self) -> int: ...
+    def band_halo(self) -> int | None: ...
 
-    def noise_model(self, frames: np.ndarray) -> NoiseModel | None: ...
+    def noise_model(self, frames: np.ndarray) -> Any: ...
 
-    def decode(self, frames: np.ndarray, noise: NoiseModel | None = None) -> Correspondence: ...
+    def decode(self, frames: np.ndarray, noise: Any = None) -> Correspondence: ...
 
 
 def decodes_in_bands(codec: object, frames: np.ndarray) -> bool:
     """Whether ``codec`` decodes ``frames`` (``N×H×W``; grey) in bands."""
-    return isinstance(codec, BandDecoder) and np.ndim(frames) == 3
+    return isinstance(codec, BandDecoder) and codec.band_halo is not None and np.ndim(frames) == 3
 
 
 def band_rows(frames: np.ndarray, halo: int, budget: int = BAND_BYTES) -> int:
@@ -72,7 +72,8 @@ def decode_in_bands(
 
     Raises:
         FrameError: as ``codec.decode`` (the same errors: a band the projector does not reach
-            counts only where no band is reached).
+            counts only where no band is reached; then the error of the band with the most
+            contrast, which names the whole capture's largest).
     """
     _check_frames(frames, codec.frame_count)  # the count first: the noise reads a few frames
     n, height, width = frames.shape
@@ -83,6 +84,7 @@ def decode_in_bands(
     buffer = np.empty(n * min(height, band + 2 * halo) * width, frames.dtype)
     out: dict[str, np.ndarray | None] = {}
     unlit: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+    nothing: tuple[float, NoLitPixelError] | None = None  # the brightest unlit band's error
     for start in range(0, height, band):
         stop = min(height, start + band)
         lo, hi = max(0, start - halo), min(height, stop + halo)
@@ -90,9 +92,12 @@ def decode_in_bands(
         keep = slice(start - lo, stop - lo)
         try:
             corr = codec.decode(stack, noise=noise)
-        except NoLitPixelError:  # no pixel of this band lit: it decodes to nothing
+        except NoLitPixelError as exc:  # no pixel of this band lit: it decodes to nothing
             white, black = white_and_black(*frame_stack(stack, n))
             unlit.append((start, stop, white[keep], black[keep]))
+            contrast = float(np.max(white - black))
+            if nothing is None or contrast > nothing[0]:
+                nothing = contrast, exc
             corr = None
         if corr is not None:
             if not out:
@@ -102,8 +107,8 @@ def decode_in_bands(
                     full[start:stop] = getattr(corr, f)[keep]
         if progress is not None:
             progress(stop, height)
-    if not out:  # the whole capture unlit: the whole decode's error
-        lit_mask(*(np.concatenate([u[i] for u in unlit]) for i in (2, 3)), codec.min_contrast)
+    if not out and nothing is not None:  # no band lit: the whole decode's error
+        raise nothing[1]
     for start, stop, white, black in unlit:
         for f, full in out.items():
             if full is not None:

@@ -29,7 +29,7 @@ from ..errors import SlscanError
 from .correspondence import SIGMA_REF, Correspondence, assemble
 from .frames import frame_stack, to_float_stack, white_and_black
 from .layout import lit_mask, lit_pixels
-from .noise import NOISE_PAIRS, NoiseModel, noise_from_pairs
+from .noise import NoiseModel, noise_from_frames, noise_from_pairs
 from .parameters import GRAY, default
 from .subpixel import refine_from_edges
 
@@ -40,7 +40,6 @@ AXES = ("both", "columns", "rows")
 CODES = ("gray", "xor02", "xor04")
 XOR_BASE_MARGIN = 0.3
 MAX_EDGE_SPAN = 12.0  # camera px: stripe edges further apart bound no sub-pixel stretch
-NOISE_FRAMES = 2 + 2 * NOISE_PAIRS  # white, black and the pairs the noise is read from
 
 
 def n_bits(size: int) -> int:
@@ -206,17 +205,11 @@ class GrayCode:
 
     def noise_model(self, frames: Sequence[np.ndarray] | np.ndarray) -> NoiseModel | None:
         """The camera noise :meth:`decode` estimates from a capture (None without
-        ``subpixel``: the integer decode uses none), from its first :data:`NOISE_FRAMES`
-        frames alone, read once (those are all it reads): to pass to :meth:`decode` of bands
-        of the capture."""
+        ``subpixel``: the integer decode uses none), reading only the frames it comes from:
+        to pass to :meth:`decode` of bands of the capture."""
         if not self.subpixel:
             return None
-        head = frames[: min(NOISE_FRAMES, len(frames))]
-        stack, scale = frame_stack(np.asarray(head), len(head))
-        if not use_compiled(_kernels):
-            stack, scale = to_float_stack(stack, len(head)), np.float32(1.0)
-        white, black = white_and_black(stack, scale)
-        return noise_from_pairs(stack[2:], white, black, scale)
+        return noise_from_frames(frames, 2, len(frames), use_compiled(_kernels))
 
     def decode(
         self, frames: Sequence[np.ndarray] | np.ndarray, noise: NoiseModel | None = None
@@ -267,7 +260,7 @@ class GrayCode:
                 weak.append(None)
             decoded.append((value, k, bits))
             k += 2 * bits
-        if noise is None and self.subpixel:  # (the same as noise_model: the frames it reads)
+        if noise is None and self.subpixel:  # (as noise_model: the same frames)
             noise = noise_from_pairs(stack[2:], white, black, scale)
         # A pixel on an XOR base-plane edge has no code of its own, but the edge is where the
         # base plane's pattern − inverse crosses zero: such a pixel between two decoded

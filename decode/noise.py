@@ -9,7 +9,7 @@ holds only a few residual samples.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -153,6 +153,25 @@ def _bins(
             xm.append(x[mid] if (hi - lo) % 2 else 0.5 * (x[mid - 1] + x[mid]))
             ym.append(level(y[lo:hi]))
     return xm, ym, y
+
+
+def noise_from_frames(
+    frames: Sequence[np.ndarray] | np.ndarray, first: int, stop: int, compiled: bool
+) -> NoiseModel:
+    """:func:`noise_from_pairs` of the pairs at frames ``first … stop − 1`` against the white
+    and black frames (0 and 1), as a decode computes it from the whole capture (in the
+    camera's type where ``compiled``, else as float32 in [0, 1]) but reading only the frames
+    it uses: for a capture decoded in bands (:mod:`slscan.decode.bands`)."""
+    from .frames import frame_stack, to_float_stack, white_and_black
+
+    picked = [0, 1, *range(first, min(stop, first + 2 * NOISE_PAIRS))]
+    head = np.stack([np.asarray(frames[i]) for i in picked])
+    if compiled:
+        stack, scale = frame_stack(head, len(picked))
+    else:
+        stack, scale = to_float_stack(head, len(picked)), np.float32(1.0)
+    white, black = white_and_black(stack, scale)
+    return noise_from_pairs(stack[2:], white, black, scale)
 
 
 def noise_from_pairs(

@@ -33,8 +33,8 @@ from ..compiled import kernels, use_compiled
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
 from .frames import FrameError, frame_stack, to_float_stack, white_and_black
-from .layout import AxisPatterns
-from .noise import NoiseModel, fit_noise_model, noise_from_pairs
+from .layout import AxisPatterns, NoLitPixelError
+from .noise import NoiseModel, fit_noise_model, noise_from_frames, noise_from_pairs
 from .parameters import PHASE, default
 from .response import precompensate, response_lut
 from .temporal import UNWRAP_TOLERANCE, PeriodCode
@@ -186,16 +186,45 @@ class PhaseShift(AxisPatterns):
         return names, rows
 
     # ------------------------------------------------------------------ decoder
-    def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+    @property
+    def band_halo(self) -> int | None:
+        """Rows of context a band of rows needs (:mod:`slscan.decode.bands`): none with Gray
+        unwrapping (each pixel decodes from its own samples); None with heterodyne
+        unwrapping, whose noise comes from the whole capture's fits (decoded whole)."""
+        return 0 if self.unwrapping == "gray" else None
+
+    def noise_model(
+        self, frames: Sequence[np.ndarray] | np.ndarray
+    ) -> tuple[NoiseModel, ...] | None:
+        """The camera noise :meth:`decode` estimates from a capture with Gray unwrapping, one
+        model per encoded axis from that axis's Gray pairs, reading only those frames: to
+        pass to :meth:`decode` of bands of the capture (None with heterodyne unwrapping)."""
+        if self.unwrapping != "gray":
+            return None
+        compiled = use_compiled(_kernel)
+        models, k = [], 2
+        for _, size in self._axes():
+            bits = PeriodCode(size, self.period).bits
+            models.append(noise_from_frames(frames, k, k + 2 * bits, compiled))
+            k += 2 * bits + self.steps * len(self._periods(size))
+        return tuple(models)
+
+    def decode(
+        self,
+        frames: Sequence[np.ndarray] | np.ndarray,
+        noise: tuple[NoiseModel, ...] | None = None,
+    ) -> Correspondence:
         """Decode to sub-pixel ``u``/``v``; ``sigma_u``/``sigma_v`` are the predicted standard
         deviations ``(P/2π)·√(2/N)·σ_I/B`` with σ_I from the capture's own noise
-        (see :meth:`_noise`).
+        (see :meth:`_noise`); ``noise`` (Gray unwrapping; default: estimated from
+        ``frames``) is that noise per encoded axis, given where ``frames`` are a band of a
+        larger capture (:meth:`noise_model` of the whole).
 
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with fringe modulation.
         """
         if self.unwrapping == "gray" and use_compiled(_kernel):
-            return self._decode_compiled(frames)
+            return self._decode_compiled(frames, noise)
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
         shape = white.shape
@@ -204,7 +233,7 @@ class PhaseShift(AxisPatterns):
         sigmas = {"col": None, "row": None}
         k = 2
         any_modulated = False
-        for axis, size in self._axes():
+        for i, (axis, size) in enumerate(self._axes()):
             gray_pairs = None
             if self.unwrapping == "gray":
                 code = PeriodCode(size, self.period)
@@ -228,9 +257,10 @@ class PhaseShift(AxisPatterns):
             # Each axis's own pairs: under interreflections they disagree with white and
             # black, and the larger noise they imply rejects the pixels they corrupt (one
             # model for both axes decoded half the V-groove with 1.3 % gross errors).
-            noise = self._noise(fits, gray_pairs, white, black)
+            given = noise[i] if noise and self.unwrapping == "gray" else None
+            axis_noise = given or self._noise(fits, gray_pairs, white, black)
             p1 = self._periods(size)[0]
-            sigma = self._phase_sigma(fits[0], noise) * (p1 / TWO_PI)
+            sigma = self._phase_sigma(fits[0], axis_noise) * (p1 / TWO_PI)
             mask &= ok & (sigma <= self.max_sigma)
             results[axis] = x.astype(np.float32)
             sigmas[axis] = sigma.astype(np.float32)
@@ -240,7 +270,11 @@ class PhaseShift(AxisPatterns):
             mask, results["col"], results["row"], sigmas["col"], sigmas["row"], white, black
         )
 
-    def _decode_compiled(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+    def _decode_compiled(
+        self,
+        frames: Sequence[np.ndarray] | np.ndarray,
+        noise: tuple[NoiseModel, ...] | None,
+    ) -> Correspondence:
         """:meth:`decode` with Gray unwrapping by the compiled kernel, one pass per axis over
         the frames in their own type (the NumPy path above is its reference)."""
         stack, scale = frame_stack(frames, self.frame_count)
@@ -250,13 +284,14 @@ class PhaseShift(AxisPatterns):
         sigmas = {"col": None, "row": None}
         k = 2
         any_modulated = False
-        for axis, size in self._axes():
+        for i, (axis, size) in enumerate(self._axes()):
             code = PeriodCode(size, self.period)
-            noise = noise_from_pairs(stack[k : k + 2 * code.bits], white, black, scale)
+            pairs = stack[k : k + 2 * code.bits]
+            axis_noise = noise[i] if noise else noise_from_pairs(pairs, white, black, scale)
             x, sigma, flags = _kernel(
                 stack, scale, k, code.bits, self.steps, float(self.period), size,
                 0.25 + UNWRAP_TOLERANCE, np.float32(self.min_modulation),
-                float(self.max_sigma), noise.a, noise.b,
+                float(self.max_sigma), axis_noise.a, axis_noise.b,
             )  # fmt: skip
             k += 2 * code.bits + self.steps
             any_modulated |= bool(np.any(flags & _kernels.MODULATED))
@@ -269,7 +304,7 @@ class PhaseShift(AxisPatterns):
         )
 
     def _unmodulated(self) -> FrameError:
-        return FrameError(
+        return NoLitPixelError(
             f"no pixel has fringe modulation above {self.min_modulation:.0%} of full scale "
             "(or all are saturated): the capture is black, saturated, or not of this codec"
         )

@@ -40,7 +40,7 @@ from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
 from .frames import frame_stack, to_float_stack, white_and_black
 from .layout import AxisPatterns, lit_mask, lit_pixels
-from .noise import noise_from_pairs
+from .noise import NoiseModel, noise_from_frames, noise_from_pairs
 from .parameters import TRIANGULAR, default
 from .response import precompensate, response_lut
 from .temporal import UNWRAP_TOLERANCE, PeriodCode
@@ -182,18 +182,29 @@ class Triangular(AxisPatterns):
         return names, rows
 
     # ------------------------------------------------------------------ decoder
-    def decode(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
-        """Decode to sub-pixel ``u``/``v`` with predicted ``sigma_u``/``sigma_v``.
+    band_halo = 0  # each pixel decodes from its own samples (see slscan.decode.bands)
+
+    def noise_model(self, frames: Sequence[np.ndarray] | np.ndarray) -> NoiseModel:
+        """The camera noise :meth:`decode` estimates from a capture, reading only the frames
+        it comes from: to pass to :meth:`decode` of bands of the capture."""
+        return noise_from_frames(frames, 2, len(frames), use_compiled(_kernel))
+
+    def decode(
+        self, frames: Sequence[np.ndarray] | np.ndarray, noise: NoiseModel | None = None
+    ) -> Correspondence:
+        """Decode to sub-pixel ``u``/``v`` with predicted ``sigma_u``/``sigma_v``; ``noise``
+        (default: estimated from ``frames``) is the camera noise behind them, given where
+        ``frames`` are a band of a larger capture (:meth:`noise_model` of the whole).
 
         Raises:
             FrameError: wrong frame count or sizes, or no pixel with projector contrast.
         """
         if use_compiled(_kernel):
-            return self._decode_compiled(frames)
+            return self._decode_compiled(frames, noise)
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
         lit, inv_c = lit_pixels(white, black, self.min_contrast)
-        noise = noise_from_pairs(stack[2:], white, black)
+        noise = noise or noise_from_pairs(stack[2:], white, black)
         mask = lit & (white < 0.999)
         out = {"col": None, "row": None}
         k = 2
@@ -231,13 +242,15 @@ class Triangular(AxisPatterns):
         """σ of the position (px) = pitch · σ_y / √(this): the ratio's sensitivity."""
         return 4.0 * self.steps**2 if self.steps > 2 else 16.0
 
-    def _decode_compiled(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+    def _decode_compiled(
+        self, frames: Sequence[np.ndarray] | np.ndarray, noise: NoiseModel | None
+    ) -> Correspondence:
         """:meth:`decode` by the compiled kernel, one pass per axis over the frames in their
         own type (the NumPy path is its reference)."""
         stack, scale = frame_stack(frames, self.frame_count)
         white, black = white_and_black(stack, scale)
         lit_mask(white, black, self.min_contrast)  # raises where nothing is lit
-        noise = noise_from_pairs(stack[2:], white, black, scale)
+        noise = noise or noise_from_pairs(stack[2:], white, black, scale)
         a, b = region_models(self.steps)
         sums = region_sums(a, b)
         mask = np.ones(white.shape, bool)

@@ -16,8 +16,10 @@ from slscan.acquisition import frame_file
 from slscan.acquisition.capture_folder import read_capture
 from slscan.decode import GrayCode
 from slscan.decode.bands import band_rows, decode_in_bands, decodes_in_bands
+from slscan.decode.debruijn import DeBruijn
 from slscan.decode.frames import FrameError
 from slscan.decode.phase_shift import PhaseShift
+from slscan.decode.triangular import Triangular
 from slscan.errors import SlscanError
 from slscan.pipeline import jobs
 from slscan.pipeline.jobs import simulate_capture
@@ -49,15 +51,22 @@ def on_disk(frames) -> np.memmap:
     return stack
 
 
+def codecs(size: tuple[int, int]) -> dict:
+    return {
+        "gray": GrayCode(*size),
+        "xor04": GrayCode(*size, code="xor04"),
+        "phase": PhaseShift(*size, steps=4),
+        "triangular": Triangular(*size, steps=6, gamma=2.2),
+        "triangular3": Triangular(*size, steps=3, gamma=2.2),
+    }
+
+
 @pytest.fixture(scope="module")
 def sphere():
-    """A 25 mm sphere through a 240×200 window, sub-pixel Gray and XOR-04 frames."""
+    """A 25 mm sphere through a 240×200 window: frames of each codec of :func:`codecs`."""
     rig = roi_rig(240, 200)
     vr = VirtualRig(sphere_scene(), rig, RenderSettings())
-    captures = {}
-    for code in ("gray", "xor04"):
-        codec = GrayCode(*rig.projector.size, code=code)
-        captures[code] = vr.capture(codec.patterns())
+    captures = {name: vr.capture(c.patterns()) for name, c in codecs(rig.projector.size).items()}
     return rig, captures
 
 
@@ -67,7 +76,7 @@ def sphere():
 )
 def test_bands_equal_the_whole_decode(sphere, code, subpixel, band):
     rig, captures = sphere
-    codec = GrayCode(*rig.projector.size, code=code, subpixel=subpixel)
+    codec = GrayCode(*rig.projector.size, code=code, subpixel=subpixel)  # integer: halo 0
     frames = captures[code]
     whole = codec.decode(frames)
     assert whole.mask.mean() > 0.3
@@ -77,15 +86,35 @@ def test_bands_equal_the_whole_decode(sphere, code, subpixel, band):
     assert_same(whole, decode_in_bands(codec, np.stack(frames), band))  # frames in memory
 
 
-@pytest.mark.parametrize("code", ["gray", "xor04"])
-def test_bands_of_the_numpy_path(sphere, code, monkeypatch):
+@pytest.mark.parametrize("name", ["phase", "triangular", "triangular3"])
+@pytest.mark.parametrize("band", [1, 7, 64])
+def test_periodic_codecs_in_bands(sphere, name, band):
+    rig, captures = sphere
+    codec = codecs(rig.projector.size)[name]
+    whole = codec.decode(captures[name])
+    assert whole.mask.mean() > 0.3 and codec.band_halo == 0
+    assert_same(whole, decode_in_bands(codec, on_disk(captures[name]), band))
+    frames = [f.copy() for f in captures[name]]
+    for f in frames:
+        f[50:120] = 3  # rows the projector does not reach
+    assert_same(codec.decode(frames), decode_in_bands(codec, on_disk(frames), band))
+    dark = [np.full_like(f, 3) for f in frames]
+    with pytest.raises(FrameError) as whole_error:
+        codec.decode(dark)
+    with pytest.raises(FrameError) as band_error:
+        decode_in_bands(codec, on_disk(dark), band)
+    assert str(band_error.value) == str(whole_error.value)
+
+
+@pytest.mark.parametrize("name", ["gray", "xor04", "phase", "triangular"])
+def test_bands_of_the_numpy_path(sphere, name, monkeypatch):
     """The NumPy reference path holds camera rows' edge positions in float32 from the band's
     first row: its rows' coordinates differ from the whole decode's by float32 rounding."""
     monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
     rig, captures = sphere
-    codec = GrayCode(*rig.projector.size, code=code)
-    whole = codec.decode(captures[code])
-    assert_same(whole, decode_in_bands(codec, on_disk(captures[code]), 19), atol=1e-4)
+    codec = codecs(rig.projector.size)[name]
+    whole = codec.decode(captures[name])
+    assert_same(whole, decode_in_bands(codec, on_disk(captures[name]), 19), atol=1e-4)
 
 
 def test_unlit_bands_decode_to_nothing(sphere):
@@ -122,7 +151,9 @@ def test_band_rows_keep_the_frames_in_budget():
     rows = band_rows(frames, 16, budget=64 << 20)
     assert 44 * (rows + 32) * 4096 <= 64 << 20 and rows >= 64
     assert band_rows(frames, 16, budget=1) == 64  # at least four halos
-    assert not decodes_in_bands(PhaseShift(64, 32), frames)  # phase decodes whole
+    assert decodes_in_bands(PhaseShift(64, 32), frames)
+    assert not decodes_in_bands(PhaseShift(64, 32, unwrapping="heterodyne"), frames)
+    assert not decodes_in_bands(DeBruijn(64, 32), frames[:1])
 
 
 def test_frame_file_releases_its_pages():
