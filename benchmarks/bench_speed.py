@@ -320,6 +320,7 @@ def run(quick: bool = False) -> list[Row]:
         x0, y0 = (W - 160) // 2, (H - 128) // 2
         tiny = _copy_frames(capture, Path(tmp) / "tiny", lambda f: f[y0 : y0 + 128, x0 : x0 + 160])
         footprint = _peak_of([*SLSCAN, "decode", str(tiny), "--out", str(out)])
+
         # 12 megapixels: the capture's frames scaled up to 4096×3000, at 8 and 16 bits: past
         # 256 MB of frames, read into a frame file on disk and decoded in bands of rows;
         # against the whole capture read into memory (the code before).

@@ -299,16 +299,9 @@ class GrayCode:
                     if variance is None:  # both axes' edges read the same pixels' noise
                         variance = _kernels.difference_variance(white, black, noise.a, noise.b)
                     refined, done, sigma = _kernels.refine_lines(
-                        value,
-                        refine_mask,
-                        stack,
-                        scale,
-                        first,
-                        bits,
-                        variance,
-                        MAX_EDGE_SPAN,
+                        value, refine_mask, stack, scale, first, bits, variance, MAX_EDGE_SPAN,
                         axis == 0,
-                    )
+                    )  # fmt: skip
                 else:
                     diffs = np.stack([_bit_diff(stack, scale, first + 2 * i) for i in range(bits)])
                     levels = 0.5 * (white + black)
