@@ -19,6 +19,7 @@ import errno
 import json
 import os
 import re
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,6 +31,8 @@ import numpy as np
 
 from ..errors import SlscanError
 from .frame_file import frame_file, frames_in_memory_limit, release
+
+Progress = Callable[[int, int], None]  # (done, total)
 
 MANIFEST = "capture.json"
 RIG_FILE = "rig.yml"  # the rig, where the capture knows it
@@ -397,8 +400,8 @@ class Capture:
         return w, h
 
 
-def read_capture(folder: str | Path) -> Capture:
-    """Read and check a capture folder.
+def read_capture(folder: str | Path, progress: Progress | None = None) -> Capture:
+    """Read and check a capture folder (``progress``: see :func:`read_frame_stack`).
 
     Raises:
         CaptureError: no manifest, an incomplete capture, a missing or unreadable frame, or
@@ -431,7 +434,7 @@ def read_capture(folder: str | Path) -> Capture:
             )
         return CaptureError(f"capture {folder}: {label} ({paths[i].name}) {_unlike(img, first)}")
 
-    frames = read_frame_stack(paths, problem)
+    frames = read_frame_stack(paths, problem, progress)
     bits = (
         manifest.get("camera", {}).get("bit_depth")
         if isinstance(manifest.get("camera"), dict)
@@ -460,14 +463,18 @@ def _unlike(img: np.ndarray, first: np.ndarray) -> str:
 
 
 def read_frame_stack(
-    paths: list[Path], problem: Callable[[int, np.ndarray | None, np.ndarray], Exception]
+    paths: list[Path],
+    problem: Callable[[int, np.ndarray | None, np.ndarray], Exception],
+    progress: Progress | None = None,
 ) -> np.ndarray:
     """The frames at ``paths`` as one ``N×H×W`` (grey) or ``N×H×W×3`` (RGB) stack in their
     own type, each decoded straight into its slot, in parallel (PNG decoding releases the
     GIL, and a 44-frame capture spends most of a decode command there). A stack, not a list:
     the decoders read it as it is, without a second copy of every frame. Past
     :func:`~slscan.acquisition.frame_file.frames_in_memory_limit` bytes the stack is a frame
-    file on disk (:mod:`slscan.acquisition.frame_file`), written frame by frame.
+    file on disk (:mod:`slscan.acquisition.frame_file`), written frame by frame; reading
+    such a capture takes seconds, and ``progress`` (where given) is told (frames read,
+    frames) as it goes.
 
     Raises:
         Exception: ``problem(i, image, frame 0)`` for the first frame that cannot be read
@@ -482,6 +489,7 @@ def read_frame_stack(
     on_disk = len(paths) * first.nbytes > frames_in_memory_limit()
     stack = frame_file(shape, first.dtype) if on_disk else np.empty(shape, first.dtype)
     stack[0] = first
+    done, lock = [1], threading.Lock()
 
     def read(i: int) -> np.ndarray | None:
         """None when frame i is in its slot, else what was read instead (a wrong image)."""
@@ -490,6 +498,10 @@ def read_frame_stack(
             return img if img is not None else np.zeros(0)
         stack[i] = img
         release(stack)  # a frame file's pages written so far leave this process's memory
+        if on_disk and progress is not None:
+            with lock:
+                done[0] += 1
+                progress(done[0], len(paths))
         return None
 
     workers = max(1, min(8, os.cpu_count() or 1, len(paths)))
@@ -549,7 +561,12 @@ def image_files(folder: Path) -> list[Path]:
     )
 
 
-def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int]) -> Capture:
+def read_frame_folder(
+    folder: str | Path,
+    layout: str,
+    projector: tuple[int, int],
+    progress: Progress | None = None,
+) -> Capture:
     """Read a plain folder of frames written by another tool, as a :class:`Capture`.
 
     Layouts:
@@ -590,7 +607,7 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
             )
         return CaptureError(f"{folder}: {order[i].name} {_unlike(img, first)}")
 
-    frames = read_frame_stack(order, problem)
+    frames = read_frame_stack(order, problem, progress)
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -605,12 +622,16 @@ def read_frame_folder(folder: str | Path, layout: str, projector: tuple[int, int
 
 
 def open_capture(
-    folder: str | Path, layout: str = "slscan", projector: tuple[int, int] | None = None
+    folder: str | Path,
+    layout: str = "slscan",
+    projector: tuple[int, int] | None = None,
+    progress: Progress | None = None,
 ) -> Capture:
     """A capture folder of any layout: ``slscan`` (with a manifest) or a plain folder of
-    another tool's frames, which needs the projector size."""
+    another tool's frames, which needs the projector size (``progress``: see
+    :func:`read_frame_stack`)."""
     if layout == "slscan":
-        return read_capture(folder)
+        return read_capture(folder, progress)
     if projector is None:
         raise CaptureError(f"--layout {layout} needs --projector WIDTHxHEIGHT")
-    return read_frame_folder(folder, layout, projector)
+    return read_frame_folder(folder, layout, projector, progress)

@@ -514,7 +514,8 @@ def _read(args: argparse.Namespace):
 
     if not prefers_ahead_of_time():  # without kernels built ahead, Numba's are needed next:
         warm_up_in_background()  # it starts while the frames are read
-    return open_capture(args.capture, args.layout, args.projector)
+    progress = progress_bar("reading frames")  # shown for a capture read into a frame file
+    return open_capture(args.capture, args.layout, args.projector, progress)
 
 
 def _layout_options(p: argparse.ArgumentParser) -> None:

@@ -222,6 +222,7 @@ def test_decode_command_in_bands(capture_folder, tmp_path):
         )
         assert run.returncode == 0, run.stderr
         assert ("decoding rows" in run.stderr) == (label == "file")
+        assert ("reading frames" in run.stderr) == (label == "file")
         outputs[label] = dict(np.load(out))
     assert outputs["memory"].keys() == outputs["file"].keys()
     for name, array in outputs["memory"].items():
