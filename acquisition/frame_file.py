@@ -4,8 +4,9 @@ A 12-megapixel 44-frame capture is 0.54 GB of frames at 8 bits and 1.1 GB at 16;
 whole, with its outputs and a decoder's temporaries, it needs two to three times that. Past
 :func:`frames_in_memory_limit` bytes of frames, :func:`frame_file` holds them in a temporary
 file (deleted as soon as it is created: nothing is left behind, even by a killed process),
-mapped as one ``N×H×W`` array. Code that reads a frame or two reads just those from disk;
-the decoders that can read the capture in bands of rows do (:mod:`slscan.decode.bands`).
+mapped as one ``N×H×W`` (colour: ``N×H×W×3``) array. Code that reads a frame or two reads
+just those from disk; the decoders that can read the capture in bands of rows do
+(:mod:`slscan.decode.bands`).
 :func:`release` drops the pages read so far from this process's memory after each band
 (they stay in the operating system's file cache), so resident memory stays bounded by one
 band, whatever the capture's size.
