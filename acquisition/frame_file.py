@@ -48,7 +48,8 @@ def frame_file(shape: tuple[int, ...], dtype: np.dtype) -> np.memmap:
     try:
         with tempfile.TemporaryFile(prefix="slscan-frames-") as handle:
             # Reserved now: a write into a mapped file on a full disk kills the process.
-            os.posix_fallocate(handle.fileno(), 0, nbytes)
+            if hasattr(os, "posix_fallocate"):  # (not on macOS: the file only grows there)
+                os.posix_fallocate(handle.fileno(), 0, nbytes)
             # The mapping keeps the file alive after its handle closes; the file is unlinked.
             return np.memmap(handle, dtype=dtype, mode="w+", shape=shape)
     except OSError as exc:
