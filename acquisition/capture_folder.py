@@ -19,7 +19,6 @@ import errno
 import json
 import os
 import re
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -489,7 +488,6 @@ def read_frame_stack(
     on_disk = len(paths) * first.nbytes > frames_in_memory_limit()
     stack = frame_file(shape, first.dtype) if on_disk else np.empty(shape, first.dtype)
     stack[0] = first
-    done, lock = [1], threading.Lock()
 
     def read(i: int) -> np.ndarray | None:
         """None when frame i is in its slot, else what was read instead (a wrong image)."""
@@ -498,15 +496,15 @@ def read_frame_stack(
             return img if img is not None else np.zeros(0)
         stack[i] = img
         release(stack)  # a frame file's pages written so far leave this process's memory
-        if on_disk and progress is not None:
-            with lock:
-                done[0] += 1
-                progress(done[0], len(paths))
         return None
 
     workers = max(1, min(8, os.cpu_count() or 1, len(paths)))
+    wrong = []
     with ThreadPoolExecutor(workers, thread_name_prefix="slscan-read") as pool:
-        wrong = list(pool.map(read, range(1, len(paths))))
+        for done, img in enumerate(pool.map(read, range(1, len(paths))), start=2):
+            wrong.append(img)  # (in frame order, as the reads finish)
+            if on_disk and progress is not None:
+                progress(done, len(paths))
     for i, img in enumerate(wrong, start=1):
         if img is not None:
             raise problem(i, img if img.size else None, first)

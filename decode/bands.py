@@ -13,6 +13,7 @@ whole.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
@@ -24,10 +25,16 @@ from .frames import _check_frames, frame_stack, white_and_black
 from .layout import NoLitPixelError
 
 BAND_BYTES = 64 << 20  # frames of one band (with its halo), bytes
-FIELDS = ("u", "v", "mask", "confidence", "white", "black", "sigma_u", "sigma_v")
+FIELDS = tuple(f.name for f in dataclasses.fields(Correspondence))
 # A band the projector does not reach: its pixels as an undecoded pixel has them.
-EMPTY = {"u": np.nan, "v": np.nan, "mask": False, "confidence": 0.0}
-EMPTY |= {"sigma_u": np.nan, "sigma_v": np.nan}
+EMPTY = {
+    "u": np.nan,
+    "v": np.nan,
+    "mask": False,
+    "confidence": 0.0,
+    "sigma_u": np.nan,
+    "sigma_v": np.nan,
+}
 
 
 @runtime_checkable
