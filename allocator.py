@@ -10,7 +10,10 @@ a third of a decode's time. :func:`reuse_freed_memory` has blocks up to 32 MB (g
 largest threshold) allocated from the heap and up to ``retain`` bytes of freed heap kept, so
 the next decode writes pages it already owns: no faults after the first. Peak resident
 memory does not grow (it is set by what is live at once); the process simply does not shrink
-below it until it ends.
+below it until it ends. The threads share one arena of the heap (glibc gives each thread its
+own): memory freed on the frame readers' and the frame-order check's threads is then reused
+by the decode on the main thread, where an arena of their own kept it (6 MB of the 1.3 MP
+decode command's peak).
 
 The command line does this for its own process. A program that decodes in a loop (a live
 scanner, a dataset worker) may call it once; a library import changes nothing by itself.
@@ -22,6 +25,7 @@ import ctypes
 
 _M_TRIM_THRESHOLD = -1  # glibc's mallopt parameters (malloc.h)
 _M_MMAP_THRESHOLD = -3
+_M_ARENA_MAX = -8
 _MMAP_THRESHOLD_MAX = 32 << 20  # the largest glibc accepts on 64-bit systems
 
 _done = False
@@ -43,4 +47,6 @@ def reuse_freed_memory(retain: int = 1 << 30) -> bool:
     _done = bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX)) and bool(
         mallopt(_M_TRIM_THRESHOLD, retain)
     )
+    if _done:  # (before threads start: the arenas of threads already running stay)
+        mallopt(_M_ARENA_MAX, 1)
     return _done

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..compiled import kernel, use_compiled
 from ..errors import SlscanError
+from ..npz_file import save_npz
 
 
 def _finish_kernel():
@@ -62,13 +63,14 @@ class Correspondence:
     def save(self, path: str | Path) -> None:
         """Write an ``.npz`` with arrays ``u``, ``v``, ``mask``, ``confidence`` (and ``white``,
         ``black``, ``sigma_u``, ``sigma_v`` when present), uncompressed: float maps shrink by
-        under half, and deflating them took 1.3 s of a 1.3-megapixel decode command."""
+        under half, and deflating them took 1.3 s of a 1.3-megapixel decode command. The file
+        appears whole or not at all (:func:`~slscan.npz_file.save_npz`)."""
         arrays = {"u": self.u, "v": self.v, "mask": self.mask, "confidence": self.confidence}
         for name in ("white", "black", "sigma_u", "sigma_v"):
             value = getattr(self, name)
             if value is not None:
                 arrays[name] = value
-        np.savez(path, **arrays)
+        save_npz(path, arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> Correspondence:

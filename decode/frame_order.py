@@ -75,17 +75,33 @@ def _swapped(code: np.ndarray, bits: int, a: int, b: int) -> np.ndarray:
     return code ^ ((differ << shift_a) | (differ << shift_b))
 
 
+SCORE_BLOCK = 64  # lines per block of a score: its temporaries stay under a megabyte
+
+
 def _score(codec, bits, size, usable, clean, along, direction, code) -> tuple[float, float, float]:
     """(backward, jumps, outside) of the observed codes ``code`` (h×w int32, bit planes most
     significant first): :func:`_irregularity` of their values, and the share of usable
     pixels whose value lies outside the projector (a flip of a high bit moves the view's
-    values by half the code range; the right correction keeps them inside)."""
+    values by half the code range; the right correction keeps them inside). Computed on
+    blocks of :data:`SCORE_BLOCK` lines along ``along`` and the counts summed (the same
+    shares to the last bit as the whole map at once, in a few MB less: the check runs beside
+    the decode)."""
     from .gray import gray_decode
 
-    values = gray_decode(codec.undo_xor(code, bits), bits)
-    inside = values < size
-    back, jumps = _irregularity(values, usable & inside, clean & inside, along, direction)
-    return back, jumps, float(np.mean(~inside[usable])) if usable.any() else 0.0
+    counts = np.zeros((3, 3), np.int64)
+    n_usable = n_outside = 0
+    n_lines = code.shape[0] if along == 1 else code.shape[1]
+    for start in range(0, n_lines, SCORE_BLOCK):
+        block = slice(start, start + SCORE_BLOCK)
+        lines = (block, slice(None)) if along == 1 else (slice(None), block)
+        values = gray_decode(codec.undo_xor(code[lines], bits), bits)
+        inside = values < size
+        usable_here = usable[lines]
+        counts += _step_counts(values, usable_here & inside, clean[lines] & inside, along)
+        n_usable += int(np.count_nonzero(usable_here))
+        n_outside += int(np.count_nonzero(usable_here & ~inside))
+    back, jumps = _shares(counts, direction)
+    return back, jumps, n_outside / n_usable if n_usable else 0.0
 
 
 def _irregularity(
@@ -96,22 +112,40 @@ def _irregularity(
     whichever dominates), and the largest share of jumps beyond ``STEP_LIMIT`` px per
     ``STRIDE`` px. Short steps use only pixels with no stripe edge (exact values); the long
     one every pixel the decoder accepts."""
-    worst_back, worst_jump = 0.0, 0.0
-    for d, valid in ((1, clean), (2, clean), (STRIDE, usable)):
+    return _shares(_step_counts(values, usable, clean, along), direction)
+
+
+def _step_counts(
+    values: np.ndarray, usable: np.ndarray, clean: np.ndarray, along: int
+) -> np.ndarray:
+    """Per step of 1, 2 and ``STRIDE`` pixels along ``along`` (rows of the result): how many
+    valid steps move, how many of those jump, and how many of the rest go up (3×3 int64;
+    counts, so those of blocks of lines add up)."""
+    counts = np.zeros((3, 3), np.int64)
+    for row, (d, valid) in enumerate(((1, clean), (2, clean), (STRIDE, usable))):
         if along == 1:
             a, b, ok = values[:, :-d], values[:, d:], valid[:, :-d] & valid[:, d:]
         else:
             a, b, ok = values[:-d], values[d:], valid[:-d] & valid[d:]
-        # Counts instead of gathered steps (the same shares to the last bit).
         step = b - a
         moved = ok & (step != 0)
-        n_moved = int(np.count_nonzero(moved))
+        jump = moved & (np.abs(step) > STEP_LIMIT * d / STRIDE + 2)
+        counts[row] = (
+            np.count_nonzero(moved),
+            np.count_nonzero(jump),
+            np.count_nonzero(moved & ~jump & (step > 0)),
+        )
+    return counts
+
+
+def _shares(counts: np.ndarray, direction: int) -> tuple[float, float]:
+    """(backward, jumps) from :func:`_step_counts`' counts: the worst step length's shares,
+    steps with under 50 moves left out."""
+    worst_back, worst_jump = 0.0, 0.0
+    for n_moved, n_jump, n_up in counts.tolist():
         if n_moved < 50:
             continue
-        jump = moved & (np.abs(step) > STEP_LIMIT * d / STRIDE + 2)
-        n_jump = int(np.count_nonzero(jump))
         n_steps = n_moved - n_jump
-        n_up = int(np.count_nonzero(moved & ~jump & (step > 0)))
         up = n_up / n_steps if n_steps else 0.5
         back = min(up, 1.0 - up) if direction == 0 else (1.0 - up if direction > 0 else up)
         worst_back = max(worst_back, back)
@@ -124,26 +158,29 @@ def check_gray_order(
     frames,
     names: list[str] | None = None,
     directions: dict[str, int] | None = None,
-    numbers: list[int] | None = None,
+    firsts: tuple[int, int] | None = None,
 ) -> OrderReport:
     """Check a Gray / XOR capture's frame order (frames in :meth:`GrayCode.pattern_names`
     order); ``names`` (one per frame) only words the problem. ``directions`` says which way
     projector columns and rows run along camera rows and columns (``{"columns": 1, "rows":
     1}``, from the rig: :func:`expected_directions`); without it, either way passes as long
     as it is one way (a swap whose mirrored block covers the whole view then goes unseen).
-    ``numbers``: the frames' numbers in a larger capture they were taken from (the report
-    names those, and ``names`` is then that capture's)."""
-    numbers = numbers or list(range(len(frames)))
+    ``firsts``: where the Gray code is part of a larger capture (``frames``, white and black
+    first; ``names`` then that capture's), the frame numbers of the columns' and the rows'
+    first pattern (their pairs follow it); the report names the capture's frames."""
     names = names or codec.pattern_names()
-    if len(frames) != codec.frame_count:
-        to_float_stack(frames, codec.frame_count)  # raises, saying what is wrong
+    if firsts is None:
+        if len(frames) != codec.frame_count:
+            to_float_stack(frames, codec.frame_count)  # raises, saying what is wrong
+        firsts = (2, 2 + 2 * codec.column_bits)
     report = OrderReport()
-    k = 2
-    for axis, bits, along in (("columns", codec.column_bits, 1), ("rows", codec.row_bits, 0)):
+    for axis, bits, along, first in (
+        ("columns", codec.column_bits, 1, firsts[0]),
+        ("rows", codec.row_bits, 0, firsts[1]),
+    ):
         if bits == 0:
             continue
-        first = k
-        k += 2 * bits
+        lit = clean = usable = code = score = None  # the last axis's maps go first: memory
         lit, clean, usable, code, off_counts, n_judged = _axis_relations(
             codec, frames, first, bits, along
         )
@@ -155,13 +192,11 @@ def check_gray_order(
         report.violations[axis] = per_pair[worst]
         if per_pair[worst] > MAX_VIOLATIONS and report.problem is None:
             bad = [b for b in range(bits) if per_pair[b] > MAX_VIOLATIONS]
-            report.suspects = [numbers[first + 2 * b + j] for b in bad for j in (0, 1)]
+            report.suspects = [first + 2 * b + j for b in bad for j in (0, 1)]
             report.problem = (
                 f"{axis}: pattern + inverse differs from white + black at "
                 f"{per_pair[worst]:.0%} of the lit pixels for "
-                + ", ".join(
-                    f"frames {numbers[first + 2 * b]} and {numbers[first + 2 * b + 1]}" for b in bad
-                )
+                + ", ".join(f"frames {first + 2 * b} and {first + 2 * b + 1}" for b in bad)
                 + " (a correct pair: under 1 %): frames of different bits, or a stray frame"
             )
             continue
@@ -182,7 +217,7 @@ def check_gray_order(
         if regular or report.problem is not None:
             continue
         report.problem, report.suspects = _locate(
-            code, bits, axis, [numbers[i] for i in range(first, first + 2 * bits)], names, score
+            code, bits, axis, list(range(first, first + 2 * bits)), names, score
         )
     return report
 

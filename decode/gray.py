@@ -235,6 +235,41 @@ class GrayCode:
         else:
             stack, scale = to_float_stack(frames, self.frame_count), np.float32(1.0)
         white, black = white_and_black(stack, scale)
+        decoded, weak, refine_mask = self._integer_codes(stack, scale, compiled, white, black)
+        if noise is None and self.subpixel:  # (as noise_model: the same frames)
+            noise = noise_from_pairs(stack[2:], white, black, scale)
+        # The integer codes go as their axis is refined (peak memory: 5 MB an array at 1.3 MP).
+        results: list[np.ndarray | None] = []
+        sigmas: list[np.ndarray | None] = []
+        for axis in range(2):
+            item, decoded[axis] = decoded[axis], None
+            if item is None:
+                results.append(None)
+                sigmas.append(None)
+                continue
+            refined, sigma, done = self._refine_axis(
+                item, axis, refine_mask, stack, scale, compiled, white, black, noise
+            )
+            del item
+            if weak[axis] is not None and done is not None:
+                refine_mask &= ~weak[axis] | done  # bridged pixels only where refined
+            results.append(refined)
+            sigmas.append(sigma)
+        done = None  # before the confidence is allocated
+        return assemble(refine_mask, *results, *sigmas, white=white, black=black)
+
+    def _integer_codes(
+        self,
+        stack: np.ndarray,
+        scale: np.float32,
+        compiled: bool,
+        white: np.ndarray,
+        black: np.ndarray,
+    ) -> tuple[list, list, np.ndarray]:
+        """Per axis, the integer codes ``(values, first frame, bits)`` (None for an axis not
+        encoded) and the pixels on an XOR base-plane edge (None for Gray codes, or without
+        ``subpixel``), with the XOR edges bridged; and the pixels both axes decode. (A method
+        of its own: its temporaries are gone before the refinement's outputs are made.)"""
         # Lit pixels: the compiled axes' validity includes them (and counts them, for the
         # same error where there are none); the NumPy path starts from them.
         mask = np.ones(white.shape, bool) if compiled else lit_mask(white, black, self.min_contrast)
@@ -260,8 +295,6 @@ class GrayCode:
                 weak.append(None)
             decoded.append((value, k, bits))
             k += 2 * bits
-        if noise is None and self.subpixel:  # (as noise_model: the same frames)
-            noise = noise_from_pairs(stack[2:], white, black, scale)
         # A pixel on an XOR base-plane edge has no code of its own, but the edge is where the
         # base plane's pattern − inverse crosses zero: such a pixel between two decoded
         # neighbours one column (row) apart across that edge takes the value of the side its
@@ -284,38 +317,39 @@ class GrayCode:
             )
             decoded[axis] = (filled, first, bits)
             usable.append(mask & (~weak[axis] | ok))
-        refine_mask = usable[0] & usable[1]
-        results: list[np.ndarray | None] = []
-        sigmas: list[np.ndarray | None] = []
-        variance = None
-        for axis, item in enumerate(decoded):
-            if item is None:
-                results.append(None)
-                sigmas.append(None)
-                continue
-            value, first, bits = item
-            if self.subpixel:
-                if compiled:
-                    if variance is None:  # both axes' edges read the same pixels' noise
-                        variance = _kernels.difference_variance(white, black, noise.a, noise.b)
-                    refined, done, sigma = _kernels.refine_lines(
-                        value, refine_mask, stack, scale, first, bits, variance, MAX_EDGE_SPAN,
-                        axis == 0,
-                    )  # fmt: skip
-                else:
-                    diffs = np.stack([_bit_diff(stack, scale, first + 2 * i) for i in range(bits)])
-                    levels = 0.5 * (white + black)
-                    refined, done, sigma = refine_from_edges(
-                        value, refine_mask, diffs, bits, 1 - axis, noise, levels, MAX_EDGE_SPAN
-                    )
-                if weak[axis] is not None:
-                    refine_mask &= ~weak[axis] | done  # bridged pixels only where refined
-            else:
-                refined = value.astype(np.float32)
-                sigma = np.full(white.shape, np.sqrt(1 / 12), np.float32)
-            results.append(refined)
-            sigmas.append(sigma)
-        return assemble(refine_mask, *results, *sigmas, white=white, black=black)
+        return decoded, weak, usable[0] & usable[1]
+
+    def _refine_axis(
+        self,
+        item: tuple[np.ndarray, int, int],
+        axis: int,
+        refine_mask: np.ndarray,
+        stack: np.ndarray,
+        scale: np.float32,
+        compiled: bool,
+        white: np.ndarray,
+        black: np.ndarray,
+        noise: NoiseModel | None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """One axis's (coordinate, σ, refined mask) from its integer codes ``item`` (values,
+        first frame, bits): refined between stripe edges with ``subpixel`` (by the compiled
+        kernel or NumPy), else the integer centres (refined mask None)."""
+        value, first, bits = item
+        if not self.subpixel:
+            sigma = np.full(white.shape, np.sqrt(1 / 12), np.float32)
+            return value.astype(np.float32), sigma, None
+        if compiled:
+            refined, done, sigma = _kernels.refine_lines(
+                value, refine_mask, stack, scale, first, bits, white, black, noise.a, noise.b,
+                MAX_EDGE_SPAN, axis == 0,
+            )  # fmt: skip
+            return refined, sigma, done
+        diffs = np.stack([_bit_diff(stack, scale, first + 2 * i) for i in range(bits)])
+        levels = 0.5 * (white + black)
+        refined, done, sigma = refine_from_edges(
+            value, refine_mask, diffs, bits, 1 - axis, noise, levels, MAX_EDGE_SPAN
+        )
+        return refined, sigma, done
 
     def _decode_integer_compiled(self, stack: np.ndarray, scale: np.float32) -> Correspondence:
         """The integer decode by one compiled pass (:func:`gray_kernel.integer_decode`) instead

@@ -247,21 +247,14 @@ def _flipped_plane(hi, first, bits):  # pragma: no cover - compiled
     return np.uint64(first + 2 * (bits - 1 - t))
 
 
-@njit(parallel=True, cache=True)
-def difference_variance(white, black, noise_a, noise_b):  # pragma: no cover - compiled
-    """The noise variance of a pattern − inverse difference, 2σ²(level) with σ² = ``noise_a
-    + noise_b·level`` and level the pair's mean, (white + black) / 2 (H×W float32 each, in
-    [0, 1]): once per decode for both axes' :func:`refine_lines`."""
-    H, W = white.shape
-    out = np.empty((H, W), np.float32)
-    a32 = np.float32(noise_a)
-    b32 = np.float32(noise_b)
-    half = np.float32(0.5)
-    for y in prange(H):
-        for x in range(W):
-            level = half * (white[y, x] + black[y, x])
-            out[y, x] = np.float32(2.0) * (a32 + b32 * max(level, np.float32(0.0)))
-    return out
+@njit(inline="always")
+def _difference_variance(white, black, y, x, noise_a, noise_b):  # pragma: no cover - compiled
+    """The noise variance of pixel (y, x)'s pattern − inverse difference, 2σ²(level) with
+    σ² = ``noise_a + noise_b·level`` (float32) and level the pair's mean, (white + black) / 2
+    (fractions of full scale), computed where an edge reads it: a whole map of it was 5 MB
+    of a 1.3 MP decode's peak memory."""
+    level = np.float32(0.5) * (white[y, x] + black[y, x])
+    return np.float32(2.0) * (noise_a + noise_b * max(level, np.float32(0.0)))
 
 
 @njit(inline="always")
@@ -300,13 +293,28 @@ def _fill_stretch(
 
 @njit(inline="always")
 def _refine_row(
-    value, mask, stack, scale, flipped, first, bits, variance, max_span, y, refined, ok, sigma
+    value,
+    mask,
+    stack,
+    scale,
+    flipped,
+    first,
+    bits,
+    white,
+    black,
+    noise_a,
+    noise_b,
+    max_span,
+    y,
+    refined,
+    ok,
+    sigma,
 ):  # pragma: no cover - compiled
     """:func:`refine_lines` along image row ``y`` (whose start values are written), with the
     last edge's state in scalars (registers) rather than a block's arrays."""
     W = value.shape[1]
     n_codes = flipped.shape[0]
-    row_value, row_mask, row_var = value[y], mask[y], variance[y]
+    row_value, row_mask = value[y], mask[y]
     xl = bl = sl = 0.0
     il = 0
     seen = False
@@ -325,7 +333,9 @@ def _refine_row(
         d1 = np.float32(p[i + 1]) * scale - np.float32(q[i + 1]) * scale
         if d0 * d1 >= 0:
             continue
-        f, sr = _crossing(d0, d1, row_var[i], row_var[i + 1])
+        var0 = _difference_variance(white, black, y, i, noise_a, noise_b)
+        var1 = _difference_variance(white, black, y, i + 1, noise_a, noise_b)
+        f, sr = _crossing(d0, d1, var0, var1)
         xr = i + f
         br = hi - 0.5
         first_edge = not seen
@@ -341,13 +351,14 @@ def _refine_row(
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def refine_lines(
-    value, mask, stack, scale, first, bits, variance, max_span, along_rows
+    value, mask, stack, scale, first, bits, white, black, noise_a, noise_b, max_span, along_rows
 ):  # pragma: no cover - compiled
     """Sub-pixel refinement of one axis, as :func:`slscan.decode.subpixel.refine_rows` but
     reading each bit's pattern − inverse difference from ``stack`` (bit planes at ``first,
-    first + 2, …``) and each pixel's noise variance of a difference from ``variance``
-    (:func:`difference_variance`). Along camera rows (``along_rows``, for projector columns)
-    or along camera columns; lines run in parallel.
+    first + 2, …``) and each edge pixel's noise variance of a difference from its white and
+    black levels (H×W float32, fractions of full scale) and the noise model ``noise_a +
+    noise_b·level`` (:func:`_difference_variance`). Along camera rows (``along_rows``, for
+    projector columns) or along camera columns; lines run in parallel.
 
     Returns refined coordinate (float32), refined mask and σ (float32 projector px)."""
     H, W = value.shape
@@ -366,6 +377,8 @@ def refine_lines(
     ok = np.empty((H, W), np.bool_)
     sigma = np.empty((H, W), np.float32)
     fallback = np.float32(np.sqrt(1.0 / 12.0))
+    a32 = np.float32(noise_a)
+    b32 = np.float32(noise_b)
     n_blocks = (n_lines + group - 1) // group
     for block in prange(n_blocks):
         l0 = np.int64(block) * group  # prange's index is unsigned: mixed with i it is a float
@@ -377,8 +390,8 @@ def refine_lines(
                 sigma[y, x] = fallback
                 ok[y, x] = False
             _refine_row(
-                value, mask, stack, scale, flipped, first, bits, variance, max_span, y,
-                refined, ok, sigma,
+                value, mask, stack, scale, flipped, first, bits, white, black, a32, b32,
+                max_span, y, refined, ok, sigma,
             )  # fmt: skip
             continue
         # Each line's pixels start as the integer decode; the stretch between two consecutive
@@ -414,7 +427,9 @@ def refine_lines(
                 )
                 if d0 * d1 >= 0:
                     continue
-                f, sr = _crossing(d0, d1, variance[y0, x0], variance[y1, x1])
+                var0 = _difference_variance(white, black, y0, x0, a32, b32)
+                var1 = _difference_variance(white, black, y1, x1, a32, b32)
+                f, sr = _crossing(d0, d1, var0, var1)
                 xl, bl, sl, il = last_pos[g], last_bound[g], last_sig[g], last_idx[g]
                 last_pos[g] = i + f
                 last_bound[g] = hi - 0.5
@@ -431,6 +446,6 @@ def refine_lines(
 
 
 # Ctrl-C while a kernel runs is raised when it returns (see slscan.compiled).
-axis_codes, integer_decode, refine_lines, difference_variance = deferring_interrupts(
-    axis_codes, integer_decode, refine_lines, difference_variance
+axis_codes, integer_decode, refine_lines = deferring_interrupts(
+    axis_codes, integer_decode, refine_lines
 )

@@ -80,10 +80,10 @@ def check_periodic_order(
             column_bits=len(gray["col"]) // 2,
             row_bits=len(gray["row"]) // 2,
         )
-        numbers = [0, 1, *gray["col"], *gray["row"]]
-        report = check_gray_order(
-            view, [frames[i] for i in numbers], names, directions, numbers=numbers
-        )
+        # The capture's own frames (a stack read as it is by the compiled first pass; a
+        # list of the Gray frames was converted to float: 120 MB at 1.3 MP).
+        firsts = (gray["col"][:1] or [0])[0], (gray["row"][:1] or [0])[0]
+        report = check_gray_order(view, frames, names, directions, firsts)
         if not report.ok:
             return report
     else:
@@ -102,14 +102,11 @@ def _period(codec: PhaseShift | Triangular) -> float:
 def _check_shifted(codec, frames, own: list[str], names: list[str], report: OrderReport) -> None:
     """The shifted frames of each axis: against their waveform, and against the unwrapping
     Gray code (sets ``report.problem`` and ``suspects``)."""
-    white = np.asarray(frames[0], np.float32).reshape(-1)
-    black = np.asarray(frames[1], np.float32).reshape(-1)
-    scale = np.float32(full_scale(np.asarray(frames[0]).dtype))
-    lit = np.flatnonzero(((white - black) / scale > MIN_CONTRAST) & (white < 0.98 * scale))
-    if lit.size < 100:
+    pick = _sampled_lit_pixels(np.asarray(frames[0]), np.asarray(frames[1]))
+    if pick is None:
         return
-    pick = lit[:: max(1, lit.size // SAMPLE)]
-    w, b = white[pick], black[pick]
+    w = np.asarray(frames[0]).reshape(-1)[pick].astype(np.float32)
+    b = np.asarray(frames[1]).reshape(-1)[pick].astype(np.float32)
 
     def sampled(indices: list[int]) -> np.ndarray:
         y = np.stack([np.asarray(frames[i]).reshape(-1)[pick] for i in indices])
@@ -132,6 +129,37 @@ def _check_shifted(codec, frames, own: list[str], names: list[str], report: Orde
         if problem is not None:
             report.problem, report.suspects = problem
             return
+
+
+LIT_ROWS = 64  # rows of the white and black frames read at once to find the lit pixels
+
+
+def _sampled_lit_pixels(white: np.ndarray, black: np.ndarray) -> np.ndarray | None:
+    """Flat indices of about :data:`SAMPLE` lit pixels, every k-th of those whose white −
+    black exceeds ``MIN_CONTRAST`` of full scale with white unsaturated (None where under
+    100 are): ``flatnonzero(lit)[::k]``, found :data:`LIT_ROWS` rows at a time (the whole
+    frames' float copies and index list were 25 MB at 1.3 MP)."""
+    scale = np.float32(full_scale(white.dtype))
+    per_row = white[:1].size
+    blocks = [slice(start, start + LIT_ROWS) for start in range(0, white.shape[0], LIT_ROWS)]
+
+    def lit(rows: slice) -> np.ndarray:
+        w = np.asarray(white[rows], np.float32).reshape(-1)
+        b = np.asarray(black[rows], np.float32).reshape(-1)
+        return ((w - b) / scale > MIN_CONTRAST) & (w < 0.98 * scale)
+
+    counts = [int(np.count_nonzero(lit(rows))) for rows in blocks]
+    total = sum(counts)
+    if total < 100:
+        return None
+    step = max(1, total // SAMPLE)
+    picked, rank = [], 0  # rank: lit pixels before the block
+    for rows, count in zip(blocks, counts, strict=True):
+        here = np.flatnonzero(lit(rows))
+        first = (-rank) % step  # the block's first lit pixel whose rank is a multiple of step
+        picked.append(here[first::step] + rows.start * per_row)
+        rank += count
+    return np.concatenate(picked)
 
 
 def _misordered_steps(codec, y, groups, axis, shifted, names):

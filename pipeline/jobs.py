@@ -244,19 +244,20 @@ def _order_check_frames(frames: np.ndarray | list[np.ndarray]) -> np.ndarray | l
     return decimated(frames, max(1, math.ceil(math.sqrt(height * width / ORDER_CHECK_PIXELS))))
 
 
+LEVEL_ROWS = 128  # rows of the white and black frames a poor decode's check reads at once
 POOR_DECODE = 0.5  # decoded share of the lit pixels under which a decode is called poor
 
 
-def _levels(capture: Capture) -> tuple[np.ndarray, np.ndarray] | None:
-    """The white and black frames (fraction of full scale, the brightest channel), where the
-    capture has them."""
+def _levels(capture: Capture, rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray] | None:
+    """The white and black frames (fraction of full scale, the brightest channel; of
+    ``rows`` only, where given), where the capture has them."""
     from ..decode.frames import full_scale
 
     if len(capture.frames) < 2 or capture.pattern_names[:2] != ["white", "black"]:
         return None
     scale = float(full_scale(capture.frames[0].dtype))
-    white = np.asarray(capture.frames[0], np.float32) / scale
-    black = np.asarray(capture.frames[1], np.float32) / scale
+    white = np.asarray(capture.frames[0][rows], np.float32) / scale
+    black = np.asarray(capture.frames[1][rows], np.float32) / scale
     if white.ndim == 3:
         white, black = white.max(axis=2), black.max(axis=2)
     return white, black
@@ -315,11 +316,15 @@ def decode_diagnosis(capture: Capture, corr: Correspondence) -> str | None:
     """A one-line warning for a poor decode (under ``POOR_DECODE`` of the pixels the
     projector lights, or of all pixels where it seems to light none), with its likely cause;
     None otherwise."""
-    levels = _levels(capture)
-    if levels is None:
+    if _levels(capture, slice(0)) is None:
         return None
-    white, black = levels
-    lit = white - black >= 0.02
+    # By blocks of rows: float copies of two whole frames were the decode command's peak
+    # memory (it follows the decode, whose outputs are all still held).
+    height = capture.frames[0].shape[0]
+    lit = np.empty(capture.frames[0].shape[:2], bool)
+    for start in range(0, height, LEVEL_ROWS):
+        white, black = _levels(capture, slice(start, start + LEVEL_ROWS))
+        lit[start : start + LEVEL_ROWS] = white - black >= 0.02
     if lit.sum() < 100:
         lit = np.ones_like(lit)
     share = float((corr.mask & lit).sum() / lit.sum())

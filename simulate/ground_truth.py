@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from ..npz_file import save_npz
 
 
 @dataclass
@@ -71,18 +72,7 @@ class GroundTruth:
             "mixed_mask": self.mixed_mask,
             "pose": self.pose,
         }
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.part")
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
-            for name, arr in arrays.items():
-                # A fixed date in the zip entries: the same truth gives the same bytes.
-                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.compress_type = zipfile.ZIP_DEFLATED
-                level = "compress_level" if hasattr(info, "compress_level") else "_compresslevel"
-                setattr(info, level, 1)  # public from Python 3.13
-                with zf.open(info, "w", force_zip64=True) as fh:
-                    np.lib.format.write_array(fh, np.asarray(arr), allow_pickle=False)
-        tmp.replace(path)
+        save_npz(path, arrays, compress_level=1)
 
     @classmethod
     def load(cls, path: str | Path) -> GroundTruth:

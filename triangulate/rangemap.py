@@ -9,6 +9,7 @@ import numpy as np
 
 from ..decode.correspondence import Correspondence
 from ..errors import SlscanError
+from ..npz_file import save_npz
 from . import outliers
 from .outliers import neighbours_close, reject_outliers_with_continuity
 from .ply import vertex_dtype, write_ply, write_ply_vertices
@@ -204,10 +205,7 @@ class RangeMap:
             arrays["sigma"] = self.sigma.astype(np.float32)
         if self.rejected is not None:
             arrays["rejected"] = self.rejected
-        tmp = path.with_name(path.name + ".part")
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        tmp.replace(path)
+        save_npz(path, arrays, compress_level=6)  # (numpy.savez_compressed's level)
 
     @classmethod
     def load_npz(cls, path: str | Path) -> RangeMap:
