@@ -307,9 +307,11 @@ class GrayCode:
                 continue
             value, first, bits = item
             base = self._base_bit(bits)
-            filled, ok = _bridge_base_edges(
+            filled, ok = _bridged_base_edges(
                 value,
-                _bit_diff(stack, scale, first + 2 * (bits - 1 - base)),
+                stack,
+                scale,
+                first + 2 * (bits - 1 - base),
                 mask & ~weak[axis],
                 weak[axis],
                 base,
@@ -430,6 +432,40 @@ def _bit_diff(stack: np.ndarray, scale: np.float32, plane: int) -> np.ndarray:
     """Pattern − inverse of the bit plane at frame ``plane`` (float32, fraction of full scale)."""
     p = np.multiply(stack[plane], scale, dtype=np.float32)
     return p - np.multiply(stack[plane + 1], scale, dtype=np.float32)
+
+
+BRIDGE_LINES = 64  # image lines bridged at once (their temporaries: under 3 MB)
+
+
+def _bridged_base_edges(
+    value: np.ndarray,
+    stack: np.ndarray,
+    scale: np.float32,
+    plane: int,
+    valid: np.ndarray,
+    weak: np.ndarray,
+    base: int,
+    along: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_bridge_base_edges` with the base plane's difference (frames ``plane``,
+    ``plane + 1`` of ``stack``), on blocks of :data:`BRIDGE_LINES` lines along ``along``
+    (each line is bridged on its own: the same arrays as the whole image at once, without
+    its ten full-size temporaries)."""
+    out = np.empty_like(value)
+    ok = np.empty_like(weak)
+    n_lines = value.shape[1 - along]
+    for start in range(0, n_lines, BRIDGE_LINES):
+        block = slice(start, start + BRIDGE_LINES)
+        lines = (block, slice(None)) if along == 1 else (slice(None), block)
+        out[lines], ok[lines] = _bridge_base_edges(
+            value[lines],
+            _bit_diff(stack[(slice(None), *lines)], scale, plane),
+            valid[lines],
+            weak[lines],
+            base,
+            along,
+        )
+    return out, ok
 
 
 def _bridge_base_edges(

@@ -47,6 +47,7 @@ _kernel = None if _kernels is None else _kernels.gray_unwrapped_axis
 UNWRAPPINGS = ("gray", "heterodyne")
 AXES = ("both", "columns", "rows")
 TWO_PI = 2 * np.pi
+HETERODYNE_ROWS = 64  # rows of the frames a heterodyne decode converts and fits at once
 
 
 def sinusoid_patterns(
@@ -225,6 +226,8 @@ class PhaseShift(AxisPatterns):
         """
         if self.unwrapping == "gray" and use_compiled(_kernel):
             return self._decode_compiled(frames, noise)
+        if self.unwrapping == "heterodyne":
+            return self._decode_heterodyne(frames)
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
         shape = white.shape
@@ -233,34 +236,24 @@ class PhaseShift(AxisPatterns):
         sigmas = {"col": None, "row": None}
         k = 2
         any_modulated = False
-        for i, (axis, size) in enumerate(self._axes()):
-            gray_pairs = None
-            if self.unwrapping == "gray":
-                code = PeriodCode(size, self.period)
-                gray_pairs = stack[k : k + 2 * code.bits]
-                k += 2 * code.bits
-            phase_frames = []
-            for _ in self._periods(size):
-                phase_frames.append(stack[k : k + self.steps])
-                k += self.steps
-            fits = [wrapped_phase(f) for f in phase_frames]
-            ok = np.ones(shape, bool)
-            for fit in fits:
-                ok &= (fit.modulation >= self.min_modulation) & ~fit.saturated
+        for i, (axis, size) in enumerate(self._axes()):  # (Gray unwrapping: see above)
+            code = PeriodCode(size, self.period)
+            gray_pairs = stack[k : k + 2 * code.bits]
+            k += 2 * code.bits
+            fit = wrapped_phase(stack[k : k + self.steps])
+            k += self.steps
+            ok = (fit.modulation >= self.min_modulation) & ~fit.saturated
             any_modulated |= bool(np.any(ok))
-            if self.unwrapping == "gray":
-                half = code.decode(gray_pairs[0::2] - gray_pairs[1::2])
-                x, consistent = code.unwrap(fits[0].phase / TWO_PI, half)
-            else:
-                x, consistent = self._unwrap_heterodyne(fits, size)
+            half = code.decode(gray_pairs[0::2] - gray_pairs[1::2])
+            x, consistent = code.unwrap(fit.phase / TWO_PI, half)
             ok &= consistent & (x > -0.5) & (x < size - 0.5)
             # Each axis's own pairs: under interreflections they disagree with white and
             # black, and the larger noise they imply rejects the pixels they corrupt (one
-            # model for both axes decoded half the V-groove with 1.3 % gross errors).
-            given = noise[i] if noise and self.unwrapping == "gray" else None
-            axis_noise = given or self._noise(fits, gray_pairs, white, black)
-            p1 = self._periods(size)[0]
-            sigma = self._phase_sigma(fits[0], axis_noise) * (p1 / TWO_PI)
+            # model for both axes decoded half the V-groove with 1.3 % gross errors); their
+            # redundancy is one no pattern distortion (gamma) disturbs.
+            axis_noise = (noise[i] if noise else None) or noise_from_pairs(gray_pairs, white, black)
+            sigma = self._phase_sigma(fit.sin2_weighted, fit.modulation, axis_noise)
+            sigma *= self.period / TWO_PI
             mask &= ok & (sigma <= self.max_sigma)
             results[axis] = x.astype(np.float32)
             sigmas[axis] = sigma.astype(np.float32)
@@ -328,27 +321,71 @@ class PhaseShift(AxisPatterns):
         err_1 = np.abs(abs_b * beat_b / p1 - abs_1)
         return x, (err_b < np.pi / 2) & (err_1 < np.pi / 2)
 
-    def _phase_sigma(self, fit: WrappedPhase, noise: NoiseModel) -> np.ndarray:
-        """Predicted σ of the wrapped phase (rad): the phase estimate is
-        ``φ + (2/(N B)) Σ n_k sin(φ − δ_k)``, so ``σ² = 4/(N² B²) Σ σ²(I_k) sin²(φ − δ_k)``
-        (exact for any pattern distortion, unlike the textbook √(2/N)·σ_I/B); with
-        ``σ²(I) = a + b·I`` the sum is ``a·N/2 + b·Σ I_k sin²(φ − δ_k)``."""
-        n = self.steps
-        acc = noise.a * n / 2 + noise.b * np.maximum(fit.sin2_weighted, 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.sqrt(acc) * (2.0 / n) / fit.modulation
+    def _decode_heterodyne(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+        """:meth:`decode` with heterodyne unwrapping, :data:`HETERODYNE_ROWS` rows of the
+        frames at a time (converted to float32 there only: the whole capture's float copy
+        and fits were 9× its frames at 1.3 MP); the noise model, fitted from the whole
+        image's offsets of the first two frequencies (A1 − A2, variance 2σ²/N: redundancy no
+        pattern distortion disturbs), then gives σ. The same arrays as decoding the whole
+        stack at once (the fits are per pixel)."""
+        stack, scale = frame_stack(frames, self.frame_count)
+        white, black = white_and_black(stack, scale)
+        shape = white.shape
+        mask = np.ones(shape, bool)
+        results = {"col": None, "row": None}
+        sigmas = {"col": None, "row": None}
+        k = 2
+        any_modulated = False
+        for axis, size in self._axes():
+            periods = self._periods(size)
+            x = np.empty(shape, np.float32)
+            ok = np.empty(shape, bool)
+            # Per pixel of the first frequency's fit, what σ and the noise model need.
+            sin2, modulation, offsets = (np.empty(shape, np.float32) for _ in range(3))
+            second_offsets = np.empty(shape, np.float32)
+            for start in range(0, shape[0], HETERODYNE_ROWS):
+                rows = slice(start, start + HETERODYNE_ROWS)
+                fits = [
+                    wrapped_phase(
+                        np.multiply(
+                            stack[first : first + self.steps, rows], scale, dtype=np.float32
+                        )
+                    )
+                    for first in range(k, k + self.steps * len(periods), self.steps)
+                ]
+                lit = np.ones(fits[0].phase.shape, bool)
+                for fit in fits:
+                    lit &= (fit.modulation >= self.min_modulation) & ~fit.saturated
+                any_modulated |= bool(np.any(lit))
+                band_x, consistent = self._unwrap_heterodyne(fits, size)
+                ok[rows] = lit & consistent & (band_x > -0.5) & (band_x < size - 0.5)
+                x[rows] = band_x
+                sin2[rows], modulation[rows] = fits[0].sin2_weighted, fits[0].modulation
+                offsets[rows], second_offsets[rows] = fits[0].offset, fits[1].offset
+            k += self.steps * len(periods)
+            d = offsets - second_offsets
+            del second_offsets
+            axis_noise = fit_noise_model(offsets, d**2, dof=1, scale=2.0 / self.steps)
+            del offsets, d
+            sigma = self._phase_sigma(sin2, modulation, axis_noise) * (periods[0] / TWO_PI)
+            mask &= ok & (sigma <= self.max_sigma)
+            results[axis] = x
+            sigmas[axis] = sigma.astype(np.float32)
+        if not any_modulated:
+            raise self._unmodulated()
+        return assemble(
+            mask, results["col"], results["row"], sigmas["col"], sigmas["row"], white, black
+        )
 
-    def _noise(
-        self,
-        fits: list[WrappedPhase],
-        pairs: np.ndarray | None,
-        white: np.ndarray,
-        black: np.ndarray,
-    ) -> NoiseModel:
-        """Camera noise from redundancy that no pattern distortion (gamma) disturbs: the Gray
-        pairs against the white and black frames, or for heterodyne the offsets of two
-        frequencies (A1 − A2, variance 2σ²/N)."""
-        if pairs is not None:
-            return noise_from_pairs(pairs, white, black)
-        d = fits[0].offset - fits[1].offset
-        return fit_noise_model(fits[0].offset, d**2, dof=1, scale=2.0 / self.steps)
+    def _phase_sigma(
+        self, sin2_weighted: np.ndarray, modulation: np.ndarray, noise: NoiseModel
+    ) -> np.ndarray:
+        """Predicted σ of the wrapped phase (rad) from a fit's ``Σ I_k sin²(φ − δ_k)`` and
+        modulation B: the phase estimate is ``φ + (2/(N B)) Σ n_k sin(φ − δ_k)``, so
+        ``σ² = 4/(N² B²) Σ σ²(I_k) sin²(φ − δ_k)`` (exact for any pattern distortion, unlike
+        the textbook √(2/N)·σ_I/B); with ``σ²(I) = a + b·I`` the sum is
+        ``a·N/2 + b·Σ I_k sin²(φ − δ_k)``."""
+        n = self.steps
+        acc = noise.a * n / 2 + noise.b * np.maximum(sin2_weighted, 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.sqrt(acc) * (2.0 / n) / modulation
