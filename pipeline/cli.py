@@ -571,14 +571,19 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
         raise SlscanError(f"--out {out}: write a .ply (point cloud or mesh) or an .npz (range map)")
     if out.suffix.lower() == ".npz" and args.mesh:
         raise SlscanError("--mesh writes a PLY mesh: give --out SCAN.ply")
+    from ..triangulate.lens import forget_camera_rays
     from .jobs import decode_diagnosis
 
     rangemap, corr, capture = reconstruct(
         _read(args), args.rig, args.method, not args.keep_outliers
     )
+    # Only the range map is written: the camera's rays, then the frames and the decoded
+    # maps go before it is (at 12 megapixels, 1 GB of the command's peak memory).
+    forget_camera_rays()
     diagnosis = decode_diagnosis(capture, corr)
     if diagnosis:
         print(diagnosis)
+    corr = capture = None
     if out.suffix.lower() == ".npz":
         rangemap.save_npz(out)
         kind = "range map"

@@ -549,3 +549,33 @@ def test_stale_kernel_cache_dropped_when_an_inlined_helper_changes(tmp_path):
     os.utime(helper, ns=(1, 1))
     drop_stale_cache(str(kernel), str(helper))
     assert not any(f.exists() for f in mine) and other.exists()
+
+
+def test_ply_written_in_blocks_of_rows(sphere_rig, tmp_path, monkeypatch):
+    """A scan's PLY written a few rows of records at a time (as a 12-megapixel scan's are)
+    has the bytes of the one written at once; a write interrupted part way (here by an error
+    in the records' second block) leaves the file that was there and no temporary file."""
+    from slscan.triangulate import RangeMap, rangemap
+
+    rig, vr = sphere_rig
+    gray = GrayCode(*rig.projector.size)
+    scan = RangeMap.from_correspondence(rig, gray.decode(vr.capture(gray.patterns())))
+    scan.save_ply(tmp_path / "whole.ply", mesh=True)
+    width = scan.mask.shape[1]
+    for pixels in (1, 3 * width, 7 * width + 5):
+        monkeypatch.setattr(rangemap, "PLY_BLOCK_PIXELS", pixels)
+        scan.save_ply(tmp_path / "blocks.ply", mesh=True)
+        assert (tmp_path / "blocks.ply").read_bytes() == (tmp_path / "whole.ply").read_bytes()
+    records = RangeMap._records
+
+    def failing(self):
+        for i, block in enumerate(records(self)):
+            if i == 1:
+                raise OSError(28, "No space left on device")
+            yield block
+
+    monkeypatch.setattr(RangeMap, "_records", failing)
+    with pytest.raises(OSError, match="No space"):
+        scan.save_ply(tmp_path / "whole.ply")
+    assert (tmp_path / "whole.ply").read_bytes() == (tmp_path / "blocks.ply").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocks.ply", "whole.ply"]

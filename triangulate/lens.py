@@ -107,3 +107,9 @@ def cached_camera_rays(device: Device) -> np.ndarray:
             _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
         _RAY_CACHE[key] = rays
     return rays
+
+
+def forget_camera_rays() -> None:
+    """Empty :func:`cached_camera_rays`' cache (a program done triangulating: 295 MB for a
+    12-megapixel camera)."""
+    _RAY_CACHE.clear()

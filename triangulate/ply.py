@@ -7,6 +7,7 @@ Vertex properties written: ``x y z`` (float32, mm), optional ``nx ny nz`` (float
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -112,15 +113,33 @@ def write_ply_vertices(
     path: str | Path, vertex: np.ndarray, faces: np.ndarray | None = None
 ) -> None:
     """Write a binary little-endian PLY of ``vertex`` records (:func:`vertex_dtype`) and
-    ``faces`` (F×3 vertex indices), through a ``.part`` file renamed when complete."""
+    ``faces`` (F×3 vertex indices): :func:`write_ply_vertex_blocks` of one block."""
+    write_ply_vertex_blocks(path, vertex.dtype, len(vertex), [vertex], faces)
+
+
+def write_ply_vertex_blocks(
+    path: str | Path,
+    dtype: np.dtype,
+    count: int,
+    blocks: Iterable[np.ndarray],
+    faces: np.ndarray | None = None,
+) -> None:
+    """Write a binary little-endian PLY of ``count`` vertex records of ``dtype``
+    (:func:`vertex_dtype`) that ``blocks`` yields in order (a large scan's records need not
+    be in memory at once), then ``faces`` (F×3 vertex indices), through a ``.NAME.part``
+    file renamed when complete: an interrupted write leaves what was at ``path`` and no
+    temporary file.
+
+    Raises:
+        ValueError: the blocks hold other than ``count`` records (nothing is written).
+    """
     header = [
         "ply",
         "format binary_little_endian 1.0",
         "comment written by slscan (units: mm)",
-        f"element vertex {len(vertex)}",
+        f"element vertex {count}",
     ]
-    fields = vertex.dtype.fields.items()
-    header += [f"property {PLY_TYPES[t.str]} {name}" for name, (t, _) in fields]
+    header += [f"property {PLY_TYPES[t.str]} {name}" for name, (t, _) in dtype.fields.items()]
     face_data = None
     if faces is not None:
         f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -130,13 +149,24 @@ def write_ply_vertices(
         header += [f"element face {len(f)}", "property list uchar int vertex_indices"]
     header.append("end_header")
     path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as fh:
-        fh.write(("\n".join(header) + "\n").encode("ascii"))
-        fh.write(vertex.data)  # the arrays' own buffers: no 50 MB copies
-        if face_data is not None:
-            fh.write(face_data.data)
-    tmp.replace(path)
+    tmp = path.with_name(f".{path.name}.part")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(("\n".join(header) + "\n").encode("ascii"))
+            written = 0
+            for block in blocks:
+                if block.dtype != dtype:
+                    raise ValueError(f"PLY vertex block of {block.dtype}, not {dtype}")
+                fh.write(np.ascontiguousarray(block).data)  # its own buffer: no copy
+                written += len(block)
+            if written != count:
+                raise ValueError(f"{written} PLY vertex records for a header of {count}")
+            if face_data is not None:
+                fh.write(face_data.data)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def read_ply(path: str | Path) -> PlyData:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from ..errors import SlscanError
 from ..npz_file import save_npz
 from . import outliers
 from .outliers import neighbours_close, reject_outliers_with_continuity
-from .ply import vertex_dtype, write_ply, write_ply_vertices
+from .ply import vertex_dtype, write_ply, write_ply_vertex_blocks
 from .rig import Device, Rig
 from .triangulation import (
     ray_plane_sigma,
@@ -25,6 +26,7 @@ METHODS = ("auto", "ray-ray", "midpoint", "ray-plane")
 # A scan's PLY vertex scalars: ``quality`` repeats the confidence, the one vertex scalar
 # MeshLab and pymeshlab read (they skip other float properties, such as ``sigma``).
 PLY_SCALARS = ["confidence", "sigma", "quality"]
+PLY_BLOCK_PIXELS = 1 << 20  # pixels whose PLY records are filled and written at once
 _NPZ_FIELDS = ("points", "normals", "colors", "mask", "confidence", "camera_matrix")
 _NPZ_FIELDS += ("camera_distortion", "camera_size")
 
@@ -268,17 +270,9 @@ class RangeMap:
         MeshLab and pymeshlab read as the vertex quality); ``mesh`` adds faces."""
         faces = self.mesh_faces(max_edge_ratio) if mesh else None
         if outliers.compiled() and self.sigma is not None:  # the records in one pass
-            vertex = np.empty(self.count, vertex_dtype(True, True, PLY_SCALARS))
-            outliers._kernels.ply_vertices(
-                self.points,
-                self.normals,
-                self.colors,
-                self.confidence,
-                self.sigma,
-                np.ascontiguousarray(self.mask),
-                vertex,
+            write_ply_vertex_blocks(
+                path, vertex_dtype(True, True, PLY_SCALARS), self.count, self._records(), faces
             )
-            write_ply_vertices(path, vertex, faces)
             return
         write_ply(
             path,
@@ -292,6 +286,28 @@ class RangeMap:
             },
             faces=faces,
         )
+
+    def _records(self) -> Iterator[np.ndarray]:
+        """The PLY's vertex records (:func:`~slscan.triangulate.ply.vertex_dtype` with
+        :data:`PLY_SCALARS`), filled by the compiled pass :data:`PLY_BLOCK_PIXELS` pixels'
+        rows at a time: a 12-megapixel scan's 430 MB of records are never in memory whole."""
+        mask = np.ascontiguousarray(self.mask)
+        height, width = mask.shape
+        rows_per_block = max(1, PLY_BLOCK_PIXELS // width)
+        dtype = vertex_dtype(True, True, PLY_SCALARS)
+        for start in range(0, height, rows_per_block):
+            rows = slice(start, start + rows_per_block)
+            vertex = np.empty(int(np.count_nonzero(mask[rows])), dtype)
+            outliers._kernels.ply_vertices(
+                self.points[rows],
+                self.normals[rows],
+                self.colors[rows],
+                self.confidence[rows],
+                self.sigma[rows],
+                mask[rows],
+                vertex,
+            )
+            yield vertex
 
 
 def grid_faces(
