@@ -95,6 +95,14 @@ def _compare(group: str, name: str, fn, reps: int, note: str = "") -> list[Row]:
     ]
 
 
+# Codecs whose decode commands are measured beside Gray's (simulate options).
+OTHER_CODECS = {
+    "phase N = 8 + Gray": ["--codec", "phase"],
+    "phase N = 8 heterodyne": ["--codec", "phase", "--unwrapping", "heterodyne"],
+    "triangular N = 6": ["--codec", "triangular"],
+}
+
+
 def _process(args: list[str], reps: int) -> tuple[float, float]:
     """Median wall time of a command as a fresh process, and its peak resident memory (GB)."""
     times, peak = [], 0.0
@@ -320,6 +328,19 @@ def run(quick: bool = False) -> list[Row]:
         x0, y0 = (W - 160) // 2, (H - 128) // 2
         tiny = _copy_frames(capture, Path(tmp) / "tiny", lambda f: f[y0 : y0 + 128, x0 : x0 + 160])
         footprint = _peak_of([*SLSCAN, "decode", str(tiny), "--out", str(out)])
+        # The other codecs' decode commands and reconstruct: time and peak memory against
+        # their frames (uint8, as stored).
+        others = {}
+        for i, (name, options) in enumerate(OTHER_CODECS.items()):
+            folder = Path(tmp) / f"codec{i}"
+            _process([*SLSCAN, "simulate", "--out", str(folder), *options], 1)
+            command = [*SLSCAN, "decode", str(folder), "--out", str(out)]
+            n_frames = len(list(folder.glob("frame_*.png")))
+            others[name] = _process(command, 3)[0], _peak_of(command), n_frames
+            shutil.rmtree(folder)
+        ply = Path(tmp) / "scan.ply"
+        rebuild = [*SLSCAN, "reconstruct", str(capture), "--out", str(ply)]
+        t_rec, rec_peak = _process(rebuild, 3)[0], _peak_of(rebuild)
 
         # 12 megapixels: the capture's frames scaled up to 4096×3000, at 8 and 16 bits: past
         # 256 MB of frames, read into a frame file on disk and decoded in bands of rows;
@@ -367,6 +388,28 @@ def run(quick: bool = False) -> list[Row]:
             note="Numba's start-up beside the frame reading; the kernels on 2 threads",
         ),
     ]
+    for name, (t, peak, n_frames) in others.items():
+        gb = frames_gb * n_frames / len(patterns)
+        rows.append(
+            Row(
+                group,
+                f"slscan decode, {name} ({n_frames} frames)",
+                t,
+                3,
+                baseline=base,
+                note=f"peak memory {peak:.2f} GB = {peak / gb:.1f}× the frames",
+            )
+        )
+    rows.append(
+        Row(
+            group,
+            "slscan reconstruct (decode, triangulate, rejection, normals, PLY)",
+            t_rec,
+            3,
+            baseline=base,
+            note=f"peak memory {rec_peak:.2f} GB = {rec_peak / frames_gb:.1f}× the frames",
+        )
+    )
     for bits, (times, peaks) in big.items():
         big_gb = frames_gb * 12.288 / megapixels * bits / 8
         name = f"slscan decode of a 4096×3000 44-frame capture, {bits}-bit"
