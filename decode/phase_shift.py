@@ -257,11 +257,7 @@ class PhaseShift(AxisPatterns):
             mask &= ok & (sigma <= self.max_sigma)
             results[axis] = x.astype(np.float32)
             sigmas[axis] = sigma.astype(np.float32)
-        if not any_modulated:
-            raise self._unmodulated()
-        return assemble(
-            mask, results["col"], results["row"], sigmas["col"], sigmas["row"], white, black
-        )
+        return self._assembled(mask, results, sigmas, white, black, any_modulated)
 
     def _decode_compiled(
         self,
@@ -290,6 +286,20 @@ class PhaseShift(AxisPatterns):
             any_modulated |= bool(np.any(flags & _kernels.MODULATED))
             mask &= (flags & _kernels.VALID) != 0
             results[axis], sigmas[axis] = x, sigma
+        return self._assembled(mask, results, sigmas, white, black, any_modulated)
+
+    def _assembled(
+        self,
+        mask: np.ndarray,
+        results: dict[str, np.ndarray | None],
+        sigmas: dict[str, np.ndarray | None],
+        white: np.ndarray,
+        black: np.ndarray,
+        any_modulated: bool,
+    ) -> Correspondence:
+        """The end of every decode path: the correspondence of the axes' coordinates and σ
+        (``col``, ``row``: None where not encoded), or the error of a capture without fringe
+        modulation."""
         if not any_modulated:
             raise self._unmodulated()
         return assemble(
@@ -371,11 +381,7 @@ class PhaseShift(AxisPatterns):
             mask &= ok & (sigma <= self.max_sigma)
             results[axis] = x
             sigmas[axis] = sigma.astype(np.float32)
-        if not any_modulated:
-            raise self._unmodulated()
-        return assemble(
-            mask, results["col"], results["row"], sigmas["col"], sigmas["row"], white, black
-        )
+        return self._assembled(mask, results, sigmas, white, black, any_modulated)
 
     def _phase_sigma(
         self, sin2_weighted: np.ndarray, modulation: np.ndarray, noise: NoiseModel
