@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..acquisition.frame_file import release
 from ..compiled import kernels, use_compiled
 from ..errors import SlscanError
 from .correspondence import Correspondence, assemble
@@ -187,23 +188,23 @@ class PhaseShift(AxisPatterns):
         return names, rows
 
     # ------------------------------------------------------------------ decoder
-    @property
-    def band_halo(self) -> int | None:
-        """Rows of context a band of rows needs (:mod:`slscan.decode.bands`): none with Gray
-        unwrapping (each pixel decodes from its own samples); None with heterodyne
-        unwrapping, whose noise comes from the whole capture's fits (decoded whole)."""
-        return 0 if self.unwrapping == "gray" else None
+    band_halo = 0  # each pixel decodes from its own samples (see slscan.decode.bands)
 
-    def noise_model(
-        self, frames: Sequence[np.ndarray] | np.ndarray
-    ) -> tuple[NoiseModel, ...] | None:
-        """The camera noise :meth:`decode` estimates from a capture with Gray unwrapping, one
-        model per encoded axis from that axis's Gray pairs, reading only those frames: to
-        pass to :meth:`decode` of bands of the capture (None with heterodyne unwrapping)."""
-        if self.unwrapping != "gray":
-            return None
-        compiled = use_compiled(_kernel)
+    def noise_model(self, frames: Sequence[np.ndarray] | np.ndarray) -> tuple[NoiseModel, ...]:
+        """The camera noise :meth:`decode` estimates from a capture, one model per encoded
+        axis: with Gray unwrapping from that axis's Gray pairs, reading only those frames;
+        with heterodyne unwrapping from the whole image's offsets of its first two
+        frequencies (their fits, :data:`HETERODYNE_ROWS` rows at a time). To pass to
+        :meth:`decode` of bands of the capture."""
         models, k = [], 2
+        if self.unwrapping == "heterodyne":
+            stack, scale = frame_stack(frames, self.frame_count)
+            for _, size in self._axes():
+                offsets = self._heterodyne_offsets(frames, stack, scale, k)
+                models.append(self._offset_noise(*offsets))
+                k += self.steps * len(self._periods(size))
+            return tuple(models)
+        compiled = use_compiled(_kernel)
         for _, size in self._axes():
             bits = PeriodCode(size, self.period).bits
             models.append(noise_from_frames(frames, k, k + 2 * bits, compiled))
@@ -227,7 +228,7 @@ class PhaseShift(AxisPatterns):
         if self.unwrapping == "gray" and use_compiled(_kernel):
             return self._decode_compiled(frames, noise)
         if self.unwrapping == "heterodyne":
-            return self._decode_heterodyne(frames)
+            return self._decode_heterodyne(frames, noise)
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
         shape = white.shape
@@ -331,13 +332,17 @@ class PhaseShift(AxisPatterns):
         err_1 = np.abs(abs_b * beat_b / p1 - abs_1)
         return x, (err_b < np.pi / 2) & (err_1 < np.pi / 2)
 
-    def _decode_heterodyne(self, frames: Sequence[np.ndarray] | np.ndarray) -> Correspondence:
+    def _decode_heterodyne(
+        self,
+        frames: Sequence[np.ndarray] | np.ndarray,
+        noise: tuple[NoiseModel, ...] | None = None,
+    ) -> Correspondence:
         """:meth:`decode` with heterodyne unwrapping, :data:`HETERODYNE_ROWS` rows of the
         frames at a time (converted to float32 there only: the whole capture's float copy
-        and fits were 9× its frames at 1.3 MP); the noise model, fitted from the whole
-        image's offsets of the first two frequencies (A1 − A2, variance 2σ²/N: redundancy no
-        pattern distortion disturbs), then gives σ. The same arrays as decoding the whole
-        stack at once (the fits are per pixel)."""
+        and fits were 9× its frames at 1.3 MP); ``noise`` (default: :meth:`_offset_noise` of
+        the whole image's offsets of the first two frequencies, from the same fits) then
+        gives σ. The same arrays as decoding the whole stack at once (the fits are per
+        pixel)."""
         stack, scale = frame_stack(frames, self.frame_count)
         white, black = white_and_black(stack, scale)
         shape = white.shape
@@ -346,23 +351,16 @@ class PhaseShift(AxisPatterns):
         sigmas = {"col": None, "row": None}
         k = 2
         any_modulated = False
-        for axis, size in self._axes():
+        for i, (axis, size) in enumerate(self._axes()):
             periods = self._periods(size)
             x = np.empty(shape, np.float32)
             ok = np.empty(shape, bool)
-            # Per pixel of the first frequency's fit, what σ and the noise model need.
-            sin2, modulation, offsets = (np.empty(shape, np.float32) for _ in range(3))
-            second_offsets = np.empty(shape, np.float32)
+            # Per pixel of the first frequency's fit, what σ (and the noise model) need.
+            sin2, modulation = np.empty(shape, np.float32), np.empty(shape, np.float32)
+            offsets = None if noise else (np.empty(shape, np.float32), np.empty(shape, np.float32))
             for start in range(0, shape[0], HETERODYNE_ROWS):
                 rows = slice(start, start + HETERODYNE_ROWS)
-                fits = [
-                    wrapped_phase(
-                        np.multiply(
-                            stack[first : first + self.steps, rows], scale, dtype=np.float32
-                        )
-                    )
-                    for first in range(k, k + self.steps * len(periods), self.steps)
-                ]
+                fits = self._heterodyne_fits(stack, scale, k, rows, len(periods))
                 lit = np.ones(fits[0].phase.shape, bool)
                 for fit in fits:
                     lit &= (fit.modulation >= self.min_modulation) & ~fit.saturated
@@ -371,17 +369,47 @@ class PhaseShift(AxisPatterns):
                 ok[rows] = lit & consistent & (band_x > -0.5) & (band_x < size - 0.5)
                 x[rows] = band_x
                 sin2[rows], modulation[rows] = fits[0].sin2_weighted, fits[0].modulation
-                offsets[rows], second_offsets[rows] = fits[0].offset, fits[1].offset
+                if offsets is not None:
+                    offsets[0][rows], offsets[1][rows] = fits[0].offset, fits[1].offset
             k += self.steps * len(periods)
-            d = offsets - second_offsets
-            del second_offsets
-            axis_noise = fit_noise_model(offsets, d**2, dof=1, scale=2.0 / self.steps)
-            del offsets, d
+            axis_noise = noise[i] if noise else self._offset_noise(*offsets)
+            offsets = None
             sigma = self._phase_sigma(sin2, modulation, axis_noise) * (periods[0] / TWO_PI)
             mask &= ok & (sigma <= self.max_sigma)
             results[axis] = x
             sigmas[axis] = sigma.astype(np.float32)
         return self._assembled(mask, results, sigmas, white, black, any_modulated)
+
+    def _heterodyne_fits(
+        self, stack: np.ndarray, scale: np.float32, first: int, rows: slice, n_periods: int
+    ) -> list[WrappedPhase]:
+        """The phase fits of ``rows`` of an axis's ``n_periods`` frequencies, whose frames
+        start at ``first`` of ``stack`` (scaled by ``scale`` to [0, 1], in float32)."""
+        return [
+            wrapped_phase(np.multiply(stack[k : k + self.steps, rows], scale, dtype=np.float32))
+            for k in range(first, first + self.steps * n_periods, self.steps)
+        ]
+
+    def _heterodyne_offsets(
+        self, frames: np.ndarray, stack: np.ndarray, scale: np.float32, first: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The whole image's offsets A1 and A2 (H×W float32) of the first two frequencies of
+        the axis whose frames start at ``first``, by :data:`HETERODYNE_ROWS` rows (the pages
+        of a frame file read are released after each: ``frames`` may be one)."""
+        shape = stack.shape[1:3]
+        offsets = np.empty(shape, np.float32), np.empty(shape, np.float32)
+        for start in range(0, shape[0], HETERODYNE_ROWS):
+            rows = slice(start, start + HETERODYNE_ROWS)
+            fits = self._heterodyne_fits(stack, scale, first, rows, 2)
+            offsets[0][rows], offsets[1][rows] = fits[0].offset, fits[1].offset
+            release(frames)
+        return offsets
+
+    def _offset_noise(self, first: np.ndarray, second: np.ndarray) -> NoiseModel:
+        """Camera noise from redundancy that no pattern distortion (gamma) disturbs: the
+        offsets of two frequencies, ``A1 − A2`` of variance 2σ²/N."""
+        d = first - second
+        return fit_noise_model(first, d**2, dof=1, scale=2.0 / self.steps)
 
     def _phase_sigma(
         self, sin2_weighted: np.ndarray, modulation: np.ndarray, noise: NoiseModel

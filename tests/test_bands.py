@@ -56,6 +56,7 @@ def codecs(size: tuple[int, int]) -> dict:
         "gray": GrayCode(*size),
         "xor04": GrayCode(*size, code="xor04"),
         "phase": PhaseShift(*size, steps=4),
+        "heterodyne": PhaseShift(*size, steps=5, unwrapping="heterodyne"),
         "triangular": Triangular(*size, steps=6, gamma=2.2),
         "triangular3": Triangular(*size, steps=3, gamma=2.2),
     }
@@ -86,7 +87,7 @@ def test_bands_equal_the_whole_decode(sphere, code, subpixel, band):
     assert_same(whole, decode_in_bands(codec, np.stack(frames), band))  # frames in memory
 
 
-@pytest.mark.parametrize("name", ["phase", "triangular", "triangular3"])
+@pytest.mark.parametrize("name", ["phase", "heterodyne", "triangular", "triangular3"])
 @pytest.mark.parametrize("band", [1, 7, 64])
 def test_periodic_codecs_in_bands(sphere, name, band):
     rig, captures = sphere
@@ -152,7 +153,7 @@ def test_band_rows_keep_the_frames_in_budget():
     assert 44 * (rows + 32) * 4096 <= 64 << 20 and rows >= 64
     assert band_rows(frames, 16, budget=1) == 64  # at least four halos
     assert decodes_in_bands(PhaseShift(64, 32), frames)
-    assert not decodes_in_bands(PhaseShift(64, 32, unwrapping="heterodyne"), frames)
+    assert decodes_in_bands(PhaseShift(64, 32, unwrapping="heterodyne"), frames)
     assert not decodes_in_bands(DeBruijn(64, 32), frames[:1])
 
 
