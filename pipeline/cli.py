@@ -571,18 +571,18 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
         raise SlscanError(f"--out {out}: write a .ply (point cloud or mesh) or an .npz (range map)")
     if out.suffix.lower() == ".npz" and args.mesh:
         raise SlscanError("--mesh writes a PLY mesh: give --out SCAN.ply")
-    from ..triangulate.lens import forget_camera_rays
+    from ..triangulate.lens import camera_rays_not_kept
     from .jobs import decode_diagnosis
 
-    rangemap, corr, capture = reconstruct(
-        _read(args), args.rig, args.method, not args.keep_outliers
-    )
-    # Only the range map is written: the camera's rays, then the frames and the decoded
-    # maps go before it is (at 12 megapixels, 1 GB of the command's peak memory).
-    forget_camera_rays()
+    with camera_rays_not_kept():  # one triangulation: its rays go once it is done
+        rangemap, corr, capture = reconstruct(
+            _read(args), args.rig, args.method, not args.keep_outliers
+        )
     diagnosis = decode_diagnosis(capture, corr)
     if diagnosis:
         print(diagnosis)
+    # Only the range map is written: the frames and the decoded maps go before it is (with
+    # the rays, 1 GB of a 12-megapixel capture's peak memory).
     corr = capture = None
     if out.suffix.lower() == ".npz":
         rangemap.save_npz(out)

@@ -324,3 +324,20 @@ def _read_binary_ply_vertices(path) -> np.ndarray:
         elif words[0] == "property" and in_vertex:
             fields.append((words[2], types[words[1]]))
     return np.frombuffer(data, dtype=np.dtype(fields), count=count, offset=end)
+
+
+def test_camera_rays_kept_only_outside_camera_rays_not_kept():
+    """The camera's rays are kept for the next triangulation, except within
+    :func:`camera_rays_not_kept` (a single triangulation: they go when it is done); the same
+    rays either way."""
+    from slscan.triangulate import lens
+
+    camera = small_rig(0.1).camera
+    lens._RAY_CACHE.clear()
+    with lens.camera_rays_not_kept():
+        fresh = lens.cached_camera_rays(camera)
+        assert not lens._RAY_CACHE
+    kept = lens.cached_camera_rays(camera)
+    assert len(lens._RAY_CACHE) == 1 and lens.cached_camera_rays(camera) is kept
+    np.testing.assert_array_equal(fresh, kept)
+    np.testing.assert_allclose(np.linalg.norm(kept, axis=-1), 1.0, rtol=0, atol=1e-12)

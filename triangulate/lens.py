@@ -5,6 +5,9 @@ Normalised coordinates are ``(X/Z, Y/Z)`` before distortion; pixels are ``K @ di
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import numpy as np
 
 from .rig import Device
@@ -93,6 +96,7 @@ def camera_rays(device: Device) -> np.ndarray:
 
 
 _RAY_CACHE: dict[tuple, np.ndarray] = {}
+_keep_rays = True  # (False within camera_rays_not_kept)
 
 
 def cached_camera_rays(device: Device) -> np.ndarray:
@@ -103,13 +107,22 @@ def cached_camera_rays(device: Device) -> np.ndarray:
     if rays is None:
         rays = camera_rays(device)
         rays.setflags(write=False)
+        if not _keep_rays:
+            return rays
         if len(_RAY_CACHE) >= 4:
             _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
         _RAY_CACHE[key] = rays
     return rays
 
 
-def forget_camera_rays() -> None:
-    """Empty :func:`cached_camera_rays`' cache (a program done triangulating: 295 MB for a
-    12-megapixel camera)."""
-    _RAY_CACHE.clear()
+@contextmanager
+def camera_rays_not_kept() -> Iterator[None]:
+    """Within it, :func:`cached_camera_rays` computes rays it has not kept and keeps none:
+    for a program that triangulates once (a 12-megapixel camera's rays, 295 MB, then go
+    as soon as the triangulation is done)."""
+    global _keep_rays
+    before, _keep_rays = _keep_rays, False
+    try:
+        yield
+    finally:
+        _keep_rays = before
