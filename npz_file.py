@@ -39,7 +39,10 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], compress_level: in
                 with zf.open(info, "w", force_zip64=True) as entry:
                     _write_npy(entry, np.asarray(array))
         tmp.replace(path)
-    except BaseException:
+    except OSError as exc:  # a full disk: the file the user named, not the temporary one
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+    except BaseException:  # Ctrl-C, a bad array: likewise nothing left behind
         tmp.unlink(missing_ok=True)
         raise
 

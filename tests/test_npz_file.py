@@ -49,3 +49,19 @@ def test_a_failed_write_leaves_the_previous_file(tmp_path):
         save_npz(path, {**_arrays(), "bad": np.array([None, 1], dtype=object)})
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["scan.npz"]
+
+
+def test_a_full_disk_names_the_file(tmp_path, monkeypatch):
+    """A write that runs out of room is an OSError naming the file asked for (the command
+    line's one-line error), with nothing left behind."""
+    import zipfile
+
+    def full(self, data):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(zipfile._ZipWriteFile, "write", full)
+    path = tmp_path / "corr.npz"
+    with pytest.raises(OSError) as error:
+        save_npz(path, _arrays())
+    assert error.value.errno == 28 and error.value.filename == str(path)
+    assert not list(tmp_path.iterdir())

@@ -164,7 +164,10 @@ def write_ply_vertex_blocks(
             if face_data is not None:
                 fh.write(face_data.data)
         tmp.replace(path)
-    except BaseException:
+    except OSError as exc:  # a full disk: the file the user named, not the temporary one
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+    except BaseException:  # Ctrl-C, records that do not fit the header: likewise
         tmp.unlink(missing_ok=True)
         raise
 
