@@ -24,7 +24,7 @@ bits (pattern, inverse; most significant first) followed by the N phase frames; 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -231,12 +231,8 @@ class PhaseShift(AxisPatterns):
             return self._decode_heterodyne(frames, noise)
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
-        shape = white.shape
-        mask = np.ones(shape, bool)
-        results = {"col": None, "row": None}
-        sigmas = {"col": None, "row": None}
+        out = _Axes(white, black)
         k = 2
-        any_modulated = False
         for i, (axis, size) in enumerate(self._axes()):  # (Gray unwrapping: see above)
             code = PeriodCode(size, self.period)
             gray_pairs = stack[k : k + 2 * code.bits]
@@ -244,7 +240,7 @@ class PhaseShift(AxisPatterns):
             fit = wrapped_phase(stack[k : k + self.steps])
             k += self.steps
             ok = (fit.modulation >= self.min_modulation) & ~fit.saturated
-            any_modulated |= bool(np.any(ok))
+            out.any_modulated |= bool(np.any(ok))
             half = code.decode(gray_pairs[0::2] - gray_pairs[1::2])
             x, consistent = code.unwrap(fit.phase / TWO_PI, half)
             ok &= consistent & (x > -0.5) & (x < size - 0.5)
@@ -255,10 +251,8 @@ class PhaseShift(AxisPatterns):
             axis_noise = (noise[i] if noise else None) or noise_from_pairs(gray_pairs, white, black)
             sigma = self._phase_sigma(fit.sin2_weighted, fit.modulation, axis_noise)
             sigma *= self.period / TWO_PI
-            mask &= ok & (sigma <= self.max_sigma)
-            results[axis] = x.astype(np.float32)
-            sigmas[axis] = sigma.astype(np.float32)
-        return self._assembled(mask, results, sigmas, white, black, any_modulated)
+            out.add(axis, x, sigma, ok & (sigma <= self.max_sigma))
+        return out.correspondence(self._unmodulated)
 
     def _decode_compiled(
         self,
@@ -269,11 +263,8 @@ class PhaseShift(AxisPatterns):
         the frames in their own type (the NumPy path above is its reference)."""
         stack, scale = frame_stack(frames, self.frame_count)
         white, black = white_and_black(stack, scale)
-        mask = np.ones(white.shape, bool)
-        results = {"col": None, "row": None}
-        sigmas = {"col": None, "row": None}
+        out = _Axes(white, black)
         k = 2
-        any_modulated = False
         for i, (axis, size) in enumerate(self._axes()):
             code = PeriodCode(size, self.period)
             pairs = stack[k : k + 2 * code.bits]
@@ -284,28 +275,9 @@ class PhaseShift(AxisPatterns):
                 float(self.max_sigma), axis_noise.a, axis_noise.b,
             )  # fmt: skip
             k += 2 * code.bits + self.steps
-            any_modulated |= bool(np.any(flags & _kernels.MODULATED))
-            mask &= (flags & _kernels.VALID) != 0
-            results[axis], sigmas[axis] = x, sigma
-        return self._assembled(mask, results, sigmas, white, black, any_modulated)
-
-    def _assembled(
-        self,
-        mask: np.ndarray,
-        results: dict[str, np.ndarray | None],
-        sigmas: dict[str, np.ndarray | None],
-        white: np.ndarray,
-        black: np.ndarray,
-        any_modulated: bool,
-    ) -> Correspondence:
-        """The end of every decode path: the correspondence of the axes' coordinates and σ
-        (``col``, ``row``: None where not encoded), or the error of a capture without fringe
-        modulation."""
-        if not any_modulated:
-            raise self._unmodulated()
-        return assemble(
-            mask, results["col"], results["row"], sigmas["col"], sigmas["row"], white, black
-        )
+            out.any_modulated |= bool(np.any(flags & _kernels.MODULATED))
+            out.add(axis, x, sigma, (flags & _kernels.VALID) != 0)
+        return out.correspondence(self._unmodulated)
 
     def _unmodulated(self) -> FrameError:
         return NoLitPixelError(
@@ -346,11 +318,8 @@ class PhaseShift(AxisPatterns):
         stack, scale = frame_stack(frames, self.frame_count)
         white, black = white_and_black(stack, scale)
         shape = white.shape
-        mask = np.ones(shape, bool)
-        results = {"col": None, "row": None}
-        sigmas = {"col": None, "row": None}
+        out = _Axes(white, black)
         k = 2
-        any_modulated = False
         for i, (axis, size) in enumerate(self._axes()):
             periods = self._periods(size)
             x = np.empty(shape, np.float32)
@@ -364,7 +333,7 @@ class PhaseShift(AxisPatterns):
                 lit = np.ones(fits[0].phase.shape, bool)
                 for fit in fits:
                     lit &= (fit.modulation >= self.min_modulation) & ~fit.saturated
-                any_modulated |= bool(np.any(lit))
+                out.any_modulated |= bool(np.any(lit))
                 band_x, consistent = self._unwrap_heterodyne(fits, size)
                 ok[rows] = lit & consistent & (band_x > -0.5) & (band_x < size - 0.5)
                 x[rows] = band_x
@@ -375,10 +344,8 @@ class PhaseShift(AxisPatterns):
             axis_noise = noise[i] if noise else self._offset_noise(*offsets)
             offsets = None
             sigma = self._phase_sigma(sin2, modulation, axis_noise) * (periods[0] / TWO_PI)
-            mask &= ok & (sigma <= self.max_sigma)
-            results[axis] = x
-            sigmas[axis] = sigma.astype(np.float32)
-        return self._assembled(mask, results, sigmas, white, black, any_modulated)
+            out.add(axis, x, sigma, ok & (sigma <= self.max_sigma))
+        return out.correspondence(self._unmodulated)
 
     def _heterodyne_fits(
         self, stack: np.ndarray, scale: np.float32, first: int, rows: slice, n_periods: int
@@ -423,3 +390,26 @@ class PhaseShift(AxisPatterns):
         acc = noise.a * n / 2 + noise.b * np.maximum(sin2_weighted, 0)
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.sqrt(acc) * (2.0 / n) / modulation
+
+
+class _Axes:
+    """What a phase-shift decode gathers axis by axis (columns, then rows): coordinates and
+    σ (float32), the pixels valid on every axis, and whether any pixel had modulation."""
+
+    def __init__(self, white: np.ndarray, black: np.ndarray) -> None:
+        self.white, self.black = white, black
+        self.mask = np.ones(white.shape, bool)
+        self.values: dict[str, tuple[np.ndarray, np.ndarray] | None] = {"col": None, "row": None}
+        self.any_modulated = False
+
+    def add(self, axis: str, x: np.ndarray, sigma: np.ndarray, valid: np.ndarray) -> None:
+        """Axis ``col`` or ``row``: its coordinate and σ (H×W), and its valid pixels."""
+        self.mask &= valid
+        self.values[axis] = (x.astype(np.float32, copy=False), sigma.astype(np.float32, copy=False))
+
+    def correspondence(self, unmodulated: Callable[[], FrameError]) -> Correspondence:
+        """The decode's result, or ``unmodulated()`` raised where no pixel had modulation."""
+        if not self.any_modulated:
+            raise unmodulated()
+        (u, su), (v, sv) = (self.values[a] or (None, None) for a in ("col", "row"))
+        return assemble(self.mask, u, v, su, sv, self.white, self.black)
