@@ -43,7 +43,13 @@ def test_turntable_poses_are_recovered(turntable):
 
 def test_projective_icp_matches_kdtree(turntable):
     """Projective association on the organised target reaches the k-d tree's pose from a
-    start 3° and 3 mm off (the speed comparison is in benchmarks/bench_registration.py)."""
+    start 3° and 3 mm off (the speed comparison is in benchmarks/bench_registration.py).
+
+    Each run's sampled points move its result by more than the method does: over ICP seeds
+    0–3 the k-d tree ended 0.017–0.030° and 0.14–0.25 mm (at the camera, 500 mm from the
+    object) from the true pose, projective matching 0.008–0.014° and 0.04–0.08 mm; so each is
+    held to 0.04° and 0.35 mm, and the projective pose to the k-d tree's error + 0.005°, for
+    two seeds."""
     from slscan.registration.transforms import make_transform, rotation_from_vector
 
     out, scans = turntable
@@ -51,11 +57,15 @@ def test_projective_icp_matches_kdtree(turntable):
     a, b = PointCloud.load(scans[1]), PointCloud.load(scans[0])
     ref = np.linalg.inv(truth["view_00"]) @ truth["view_01"]
     start = ref @ make_transform(rotation_from_vector(np.radians([2.0, 2.0, 1.0])), [2, 2, 1])
-    kd = icp(a, b, start, ICPOptions(metric="point-to-plane"))
-    proj = icp(a, b, start, ICPOptions(metric="point-to-plane", matching="projective"))
-    for r in (kd, proj):
-        deg, mm = relative_pose_error(r.transformation, ref)
-        assert deg < 0.02 and mm < 0.15, (r.summary(), deg, mm)
+    for seed in (0, 1):
+        errors = []
+        for matching in ("kdtree", "projective"):
+            options = ICPOptions(metric="point-to-plane", matching=matching, seed=seed)
+            r = icp(a, b, start, options)
+            deg, mm = relative_pose_error(r.transformation, ref)
+            assert r.converged and deg < 0.04 and mm < 0.35, (matching, seed, r.summary(), deg, mm)
+            errors.append(deg)
+        assert errors[1] <= errors[0] + 0.005, (seed, errors)
 
 
 def test_rangemap_npz_round_trip(turntable):
