@@ -26,8 +26,9 @@ def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 
 
 def test_turntable_poses_are_recovered(turntable):
-    """Every registered pose within 0.05° and 0.05 mm of the simulator's exact pose (the
-    translation error is taken at the camera, 500 mm from the object)."""
+    """Every registered pose within 0.02° and 0.12 mm of the simulator's exact pose (the
+    translation error is taken at the camera, 500 mm from the object, where 0.01° is
+    0.09 mm). Over ICP seeds 0–7 the worst pose was 0.005–0.010° and 0.016–0.092 mm off."""
     out, scans = turntable
     truth = load_poses(out / "views" / "true_poses.json")
     assert np.allclose(truth["view_00"], np.eye(4))
@@ -38,7 +39,7 @@ def test_turntable_poses_are_recovered(turntable):
         deg, mm = relative_pose_error(T, truth[path.stem])
         worst_deg, worst_mm = max(worst_deg, deg), max(worst_mm, mm)
     print(f"turntable: worst {worst_deg:.4f} deg, {worst_mm:.4f} mm")
-    assert worst_deg < 0.05 and worst_mm < 0.05
+    assert worst_deg < 0.02 and worst_mm < 0.12
 
 
 def test_projective_icp_matches_kdtree(turntable):
