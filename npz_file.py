@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .whole_file import whole_file
+
 CHUNK = 4 << 20  # bytes of an array handed to the zip entry at once (and to its compressor)
 
 
@@ -23,28 +25,19 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], compress_level: in
     uncompressed (``compress_level`` 0) or deflated at that level (1–9). The file appears
     only when complete: a write interrupted (an error, a full disk, Ctrl-C) leaves what was
     at ``path`` before and no temporary file."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.part")
     method = zipfile.ZIP_DEFLATED if compress_level else zipfile.ZIP_STORED
-    try:
-        with zipfile.ZipFile(tmp, "w", compression=method, allowZip64=True) as zf:
-            for name, array in arrays.items():
-                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.compress_type = method
-                if compress_level:
-                    level = (
-                        "compress_level" if hasattr(info, "compress_level") else "_compresslevel"
-                    )
-                    setattr(info, level, compress_level)  # public from Python 3.13
-                with zf.open(info, "w", force_zip64=True) as entry:
-                    _write_npy(entry, np.asarray(array))
-        tmp.replace(path)
-    except OSError as exc:  # a full disk: the file the user named, not the temporary one
-        tmp.unlink(missing_ok=True)
-        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
-    except BaseException:  # Ctrl-C, a bad array: likewise nothing left behind
-        tmp.unlink(missing_ok=True)
-        raise
+    with (
+        whole_file(path) as tmp,
+        zipfile.ZipFile(tmp, "w", compression=method, allowZip64=True) as zf,
+    ):
+        for name, array in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = method
+            if compress_level:
+                level = "compress_level" if hasattr(info, "compress_level") else "_compresslevel"
+                setattr(info, level, compress_level)  # public from Python 3.13
+            with zf.open(info, "w", force_zip64=True) as entry:
+                _write_npy(entry, np.asarray(array))
 
 
 def _write_npy(entry, array: np.ndarray) -> None:

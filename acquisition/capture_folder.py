@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from ..errors import SlscanError
+from ..whole_file import whole_file
 from .frame_file import frame_file, frames_in_memory_limit, release
 
 Progress = Callable[[int, int], None]  # (done, total)
@@ -52,20 +53,12 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     once complete, so even a process killed mid-write (SIGKILL) leaves no partial file;
     elsewhere a named ``.NAME.part`` file, which a killed process may leave behind (and
     which a resumed capture removes)."""
-    tmp = path.with_name(f".{path.name}.part")
-    try:
+    with whole_file(path) as tmp:  # (a full disk or Ctrl-C: no half-written file left)
         if not _write_unnamed(path, tmp, data):
             with open(tmp, "wb") as fh:
                 fh.write(data)
                 fh.flush()
                 os.fsync(fh.fileno())
-        tmp.replace(path)
-    except OSError as exc:  # a full disk: no half-written file left, the file named
-        tmp.unlink(missing_ok=True)
-        raise OSError(exc.errno, exc.strerror, str(path)) from None
-    except BaseException:  # Ctrl-C: likewise
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _write_unnamed(path: Path, tmp: Path, data: bytes) -> bool:

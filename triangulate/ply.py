@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SlscanError
+from ..whole_file import whole_file
 
 _PLY_TYPES = {
     "char": "i1",
@@ -148,28 +149,18 @@ def write_ply_vertex_blocks(
         face_data["idx"] = f
         header += [f"element face {len(f)}", "property list uchar int vertex_indices"]
     header.append("end_header")
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.part")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(("\n".join(header) + "\n").encode("ascii"))
-            written = 0
-            for block in blocks:
-                if block.dtype != dtype:
-                    raise ValueError(f"PLY vertex block of {block.dtype}, not {dtype}")
-                fh.write(np.ascontiguousarray(block).data)  # its own buffer: no copy
-                written += len(block)
-            if written != count:
-                raise ValueError(f"{written} PLY vertex records for a header of {count}")
-            if face_data is not None:
-                fh.write(face_data.data)
-        tmp.replace(path)
-    except OSError as exc:  # a full disk: the file the user named, not the temporary one
-        tmp.unlink(missing_ok=True)
-        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
-    except BaseException:  # Ctrl-C, records that do not fit the header: likewise
-        tmp.unlink(missing_ok=True)
-        raise
+    with whole_file(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        written = 0
+        for block in blocks:
+            if block.dtype != dtype:
+                raise ValueError(f"PLY vertex block of {block.dtype}, not {dtype}")
+            fh.write(np.ascontiguousarray(block).data)  # its own buffer: no copy
+            written += len(block)
+        if written != count:
+            raise ValueError(f"{written} PLY vertex records for a header of {count}")
+        if face_data is not None:
+            fh.write(face_data.data)
 
 
 def read_ply(path: str | Path) -> PlyData:
