@@ -248,12 +248,17 @@ LEVEL_ROWS = 128  # rows of the white and black frames a poor decode's check rea
 POOR_DECODE = 0.5  # decoded share of the lit pixels under which a decode is called poor
 
 
+def _has_levels(capture: Capture) -> bool:
+    """Whether the capture starts with white and black frames."""
+    return len(capture.frames) >= 2 and capture.pattern_names[:2] == ["white", "black"]
+
+
 def _levels(capture: Capture, rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray] | None:
     """The white and black frames (fraction of full scale, the brightest channel; of
     ``rows`` only, where given), where the capture has them."""
     from ..decode.frames import full_scale
 
-    if len(capture.frames) < 2 or capture.pattern_names[:2] != ["white", "black"]:
+    if not _has_levels(capture):
         return None
     scale = float(full_scale(capture.frames[0].dtype))
     white = np.asarray(capture.frames[0][rows], np.float32) / scale
@@ -316,7 +321,7 @@ def decode_diagnosis(capture: Capture, corr: Correspondence) -> str | None:
     """A one-line warning for a poor decode (under ``POOR_DECODE`` of the pixels the
     projector lights, or of all pixels where it seems to light none), with its likely cause;
     None otherwise."""
-    if _levels(capture, slice(0)) is None:
+    if not _has_levels(capture):
         return None
     # By blocks of rows: float copies of two whole frames were the decode command's peak
     # memory (it follows the decode, whose outputs are all still held).
