@@ -137,8 +137,8 @@ LIT_ROWS = 64  # rows of the white and black frames read at once to find the lit
 def _sampled_lit_pixels(white: np.ndarray, black: np.ndarray) -> np.ndarray | None:
     """Flat indices of about :data:`SAMPLE` lit pixels, every k-th of those whose white −
     black exceeds ``MIN_CONTRAST`` of full scale with white unsaturated (None where under
-    100 are): ``flatnonzero(lit)[::k]``, found :data:`LIT_ROWS` rows at a time (the whole
-    frames' float copies and index list were 25 MB at 1.3 MP)."""
+    100 are): ``flatnonzero(lit)[::k]``, found :data:`LIT_ROWS` rows at a time and kept as a
+    mask (the whole frames' float copies and index list were 25 MB at 1.3 MP)."""
     scale = np.float32(full_scale(white.dtype))
     per_row = white[:1].size
     blocks = [slice(start, start + LIT_ROWS) for start in range(0, white.shape[0], LIT_ROWS)]
@@ -148,17 +148,17 @@ def _sampled_lit_pixels(white: np.ndarray, black: np.ndarray) -> np.ndarray | No
         b = np.asarray(black[rows], np.float32).reshape(-1)
         return ((w - b) / scale > MIN_CONTRAST) & (w < 0.98 * scale)
 
-    counts = [int(np.count_nonzero(lit(rows))) for rows in blocks]
-    total = sum(counts)
+    lit_blocks = [lit(rows) for rows in blocks]  # (one byte a pixel)
+    total = sum(int(np.count_nonzero(block)) for block in lit_blocks)
     if total < 100:
         return None
     step = max(1, total // SAMPLE)
     picked, rank = [], 0  # rank: lit pixels before the block
-    for rows, count in zip(blocks, counts, strict=True):
-        here = np.flatnonzero(lit(rows))
+    for rows, block in zip(blocks, lit_blocks, strict=True):
+        here = np.flatnonzero(block)
         first = (-rank) % step  # the block's first lit pixel whose rank is a multiple of step
         picked.append(here[first::step] + rows.start * per_row)
-        rank += count
+        rank += here.size
     return np.concatenate(picked)
 
 
