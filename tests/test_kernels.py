@@ -568,8 +568,8 @@ def test_ply_written_in_blocks_of_rows(sphere_rig, tmp_path, monkeypatch):
         assert (tmp_path / "blocks.ply").read_bytes() == (tmp_path / "whole.ply").read_bytes()
     records = RangeMap._records
 
-    def failing(self):
-        for i, block in enumerate(records(self)):
+    def failing(self, dtype):
+        for i, block in enumerate(records(self, dtype)):
             if i == 1:
                 raise OSError(28, "No space left on device")
             yield block

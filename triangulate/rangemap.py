@@ -270,9 +270,8 @@ class RangeMap:
         MeshLab and pymeshlab read as the vertex quality); ``mesh`` adds faces."""
         faces = self.mesh_faces(max_edge_ratio) if mesh else None
         if outliers.compiled() and self.sigma is not None:  # the records in one pass
-            write_ply_vertex_blocks(
-                path, vertex_dtype(True, True, PLY_SCALARS), self.count, self._records(), faces
-            )
+            dtype = vertex_dtype(True, True, PLY_SCALARS)
+            write_ply_vertex_blocks(path, dtype, self.count, self._records(dtype), faces)
             return
         write_ply(
             path,
@@ -287,14 +286,13 @@ class RangeMap:
             faces=faces,
         )
 
-    def _records(self) -> Iterator[np.ndarray]:
-        """The PLY's vertex records (:func:`~slscan.triangulate.ply.vertex_dtype` with
-        :data:`PLY_SCALARS`), filled by the compiled pass :data:`PLY_BLOCK_PIXELS` pixels'
+    def _records(self, dtype: np.dtype) -> Iterator[np.ndarray]:
+        """The PLY's vertex records of ``dtype`` (:func:`~slscan.triangulate.ply.vertex_dtype`
+        with :data:`PLY_SCALARS`), filled by the compiled pass :data:`PLY_BLOCK_PIXELS` pixels'
         rows at a time: a 12-megapixel scan's 430 MB of records are never in memory whole."""
         mask = np.ascontiguousarray(self.mask)
         height, width = mask.shape
         rows_per_block = max(1, PLY_BLOCK_PIXELS // width)
-        dtype = vertex_dtype(True, True, PLY_SCALARS)
         for start in range(0, height, rows_per_block):
             rows = slice(start, start + rows_per_block)
             vertex = np.empty(int(np.count_nonzero(mask[rows])), dtype)
