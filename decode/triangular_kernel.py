@@ -4,6 +4,11 @@ Gray code, the normalised samples, the least-squares region fit, temporal unwrap
 the misfit test of one axis in one pass over the frame stack, read in its own type; rows run
 in parallel. The same arithmetic as the NumPy path (which the tests hold it equal to) up to
 float rounding. Import fails cleanly where Numba is missing; the NumPy path is then used.
+
+The region fit takes the region of least residual in one vectorised pass over a row, and
+applies the NumPy path's tie rule region by region only to the pixels where two residuals
+lie close enough for it to matter (:func:`_best_region`): the same results bit for bit,
+twice as fast for N = 6 as the rule applied to every pixel.
 """
 
 from __future__ import annotations
@@ -22,7 +27,52 @@ VALID = np.uint8(1)
 TIE = 1e-12  # residuals this close tie: see slscan.decode.triangular.TIE
 
 
+NEAR = 4 * TIE
+"""Regions whose residuals lie this close may interact through the tie rule (see
+:func:`_exact_fit`): a pixel with two such regions is fitted by that rule, region by region.
+Twice the band in which the rule's decisions fall, for the rounding of the residuals
+(about 1e-16 of them)."""
+
+
 @njit(inline="always")
+def _line_models(a6, b6, sums, n_reg, span, line):  # pragma: no cover - compiled
+    """Line ``line``'s model as scalars: the six a and six b (zero beyond ``steps``), Σb²,
+    Σa², Σab of its first region, and its regions' bounds: lo, the boundary between its two
+    regions (its end for odd N), hi. A line beyond the models' (N = 4 has four lines) gets
+    Σa² = ∞: every residual on it is ∞, which neither rule ever takes."""
+    rho = line * span
+    if rho >= n_reg:
+        return (
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            1.0, np.inf, 0.0, 0.0, 0.5, 1.0,
+        )  # fmt: skip
+    return (
+        a6[rho, 0], a6[rho, 1], a6[rho, 2], a6[rho, 3], a6[rho, 4], a6[rho, 5],
+        b6[rho, 0], b6[rho, 1], b6[rho, 2], b6[rho, 3], b6[rho, 4], b6[rho, 5],
+        sums[0, rho], sums[1, rho], sums[2, rho],
+        rho / n_reg, (rho + 1) / n_reg, (rho + span) / n_reg,
+    )  # fmt: skip
+
+
+@njit(inline="always")
+def _line_fit(s0, s1, s2, s3, s4, s5, sq, model):  # pragma: no cover - compiled
+    """The least-squares position on one line of the models (unclamped) and the two sums
+    its residual needs: ``base = Σs² − 2·Σa·s + Σa²`` and ``num = Σb·s − Σab``, so that the
+    residual at position p is ``base − 2p·num + p²·Σb²``. Products in the order k = 0 … 5
+    (samples beyond ``steps`` are zero and add exactly nothing)."""
+    a0, a1, a2, a3, a4, a5, b0, b1, b2, b3, b4, b5, nb, aa, ab, _, _, _ = model
+    base = sq - 2.0 * (a0 * s0 + a1 * s1 + a2 * s2 + a3 * s3 + a4 * s4 + a5 * s5) + aa
+    num = (b0 * s0 + b1 * s1 + b2 * s2 + b3 * s3 + b4 * s4 + b5 * s5) - ab
+    return base, num, num / nb
+
+
+@njit(inline="always")
+def _residual(base, num, nb, p):  # pragma: no cover - compiled
+    r = base - 2.0 * p * num + p * p * nb
+    return max(r, 0.0)  # an exact fit can round below zero
+
+
+@njit(error_model="numpy")
 def _tie_position(q, p):  # pragma: no cover - compiled
     """:func:`slscan.decode.triangular.tie_position` of one pixel."""
     m = 0.5 * (p + q + 1.0)
@@ -30,43 +80,146 @@ def _tie_position(q, p):  # pragma: no cover - compiled
     return across if abs(p - q) > 0.5 else 0.5 * (p + q)
 
 
-@njit(inline="always")
-def _dot3(samples, x, c0, c1, c2):  # pragma: no cover - compiled
-    """Σ c_k·samples[k, x] over the first three sample rows, in float64, k = 0, 1, 2."""
-    return (
-        c0 * np.float64(samples[0, x])
-        + c1 * np.float64(samples[1, x])
-        + c2 * np.float64(samples[2, x])
-    )
+@njit(error_model="numpy")
+def _tie_rule(p, r, best_s, best_r):  # pragma: no cover - compiled
+    """The NumPy path's rule for the next region, position ``p`` and residual ``r``: it
+    replaces the best so far where it fits better by more than :data:`TIE`, and where it
+    ties, the position becomes the boundary between the two (:func:`_tie_position`)."""
+    better = r < best_r - TIE
+    tie = r <= best_r + TIE
+    s = p if better else (_tie_position(best_s, p) if tie else best_s)
+    return s, (r if better else best_r)
 
 
 @njit(inline="always")
-def _dot6(samples, x, c0, c1, c2, c3, c4, c5):  # pragma: no cover - compiled
-    """Σ c_k·samples[k, x] over the six sample rows, in float64, in the order k = 0 … 5 (the
-    order of :func:`_dot3` for the first three: rows of zeros beyond them add exactly 0)."""
-    return (
-        _dot3(samples, x, c0, c1, c2)
-        + c3 * np.float64(samples[3, x])
-        + c4 * np.float64(samples[4, x])
-        + c5 * np.float64(samples[5, x])
-    )
+def _samples(samples, x):  # pragma: no cover - compiled
+    """Pixel ``x``'s six samples (zero beyond ``steps``) in float64, and their Σs²."""
+    s0 = np.float64(samples[0, x])
+    s1 = np.float64(samples[1, x])
+    s2 = np.float64(samples[2, x])
+    s3 = np.float64(samples[3, x])
+    s4 = np.float64(samples[4, x])
+    s5 = np.float64(samples[5, x])
+    return s0, s1, s2, s3, s4, s5, s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3 + s4 * s4 + s5 * s5
 
 
 @njit(inline="always")
-def _fit_region(base, fit, num, nb, lo, hi, best_s, best_r, x):  # pragma: no cover
-    """One region's least-squares position ``fit`` clamped to ``[lo, hi]`` and its residual
-    ``base − 2p·num + p²·nb`` for pixel ``x`` (``base = Σs² − 2·Σa·s + Σa²``, ``fit =
-    num/nb``: both shared by the regions of a line), kept in ``best_s``/``best_r`` where it
-    fits better (or ties: the boundary)."""
+def _best_step(s0, s1, s2, s3, s4, s5, sq, model, span, state):  # pragma: no cover
+    """:func:`_best_region`'s step through one line: ``state`` is (position and residual
+    of the best region so far, the second least residual, whether a region lies near)."""
+    best_s, best_r, second, near = state
+    nb, lo, mid, hi = model[12], model[15], model[16], model[17]
+    base, num, fit = _line_fit(s0, s1, s2, s3, s4, s5, sq, model)
     p = min(max(fit, lo), hi)
-    r = base - 2.0 * p * num + p * p * nb
-    r = max(r, 0.0)  # an exact fit can round below zero
-    # Selects and unconditional stores, not branches: the loop vectorises.
-    q, r0 = best_s[x], best_r[x]
-    better = r < r0 - TIE
-    tie = r <= r0 + TIE
-    best_s[x] = p if better else (_tie_position(q, p) if tie else q)
-    best_r[x] = r if better else r0
+    r = _residual(base, num, nb, p)
+    if span == 2:
+        near |= (fit - mid) * (fit - mid) * nb <= 4.0 * NEAR
+    better = r < best_r
+    second = min(second, max(best_r, r))
+    return (p if better else best_s), (r if better else best_r), second, near
+
+
+@njit(inline="always")
+def _best_region(samples, x, models, span):  # pragma: no cover - compiled
+    """Pixel ``x``'s best region by residual alone, the six lines of ``models``
+    (:func:`_line_models`) in one pass with everything in registers: its position, its
+    residual, and whether another region's residual lies within :data:`NEAR` of it (then
+    the tie rule may give another answer: :func:`_exact_fit` decides).
+
+    Where no two regions lie that close the tie rule's every decision is a strict "better"
+    or "worse", so it ends at the region of least residual: the same position and residual,
+    bit for bit. A line's two regions (even N) share its fit, and the better of them is the
+    fit clamped to the whole line (the same position either region takes); the other is
+    near only where the fit lies within ``√(NEAR/Σb²)`` of their boundary, tested with twice
+    that margin."""
+    s0, s1, s2, s3, s4, s5, sq = _samples(samples, x)
+    state = (0.0, np.inf, np.inf, False)
+    # Six steps written out (a loop over the tuple stays a loop, and the pixels' does not
+    # vectorise).
+    state = _best_step(s0, s1, s2, s3, s4, s5, sq, models[0], span, state)
+    state = _best_step(s0, s1, s2, s3, s4, s5, sq, models[1], span, state)
+    state = _best_step(s0, s1, s2, s3, s4, s5, sq, models[2], span, state)
+    state = _best_step(s0, s1, s2, s3, s4, s5, sq, models[3], span, state)
+    state = _best_step(s0, s1, s2, s3, s4, s5, sq, models[4], span, state)
+    best_s, best_r, second, near = _best_step(s0, s1, s2, s3, s4, s5, sq, models[5], span, state)
+    # Written as "not far" so that a NaN residual (from NaN samples) is decided exactly too.
+    return best_s, best_r, near | (not (second - best_r > NEAR))
+
+
+@njit(error_model="numpy")
+def _exact_step(s0, s1, s2, s3, s4, s5, sq, model, span, best_s, best_r):  # pragma: no cover
+    """:func:`_exact_fit`'s step through one line's regions."""
+    nb, lo, mid, hi = model[12], model[15], model[16], model[17]
+    base, num, fit = _line_fit(s0, s1, s2, s3, s4, s5, sq, model)
+    p = min(max(fit, lo), mid)
+    best_s, best_r = _tie_rule(p, _residual(base, num, nb, p), best_s, best_r)
+    if span == 2:
+        p = min(max(fit, mid), hi)
+        best_s, best_r = _tie_rule(p, _residual(base, num, nb, p), best_s, best_r)
+    return best_s, best_r
+
+
+@njit(error_model="numpy")
+def _exact_fit(samples, x, models, span):  # pragma: no cover - compiled
+    """Pixel ``x``'s position and residual by the NumPy path's rule (:func:`_tie_rule`),
+    region by region in order; its arithmetic is :func:`_best_region`'s."""
+    s0, s1, s2, s3, s4, s5, sq = _samples(samples, x)
+    s, r = _exact_step(s0, s1, s2, s3, s4, s5, sq, models[0], span, 0.0, np.inf)
+    s, r = _exact_step(s0, s1, s2, s3, s4, s5, sq, models[1], span, s, r)
+    s, r = _exact_step(s0, s1, s2, s3, s4, s5, sq, models[2], span, s, r)
+    s, r = _exact_step(s0, s1, s2, s3, s4, s5, sq, models[3], span, s, r)
+    s, r = _exact_step(s0, s1, s2, s3, s4, s5, sq, models[4], span, s, r)
+    return _exact_step(s0, s1, s2, s3, s4, s5, sq, models[5], span, s, r)
+
+
+@njit(error_model="numpy")  # its own function: inlined, it took twice as long to compile
+def _fit_row(samples, inv_c, models, span, best_s, best_r):  # pragma: no cover - compiled
+    """Every pixel's region fit along a row: :func:`_best_region` in one vectorised pass,
+    then :func:`_exact_fit` of the pixels it marks near a tie: exact 8-bit ties (about 1 %
+    of a surface's pixels), and the unlit pixels (no contrast: ``inv_c`` 0), whose samples
+    are all zero and tie by the patterns' symmetry — their fit is the same for all, found
+    once."""
+    W = best_s.shape[0]
+    near = np.empty(W, np.bool_)
+    for x in range(W):
+        best_s[x], best_r[x], near[x] = _best_region(samples, x, models, span)
+    unlit_s, unlit_r = _exact_fit(np.zeros((6, 1), np.float32), 0, models, span)
+    for x in range(W):
+        if near[x]:
+            if inv_c[x] == 0:
+                best_s[x], best_r[x] = unlit_s, unlit_r
+            else:
+                best_s[x], best_r[x] = _exact_fit(samples, x, models, span)
+
+
+@njit(inline="always")
+def _finish(
+    stack, scale, y, x, xp, consistent, misfit, saturated, var_sum, inv_c, steps, pitch,
+    size, sigma_scale, floor, max_misfit, max_sigma, a32, b32, min_contrast, x_out,
+    sigma_out, flags,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Pixel ``x`` of row ``y``: its σ from the noise of its samples and its flag, stored
+    with its coordinate ``xp``."""
+    white = np.float32(stack[0, y, x]) * scale
+    black = np.float32(stack[1, y, x]) * scale
+    ic = inv_c[x]
+    black_var = a32 + b32 * max(black, np.float32(0.0))
+    var_y = var_sum[x] * ic * ic + black_var * (steps * ic * ic)
+    sigma = np.sqrt(pitch * pitch * var_y / sigma_scale + floor * floor)
+    allowed = max_misfit + 3.0 * np.sqrt(var_y / steps)
+    valid = (
+        (white - black >= min_contrast)
+        & (white < np.float32(0.999))
+        & ~saturated[x]
+        & consistent
+        & (misfit <= allowed)
+        & (-0.5 < xp)
+        & (xp < size - 0.5)
+        & (sigma <= max_sigma)
+    )
+    flags[y, x] = VALID if valid else np.uint8(0)
+    x_out[y, x] = xp
+    sigma_out[y, x] = sigma
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -88,9 +241,8 @@ def ratio_axis(
     sigma_out = np.empty((H, W), np.float32)
     flags = np.zeros((H, W), np.uint8)
     n_reg = 2 * steps
-    norm, sum_aa, sum_ab = sums[0], sums[1], sums[2]
     tri0 = first + 2 * bits
-    # The models padded to six patterns with zeros (the region loop is written for six).
+    # The models padded to six patterns with zeros (the region fit is written for six).
     a6 = np.zeros((n_reg, 6))
     b6 = np.zeros((n_reg, 6))
     a6[:, :steps] = a
@@ -104,9 +256,8 @@ def ratio_axis(
         var_sum = np.zeros(W, np.float32)
         saturated = np.zeros(W, np.bool_)
         best_s = np.zeros(W, np.float64)
-        best_r = np.full(W, np.inf)
-        sq = np.empty(W, np.float64)
-        # Frames (and regions) outer, pixels inner: the inner loops vectorise.
+        best_r = np.zeros(W, np.float64)
+        # Frames outer, pixels inner: the inner loops vectorise.
         gray_bits_row(stack, scale, first, bits, y, code)
         for x in range(W):
             contrast = np.float32(stack[0, y, x]) * scale - np.float32(stack[1, y, x]) * scale
@@ -120,49 +271,33 @@ def ratio_axis(
                 var_sum[x] += a32 + b32 * max(t, np.float32(0.0))
                 samples[k, x] = (t - black) * inv_c[x]
         if steps > 2:
-            # Each region's least-squares position and residual from two dot products per
-            # pixel (Σ(s − a − b·p)² = Σ(s − a)² − 2p·Σb(s − a) + p²·Σb²), one pass over the
-            # row per line of the patterns (two regions share one for even N) with six
-            # samples (zeros beyond ``steps``, which add exactly nothing): the products stay
-            # in registers, and the loop vectorises.
+            models = (
+                _line_models(a6, b6, sums, n_reg, span, 0),
+                _line_models(a6, b6, sums, n_reg, span, 1),
+                _line_models(a6, b6, sums, n_reg, span, 2),
+                _line_models(a6, b6, sums, n_reg, span, 3),
+                _line_models(a6, b6, sums, n_reg, span, 4),
+                _line_models(a6, b6, sums, n_reg, span, 5),
+            )
+            _fit_row(samples, inv_c, models, span, best_s, best_r)
+        # The validity test in selects and non-short-circuit `&`, the Gray values as int32
+        # (AVX2 converts no int64 to float): the pixel loops vectorise (5 → 1 ms a row).
+        if steps == 2:
             for x in range(W):
-                s0, s1, s2 = samples[0, x], samples[1, x], samples[2, x]
-                sq[x] = _dot6(samples, x, s0, s1, s2, samples[3, x], samples[4, x], samples[5, x])
-            for line in range(n_reg // span):
-                rho = line * span
-                a0, a1, a2, a3, a4, a5 = a6[rho]
-                b0, b1, b2, b3, b4, b5 = b6[rho]
-                nb, aa, ab = norm[rho], sum_aa[rho], sum_ab[rho]
-                lo, mid, hi = rho / n_reg, (rho + 1) / n_reg, (rho + span) / n_reg
-                # Regions in order (ties resolve as in the NumPy path); a line's second
-                # region (even N) from the same products. Two loops, not a branch in one:
-                # each vectorises. Odd N is N = 3 (three samples), even N is 4 or 6 (six,
-                # the last two zero for N = 4).
-                if span == 1:
-                    for x in range(W):
-                        base = sq[x] - 2.0 * _dot3(samples, x, a0, a1, a2) + aa
-                        num = _dot3(samples, x, b0, b1, b2) - ab
-                        _fit_region(base, num / nb, num, nb, lo, hi, best_s, best_r, x)
-                else:
-                    for x in range(W):
-                        base = sq[x] - 2.0 * _dot6(samples, x, a0, a1, a2, a3, a4, a5) + aa
-                        num = _dot6(samples, x, b0, b1, b2, b3, b4, b5) - ab
-                        fit = num / nb
-                        _fit_region(base, fit, num, nb, lo, mid, best_s, best_r, x)
-                        _fit_region(base, fit, num, nb, mid, hi, best_s, best_r, x)
-        for x in range(W):
-            white = np.float32(stack[0, y, x]) * scale
-            black = np.float32(stack[1, y, x]) * scale
-            lit = white - black >= min_contrast
-            half = gray_decode(code[x], bits)
-            if steps == 2:
+                half = np.int32(gray_decode(code[x], bits))
                 # Regions from the Gray code's half periods: continuous, no unwrap jumps.
                 ratio = min(max(0.5 * (samples[0, x] - samples[1, x] + 1.0), 0.0), 1.0)
                 frac = 0.5 * ratio if (half & 1) == 0 else 1.0 - 0.5 * ratio
                 misfit = abs(samples[0, x] + samples[1, x] - 1.0) / 2
                 xp = ((half >> 1) + frac) * pitch - 0.5
-                consistent = True
-            else:
+                _finish(
+                    stack, scale, y, x, xp, True, misfit, saturated, var_sum, inv_c, steps,
+                    pitch, size, sigma_scale, floor, max_misfit, max_sigma, a32, b32,
+                    min_contrast, x_out, sigma_out, flags,
+                )  # fmt: skip
+        else:
+            for x in range(W):
+                half = np.int32(gray_decode(code[x], bits))
                 frac = best_s[x] - np.floor(best_s[x])
                 misfit = np.sqrt(best_r[x] / steps)
                 # Temporal unwrapping with the complementary half-period rule.
@@ -171,24 +306,11 @@ def ratio_axis(
                 kk = k2 if frac < 0.25 else (k2 - 1 if frac >= 0.75 else k1)
                 pos = (kk + frac) * pitch
                 consistent = abs(pos - (half + 0.5) * pitch / 2) <= max_offset * pitch
-                xp = pos - 0.5
-            ic = inv_c[x]
-            black_var = a32 + b32 * max(black, np.float32(0.0))
-            var_y = var_sum[x] * ic * ic + black_var * (steps * ic * ic)
-            sigma = np.sqrt(pitch * pitch * var_y / sigma_scale + floor * floor)
-            allowed = max_misfit + 3.0 * np.sqrt(var_y / steps)
-            if (
-                lit
-                and white < np.float32(0.999)
-                and not saturated[x]
-                and consistent
-                and misfit <= allowed
-                and -0.5 < xp < size - 0.5
-                and sigma <= max_sigma
-            ):
-                flags[y, x] = VALID
-            x_out[y, x] = xp
-            sigma_out[y, x] = sigma
+                _finish(
+                    stack, scale, y, x, pos - 0.5, consistent, misfit, saturated, var_sum,
+                    inv_c, steps, pitch, size, sigma_scale, floor, max_misfit, max_sigma, a32,
+                    b32, min_contrast, x_out, sigma_out, flags,
+                )  # fmt: skip
     return x_out, sigma_out, flags
 
 
