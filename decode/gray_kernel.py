@@ -97,28 +97,37 @@ def _axis_row(
         if i == base_plane:
             for x in range(W):
                 base_diff[x] = np.float32(p[x]) * scale - np.float32(q[x]) * scale
-    for x in range(W):
-        c = contrast[x]
-        cx = code[x]
-        pb = partial_bit[x]
-        partial = _popcount(pb)
-        flag = np.uint8(0)
-        if base >= 0:
+    # Selects and non-short-circuit tests (branches kept this loop scalar: 13.8 → 9.1 ms for
+    # both axes at 1.3 MP on 2 threads); the base plane's loop apart.
+    if base >= 0:
+        for x in range(W):
+            cx = code[x]
+            pb = partial_bit[x]
             cx ^= ((cx >> base) & 1) * others
-            inv = np.float32(1.0) / c if lit[x] else np.float32(0.0)
-            if abs(base_diff[x]) * inv < base_margin:
-                flag |= ON_EDGE
-            if (pb >> base) & 1:
-                pb = 1 << base
-                partial = 1
-        v = gray_decode(cx, bits)
-        to_next = ((v + 1) ^ ((v + 1) >> 1)) ^ cx
-        to_prev = ((v - 1) ^ ((v - 1) >> 1)) ^ cx if v > 0 else 0
-        edge_ok = partial == 0 or (partial == 1 and (pb == to_next or pb == to_prev))
-        if lit[x] and (edge_ok or not robust) and v < size:
-            flag |= VALID
-        value[x] = v
-        flags[x] = flag
+            inv = np.float32(1.0) / contrast[x] if lit[x] else np.float32(0.0)
+            on_edge = abs(base_diff[x]) * inv < base_margin
+            # A partial base bit is the edge the XOR code's bridging handles: only it counts.
+            pb = (1 << base) if (pb >> base) & 1 else pb
+            _finish_code(cx, pb, bits, size, robust, lit[x], on_edge, value, flags, x)
+    else:
+        for x in range(W):
+            cx, pb = code[x], partial_bit[x]
+            _finish_code(cx, pb, bits, size, robust, lit[x], False, value, flags, x)
+
+
+@njit(inline="always")
+def _finish_code(cx, pb, bits, size, robust, lit, on_edge, value, flags, x):  # pragma: no cover
+    """Pixel ``x``'s value from its Gray code ``cx`` and its flags: VALID where it is lit, its
+    value lies below ``size`` and (``robust``) at most one bit is partial (``pb``: a bit per
+    plane), the one Gray code flips towards a neighbouring value; ON_EDGE from ``on_edge``."""
+    partial = _popcount(pb)
+    v = gray_decode(cx, bits)
+    to_next = ((v + 1) ^ ((v + 1) >> 1)) ^ cx
+    to_prev = ((v - 1) ^ ((v - 1) >> 1)) ^ cx if v > 0 else 0
+    edge_ok = (partial == 0) | ((partial == 1) & ((pb == to_next) | (pb == to_prev)))
+    valid = lit & (edge_ok | (not robust)) & (v < size)
+    value[x] = v
+    flags[x] = (VALID if valid else np.uint8(0)) | (ON_EDGE if on_edge else np.uint8(0))
 
 
 @njit(inline="always")
