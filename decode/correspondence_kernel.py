@@ -19,19 +19,21 @@ def finish(mask, u, v, sigma_u, sigma_v, sigma_ref):  # pragma: no cover - compi
     conf = np.empty((H, W), np.float32)
     nan = np.float32(np.nan)
     ref = np.float32(sigma_ref)
+    zero = np.float32(0.0)
     for y in prange(H):
         for x in range(W):
-            if not mask[y, x]:
-                u[y, x] = nan
-                v[y, x] = nan
-                sigma_u[y, x] = nan
-                sigma_v[y, x] = nan
-                conf[y, x] = 0.0
-                continue
+            # Selects and unconditional stores, not a branch on the mask: the loop
+            # vectorises (1.3 MP, 2 threads: 7.2 → 1.8 ms with a speckled mask).
+            m = mask[y, x]
             su = sigma_u[y, x]
             sv = sigma_v[y, x]
             s = su if np.isnan(sv) else (sv if np.isnan(su) else max(su, sv))
-            conf[y, x] = 0.0 if np.isnan(s) else ref / (ref + s)
+            c = zero if np.isnan(s) else ref / (ref + s)
+            u[y, x] = u[y, x] if m else nan
+            v[y, x] = v[y, x] if m else nan
+            sigma_u[y, x] = su if m else nan
+            sigma_v[y, x] = sv if m else nan
+            conf[y, x] = c if m else zero
     return conf
 
 
