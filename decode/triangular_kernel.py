@@ -281,7 +281,8 @@ def ratio_axis(
             )
             _fit_row(samples, inv_c, models, span, best_s, best_r)
         # The validity test in selects and non-short-circuit `&`, the Gray values as int32
-        # (AVX2 converts no int64 to float): the pixel loops vectorise (5 → 1 ms a row).
+        # (AVX2 converts no int64 to float): the pixel loops vectorise (the tail of an axis at
+        # 1.3 MP on 2 threads: about 12 → 4 ms).
         if steps == 2:
             for x in range(W):
                 half = np.int32(gray_decode(code[x], bits))
