@@ -9,20 +9,21 @@ import cv2
 import numpy as np
 
 from ..errors import SlscanError
+from ..whole_file import whole_file
 
 _INVALID = (40, 40, 40)  # BGR grey for invalid pixels
 
 
 def write_png(path: str | Path, image: np.ndarray) -> None:
-    """Write a BGR (or grey) image as PNG to a temporary file, then rename: an interrupted
-    run leaves the previous picture, never half of one."""
+    """Write a BGR (or grey) image as PNG, whole or not at all
+    (:func:`~slscan.whole_file.whole_file`): an interrupted run leaves the previous picture,
+    never half of one."""
     path = Path(path)
     ok, buf = cv2.imencode(".png", image)
     if not ok:
         raise SlscanError(f"{path}: the picture could not be encoded as PNG")
-    tmp = path.with_name(f".{path.name}.part")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(path)
+    with whole_file(path) as tmp:
+        tmp.write_bytes(buf.tobytes())
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:

@@ -4,8 +4,9 @@ about itself."""
 from __future__ import annotations
 
 import html
-import os
 from pathlib import Path
+
+from ..whole_file import whole_file
 
 
 def _row(name: str, value: str, target: str = "", ok: bool | None = None) -> str:
@@ -17,8 +18,8 @@ def _row(name: str, value: str, target: str = "", ok: bool | None = None) -> str
 
 
 def write_report(path: str | Path, summary: dict) -> None:
-    """Write the report (to a temporary file, then renamed); pictures are linked by their
-    paths relative to the report."""
+    """Write the report, whole or not at all (:func:`~slscan.whole_file.whole_file`);
+    pictures are linked by their paths relative to the report."""
     path = Path(path)
     a = summary["accuracy_mm"]
     t = summary["targets"]
@@ -101,6 +102,5 @@ simulator's exact mesh.</p>
 {figures}
 </body></html>
 """
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(page, encoding="utf-8")
-    os.replace(tmp, path)
+    with whole_file(path) as tmp:
+        tmp.write_text(page, encoding="utf-8")

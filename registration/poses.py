@@ -15,6 +15,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..whole_file import whole_file
 from .pointcloud import PointCloud, RegistrationError
 from .transforms import rotation_angle
 
@@ -22,9 +23,8 @@ POSES_FORMAT = "slscan-poses-1"
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text)
-    tmp.replace(path)
+    with whole_file(path) as tmp:
+        tmp.write_text(text)
 
 
 def save_poses(
