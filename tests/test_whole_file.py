@@ -46,8 +46,8 @@ def test_interrupted_writers_keep_the_previous_file(tmp_path, monkeypatch):
     np.testing.assert_array_equal(load_poses(poses)["b.ply"], first["b.ply"])
 
 
-def test_a_full_disk_names_the_file_asked_for(tmp_path):
-    missing = tmp_path / "no-such-folder" / "poses.json"
+def test_a_failed_write_names_the_file_asked_for(tmp_path):
+    missing = tmp_path / "no-such-folder" / "poses.json"  # (as a full disk would fail it)
     with pytest.raises(OSError) as err:
         save_poses(missing, {"a.ply": np.eye(4)}, "a.ply")
     assert err.value.filename == str(missing)
