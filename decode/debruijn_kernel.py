@@ -51,18 +51,20 @@ def align_rows(vecs, counts, expected, taken, threshold, bonus, passes):  # prag
         members[fill[symbol[j]]] = j
         fill[symbol[j]] += 1
     out = taken.copy()
+    by_axis = np.ascontiguousarray(distinct[:K].T)  # 3×K: the similarities vectorise
     for r in prange(R):
         S = np.empty((m + 1, N + 1), np.float32)
         chained = np.zeros((m + 1, N + 1), np.bool_)
         M = np.empty(N + 1, np.float32)
         used = np.zeros(N, np.bool_)
         dsim = np.empty(K, np.float32)
+        heads = np.empty((2, K), np.int64)
         cand = np.empty((2, N), np.int64)
         value = np.empty(N, np.float32)
         for _ in range(passes):
             _align_row(
-                vecs, counts, distinct[:K], symbol, first, members, out, threshold, bonus,
-                r, S, chained, M, used, dsim, cand, value,
+                vecs, counts, by_axis, symbol, first, members, out, threshold, bonus,
+                r, S, chained, M, used, dsim, heads, cand, value,
             )  # fmt: skip
     return out
 
@@ -84,18 +86,24 @@ def _align_row(
     M,
     used,
     dsim,
+    heads,
     cand,
     value,
 ):  # pragma: no cover - compiled
     """One pass of the alignment of row ``r``, in place in ``out`` (on entry: the edges
-    already taken, ``>= 0``); the rest are the row's work buffers.
+    already taken, ``>= 0``); ``distinct`` holds the distinct symbols' vectors as columns
+    (3×K); the rest are the row's work buffers.
 
     The NumPy recurrences, kept sparse: ``M`` (best score with edge i matched to j) is
     −inf except at the few projected edges an observed edge resembles, so only those are
     updated, and ``S[i + 1]`` is ``max(S[i], running max of M)`` (``S[i]`` never decreases
-    along j). The same values, the same ties."""
+    along j). The same values, the same ties. ``chained`` is not cleared between passes:
+    the backtrack reads it only at the cells it takes as matches, and each of those is a
+    candidate of the same pass (it exceeds both its left and upper neighbour, so the running
+    maximum rose at its column), written there."""
     m = vecs.shape[1]
     N = symbol.shape[0]
+    K = distinct.shape[1]
     ninf = np.float32(-np.inf)
     used[:] = False
     for i in range(m):
@@ -103,57 +111,75 @@ def _align_row(
             used[out[r, i]] = True
     S[0, :] = 0.0
     M[:] = ninf
-    chained[:, :] = False
     n_prev = 0
     prev = 0
-    for i in range(m):
+    # Edge slots past the row's last never match: their rows of S would repeat row n, and
+    # the backtrack from (m, N) would climb through them to (n, N)'s first step — start there.
+    n = min(counts[r], m)
+    for i in range(n):
         cur = 1 - prev
         n_cur = 0
-        if out[r, i] < 0 and i < counts[r]:
+        if out[r, i] < 0:
+            v0, v1, v2 = vecs[r, i, 0], vecs[r, i, 1], vecs[r, i, 2]
+            for d in range(K):
+                dot = v0 * distinct[0, d] + v1 * distinct[1, d] + v2 * distinct[2, d]
+                dsim[d] = dot - threshold
             alike = 0
             like = -1
-            for d in range(distinct.shape[0]):
-                dsim[d] = (
-                    vecs[r, i, 0] * distinct[d, 0]
-                    + vecs[r, i, 1] * distinct[d, 1]
-                    + vecs[r, i, 2] * distinct[d, 2]
-                ) - threshold
-                if dsim[d] > 0:
-                    alike += 1
-                    like = d
-            # One symbol alike (the usual case): its edges only; several: every edge.
-            lo, hi = (first[like], first[like + 1]) if alike == 1 else (0, N if alike else 0)
-            for k in range(lo, hi):
-                j = members[k] if alike == 1 else k
-                s = dsim[symbol[j]]
-                if s > 0 and not used[j]:
-                    chain = M[j] + bonus
-                    fresh = S[i, j]
-                    cand[cur, n_cur] = j
-                    value[n_cur] = s + max(chain, fresh)
-                    chained[i + 1, j + 1] = chain > fresh
-                    n_cur += 1
+            for d in range(K):
+                positive = dsim[d] > 0
+                alike += positive
+                like = max(like, d if positive else -1)
+            if alike == 1:  # the usual case: that symbol's edges, in order
+                for k in range(first[like], first[like + 1]):
+                    n_cur = _candidate(
+                        members[k], dsim[like], i, cur, n_cur, M, S, used, bonus, cand, value,
+                        chained,
+                    )  # fmt: skip
+            elif alike > 1:  # the alike symbols' edges merged in order (K-way, K small)
+                n_heads = 0
+                for d in range(K):
+                    if dsim[d] > 0:
+                        heads[0, n_heads] = first[d]
+                        heads[1, n_heads] = first[d + 1]
+                        n_heads += 1
+                while True:
+                    pick = -1
+                    j_min = N
+                    for h in range(n_heads):
+                        if heads[0, h] < heads[1, h] and members[heads[0, h]] < j_min:
+                            j_min = members[heads[0, h]]
+                            pick = h
+                    if pick < 0:
+                        break
+                    heads[0, pick] += 1
+                    n_cur = _candidate(
+                        j_min, dsim[symbol[j_min]], i, cur, n_cur, M, S, used, bonus, cand, value,
+                        chained,
+                    )  # fmt: skip
         for t in range(n_prev):
             M[cand[prev, t] + 1] = ninf
         for t in range(n_cur):
             M[cand[cur, t] + 1] = value[t]
-        # Between candidates the running maximum is constant: plain copies and maxima.
+        # Between candidates the running maximum is constant: plain copies and maxima
+        # (unsigned indices: no wraparound test, so that both loops vectorise).
         start = 0
         best = ninf
         for t in range(n_cur + 1):
             stop = cand[cur, t] + 1 if t < n_cur else N + 1
             if best == ninf:
-                S[i + 1, start:stop] = S[i, start:stop]
+                for j in range(np.uint64(start), np.uint64(stop)):
+                    S[i + 1, j] = S[i, j]
             else:
-                for j in range(start, stop):
+                for j in range(np.uint64(start), np.uint64(stop)):
                     S[i + 1, j] = max(S[i, j], best)
             if t < n_cur:
                 best = max(best, value[t])
             start = stop
         prev, n_prev = cur, n_cur
-    i, j = m, N
+    i, j = n, N
     in_chain = False
-    for _ in range(m + N):
+    for _ in range(n + N):
         if not (i > 0 and j > 0):
             break
         s = S[i, j]
@@ -167,6 +193,21 @@ def _align_row(
             j -= 1
         if go_up or take:
             i -= 1
+
+
+@njit(inline="always")
+def _candidate(j, s, i, cur, n_cur, M, S, used, bonus, cand, value, chained):  # pragma: no cover
+    """Observed edge ``i`` as a match of projected edge ``j`` (similarity ``s`` above the
+    threshold), unless ``j`` is taken: its score, fresh or continuing a match of edge
+    ``i − 1`` to ``j − 1``, appended to the candidates. Returns their new count."""
+    if used[j]:
+        return n_cur
+    chain = M[j] + bonus
+    fresh = S[i, j]
+    cand[cur, n_cur] = j
+    value[n_cur] = s + max(chain, fresh)
+    chained[i + 1, j + 1] = chain > fresh
+    return n_cur + 1
 
 
 @njit(cache=True)

@@ -93,6 +93,44 @@ def test_compiled_alignment_equals_the_numpy_version(nir, monkeypatch):
     assert np.array_equal(compiled.sigma_u, plain.sigma_u, equal_nan=True)
 
 
+def test_compiled_alignment_on_ambiguous_edges():
+    """The compiled alignment equals the NumPy one edge for edge where observed edges look
+    like two symbols at once (the kernel merges those symbols' projected edges rather than
+    scanning all of them), with rows of different lengths, edges already taken and both
+    passes."""
+    import slscan.decode.debruijn as debruijn
+
+    if debruijn._align_rows is None:
+        pytest.skip("Numba is not installed")
+    codec = DeBruijn(640, 100)
+    expected = codec.edge_vectors().astype(np.float32)
+    expected /= np.linalg.norm(expected, axis=1, keepdims=True)
+    rng = np.random.default_rng(3)
+    R, m = 96, 60
+    # Runs of the true sequence from random offsets, some edges blended with the next one.
+    start = rng.integers(0, len(expected) - m, R)
+    truth = start[:, None] + np.arange(m)
+    blend = rng.uniform(0, 1, (R, m, 1)) < 0.3
+    vecs = np.where(blend, expected[truth] + expected[truth + 1], expected[truth])
+    vecs += rng.normal(0, 0.05, vecs.shape)
+    vecs = (vecs / np.linalg.norm(vecs, axis=2, keepdims=True)).astype(np.float32)
+    counts = rng.integers(m // 2, m + 1, R)
+    distinct = np.unique(np.round(expected, 6), axis=0)
+    cos = distinct @ distinct.T
+    np.fill_diagonal(cos, -1.0)
+    threshold = np.float32(0.5 * (1.0 + cos.max()))
+    alike = ((vecs @ distinct.T.astype(np.float32)) > threshold).sum(axis=2)
+    assert (alike >= 2).mean() > 0.02  # the case this test is for occurs
+    taken = np.full((R, m), -1, np.int64)
+    taken[::7, 5] = truth[::7, 5]  # matched before: kept, their projected edges used
+    compiled = debruijn._align_rows(vecs, counts, expected, taken, threshold, np.float32(0.5), 2)
+    plain = taken
+    for _ in range(2):
+        plain = codec._align(vecs, counts, expected, plain, threshold, np.float32(0.5))
+    assert np.array_equal(compiled, plain)
+    assert (compiled >= 0).sum() > 0.5 * counts.sum()
+
+
 def test_nir_parameter_set_on_a_plane():
     rig = roi_rig(320, 200)
     vr = VirtualRig(plane_scene(), rig, COLOR)
