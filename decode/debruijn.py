@@ -254,17 +254,25 @@ class DeBruijn:
         full = np.float32(full_scale(img.dtype))  # refuses an unsupported type first
         if img.dtype not in (np.uint8, np.uint16, np.float32):
             img = img.astype(np.float32)  # another float type: full scale 1 as well
-        rgb, low, high, white, xs, vecs, den, counts, samples = _row_edges(
+        # 8-bit frames: the noise samples counted by camera level (see the kernel).
+        levels = 256 if img.dtype == np.uint8 else 0
+        rgb, low, high, white, xs, vecs, den, counts, samples, level_counts = _row_edges(
             np.ascontiguousarray(img),
             full,
             int(self.window),
             np.float32(self.min_edge),
             self.channels,
+            levels,
         )
-        if samples.size < MIN_NOISE_SAMPLES:  # a dim capture: NumPy, as pixel_noise does
+        lit = int(level_counts.sum()) if levels else samples.size
+        if lit < MIN_NOISE_SAMPLES:  # a dim capture: NumPy, as pixel_noise does
             d = np.abs(rgb[:, 1:] - rgb[:, :-1])
             samples = _dim_samples(d, (high - low)[:, 1:].max(axis=2))
-        noise = _noise_from_samples(samples, _level(img.dtype), in_place=True)
+            noise = _noise_from_samples(samples, _level(img.dtype), in_place=True)
+        elif levels:
+            noise = _noise_from_level_counts(level_counts.sum(axis=0), _level(img.dtype))
+        else:
+            noise = _noise_from_samples(samples, _level(img.dtype), in_place=True)
         filled = np.arange(xs.shape[1])[None, :] < counts[:, None]
         curvature = np.maximum(-den, np.float32(1e-3))
         edge_sigma = np.where(
@@ -591,16 +599,36 @@ def _noise_from_samples(samples: np.ndarray, lsb: float, in_place: bool = False)
         # histogram of the levels (compiled: 3.7 M samples, −35 %) or a partial sort.
         compiled = use_compiled(_median_level) and samples.dtype == np.float32
         level_counts = _median_level if compiled else _median_level_numpy
-        level, below, inside = level_counts(samples, float(lsb), half)
-        lower = (level - 0.5) * lsb if level > 0 else 0.0
-        inside -= below
-        width = lsb if level > 0 else 0.5 * lsb
-        median = lower + width * (samples.size / 2 - below) / max(inside, 1)
+        level, below, below_upper = level_counts(samples, float(lsb), half)
+        median = _grouped_median(level, below, below_upper, samples.size, lsb)
     else:
         middle = [half - 1, half] if samples.size % 2 == 0 else [half]
         samples.partition(middle)
         median = samples[middle[0] : half + 1].mean()  # as np.median: the float32 mean
     return np.float32(median / (0.6745 * np.sqrt(2.0)))
+
+
+def _noise_from_level_counts(level_counts: np.ndarray, lsb: float) -> np.float32:
+    """:func:`_noise_from_samples` of quantised samples given as how many lie at each
+    camera level (``level_counts[k]``: samples of level ``k``, one level = ``lsb``): the
+    same median and σ, from the counts alone."""
+    total = np.cumsum(level_counts, dtype=np.int64)
+    size = int(total[-1])
+    if not size:
+        return np.float32(0.0)
+    level = int(np.searchsorted(total, size // 2, side="right"))  # first level past the middle
+    below = int(total[level - 1]) if level > 0 else 0
+    median = _grouped_median(level, below, int(total[level]), size, lsb)
+    return np.float32(median / (0.6745 * np.sqrt(2.0)))
+
+
+def _grouped_median(level: int, below: int, below_upper: int, size: int, lsb: float) -> float:
+    """The median of ``size`` quantised samples as grouped data: ``level`` holds the middle
+    one, ``below`` samples lie under its lower bound and ``below_upper`` under its upper
+    one; each level stands for the half-level either side of it (level 0 for [0, ½))."""
+    lower = (level - 0.5) * lsb if level > 0 else 0.0
+    width = lsb if level > 0 else 0.5 * lsb
+    return lower + width * (size / 2 - below) / max(below_upper - below, 1)
 
 
 def _median_level_numpy(samples: np.ndarray, lsb: float, rank: int) -> tuple[int, int, int]:

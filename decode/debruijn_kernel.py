@@ -254,17 +254,22 @@ def _reflect(i, n):  # pragma: no cover - compiled
 
 
 @njit(parallel=True, cache=True)
-def row_edges(img, full, window, min_edge, channels):  # pragma: no cover - compiled
+def row_edges(img, full, window, min_edge, channels, levels):  # pragma: no cover - compiled
     """The per-row part of ``DeBruijn.decode`` up to the alignment, with its float32
     arithmetic: ``img`` (H×W×3 uint8/uint16/float32) over ``full`` (full scale) as ``rgb``;
     each channel's minimum and maximum over ``window`` px along the row (SciPy's
     ``minimum_filter1d``/``maximum_filter1d``, reflected at the ends); the colour edges of
     ``DeBruijn._edges`` and the samples of :func:`~slscan.decode.debruijn.pixel_noise`.
 
-    Returns ``(rgb, low, high, white, xs, vecs, den, counts, noise_samples)``: ``xs``,
-    ``vecs``, ``den`` (the parabola's second difference) per edge slot (H×m, NaN / 0 /
-    0 where a row has fewer edges), ``counts`` per row, and the noise samples (the absolute
-    neighbour differences of every channel where the pattern is lit), flat."""
+    Returns ``(rgb, low, high, white, xs, vecs, den, counts, noise_samples, level_counts)``:
+    ``xs``, ``vecs``, ``den`` (the parabola's second difference) per edge slot (H×m, NaN /
+    0 / 0 where a row has fewer edges), ``counts`` per row, and the noise samples (the
+    absolute neighbour differences of every channel where the pattern is lit), flat — or,
+    with ``levels`` > 0 (8-bit frames: 256), instead of them (empty) how many of them each
+    row has at each camera level (H×levels int32), counted from the frame's integers: the
+    level of a sample, ``round(s / lsb)``, is the difference of its two integers (float32
+    rounding moves ``s`` by far less than half a level), so the samples' median follows
+    from these counts exactly, without writing 3.7 M samples and reading them twice."""
     H, W, _ = img.shape
     rgb = np.empty((H, W, 3), np.float32)
     low = np.empty((H, W, 3), np.float32)
@@ -274,6 +279,7 @@ def row_edges(img, full, window, min_edge, channels):  # pragma: no cover - comp
     peak = np.zeros((H, max(W - 1, 1)), np.bool_)
     counts = np.zeros(H, np.int64)
     lit_counts = np.zeros(H + 1, np.int64)
+    level_counts = np.zeros((H if levels > 0 else 0, max(levels, 0)), np.int32)
     before = window // 2
     for y in prange(H):
         for x in range(W):
@@ -285,37 +291,38 @@ def row_edges(img, full, window, min_edge, channels):  # pragma: no cover - comp
         # spans at most two blocks: min(h[start], g[end]). Three operations per pixel
         # whatever the window (81 px by default).
         L = W + window - 1
-        ext = np.empty(L, np.float32)
-        g_lo = np.empty(L, np.float32)
-        g_hi = np.empty(L, np.float32)
-        h_lo = np.empty(L, np.float32)
-        h_hi = np.empty(L, np.float32)
-        for c in range(3):
-            for i in range(L):
-                ext[i] = rgb[y, _reflect(i - before, W), c]
-            # The position within its block, ``i % window``, counted along (an integer
-            # division per pixel and channel was two thirds of this kernel's time).
-            k = 0
-            for i in range(L):
-                if k == 0:
-                    g_lo[i] = ext[i]
-                    g_hi[i] = ext[i]
-                else:
-                    g_lo[i] = min(g_lo[i - 1], ext[i])
-                    g_hi[i] = max(g_hi[i - 1], ext[i])
-                k = 0 if k == window - 1 else k + 1
-            k = (L - 1) % window
-            for i in range(L - 1, -1, -1):
-                if k == window - 1 or i == L - 1:
-                    h_lo[i] = ext[i]
-                    h_hi[i] = ext[i]
-                else:
-                    h_lo[i] = min(h_lo[i + 1], ext[i])
-                    h_hi[i] = max(h_hi[i + 1], ext[i])
-                k = window - 1 if k == 0 else k - 1
-            for x in range(W):
-                low[y, x, c] = min(h_lo[x], g_lo[x + window - 1])
-                high[y, x, c] = max(h_hi[x], g_hi[x + window - 1])
+        ext = np.empty((L, 3), np.float32)
+        g_lo = np.empty((L, 3), np.float32)
+        g_hi = np.empty((L, 3), np.float32)
+        h_lo = np.empty((L, 3), np.float32)
+        h_hi = np.empty((L, 3), np.float32)
+        for i in range(L):
+            source = _reflect(i - before, W)
+            for c in range(3):
+                ext[i, c] = rgb[y, source, c]
+        # Block by block (no division per pixel: that was two thirds of this kernel's time),
+        # the three channels' six running extremes side by side in registers: six
+        # independent chains instead of one through memory.
+        for b0 in range(0, L, window):
+            b1 = min(b0 + window, L)
+            lo0, lo1, lo2 = ext[b0, 0], ext[b0, 1], ext[b0, 2]
+            hi0, hi1, hi2 = lo0, lo1, lo2
+            for i in range(b0, b1):
+                lo0, lo1, lo2 = min(lo0, ext[i, 0]), min(lo1, ext[i, 1]), min(lo2, ext[i, 2])
+                hi0, hi1, hi2 = max(hi0, ext[i, 0]), max(hi1, ext[i, 1]), max(hi2, ext[i, 2])
+                g_lo[i, 0], g_lo[i, 1], g_lo[i, 2] = lo0, lo1, lo2
+                g_hi[i, 0], g_hi[i, 1], g_hi[i, 2] = hi0, hi1, hi2
+            lo0, lo1, lo2 = ext[b1 - 1, 0], ext[b1 - 1, 1], ext[b1 - 1, 2]
+            hi0, hi1, hi2 = lo0, lo1, lo2
+            for i in range(b1 - 1, b0 - 1, -1):
+                lo0, lo1, lo2 = min(lo0, ext[i, 0]), min(lo1, ext[i, 1]), min(lo2, ext[i, 2])
+                hi0, hi1, hi2 = max(hi0, ext[i, 0]), max(hi1, ext[i, 1]), max(hi2, ext[i, 2])
+                h_lo[i, 0], h_lo[i, 1], h_lo[i, 2] = lo0, lo1, lo2
+                h_hi[i, 0], h_hi[i, 1], h_hi[i, 2] = hi0, hi1, hi2
+        for x in range(W):
+            for c in range(3):
+                low[y, x, c] = min(h_lo[x, c], g_lo[x + window - 1, c])
+                high[y, x, c] = max(h_hi[x, c], g_hi[x + window - 1, c])
         lit = 0
         for x in range(W - 1):
             d0 = rgb[y, x + 1, 0] - rgb[y, x, 0]
@@ -328,6 +335,10 @@ def row_edges(img, full, window, min_edge, channels):  # pragma: no cover - comp
             )
             if span_max > np.float32(0.1):
                 lit += 1
+                if levels > 0:
+                    for c in range(3):
+                        jump = abs(np.int64(img[y, x + 1, c]) - np.int64(img[y, x, c]))
+                        level_counts[y, jump] += 1
         lit_counts[y + 1] = 3 * lit
         n = 0
         for x in range(1, W - 2):
@@ -353,10 +364,10 @@ def row_edges(img, full, window, min_edge, channels):  # pragma: no cover - comp
     vecs = np.zeros((H, m, 3), np.float32)
     den = np.zeros((H, m), np.float32)
     starts = np.cumsum(lit_counts)
-    samples = np.empty(starts[-1], np.float32)
+    samples = np.empty(starts[-1] if levels <= 0 else 0, np.float32)
     for y in prange(H):
         k = starts[y]
-        for x in range(W - 1):
+        for x in range(W - 1 if levels <= 0 else 0):
             span_max = max(
                 max(high[y, x + 1, 0] - low[y, x + 1, 0], high[y, x + 1, 1] - low[y, x + 1, 1]),
                 high[y, x + 1, 2] - low[y, x + 1, 2],
@@ -394,7 +405,7 @@ def row_edges(img, full, window, min_edge, channels):  # pragma: no cover - comp
             vecs[y, slot, 1] = v1 / norm
             vecs[y, slot, 2] = v2 / norm
             slot += 1
-    return rgb, low, high, white, xs, vecs, den, counts, samples
+    return rgb, low, high, white, xs, vecs, den, counts, samples, level_counts
 
 
 @njit(parallel=True, cache=True)

@@ -213,9 +213,10 @@ def test_range_map_kernels_match_numpy(monkeypatch):
 @pytest.mark.parametrize("bits", [8, 16])
 def test_quantised_median_kernel_matches_partition(bits, monkeypatch):
     """The De Bruijn noise's interpolated median of quantised neighbour differences, from a
-    histogram of the levels (compiled) and from a partial sort (NumPy): the same σ to the
-    bit, from well below one camera level of noise to several, and all-zero samples."""
-    from slscan.decode.debruijn import _noise_from_samples
+    histogram of the levels (compiled), from a partial sort (NumPy) and from counts per level
+    (the 8-bit decoder's): the same σ to the bit, from well below one camera level of noise
+    to several, and all-zero samples."""
+    from slscan.decode.debruijn import _noise_from_level_counts, _noise_from_samples
 
     rng = np.random.default_rng(5)
     full = 2**bits - 1
@@ -230,6 +231,9 @@ def test_quantised_median_kernel_matches_partition(bits, monkeypatch):
         slow = _noise_from_samples(samples, lsb)
         monkeypatch.delenv("SLSCAN_NO_NUMBA")
         assert fast == slow
+        # The same σ from the samples counted by level (the compiled 8-bit decoder's way).
+        steps = np.abs(noisy.astype(np.int64) - level.astype(np.int64))
+        assert _noise_from_level_counts(np.bincount(steps), lsb) == fast
         sigmas.append(float(fast) * full)
     # One noisy sample against its exact level: σ / √2 of what two noisy neighbours give.
     assert sigmas == sorted(sigmas) and 0.15 < sigmas[0] < 0.5
