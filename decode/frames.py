@@ -88,10 +88,39 @@ def frame_stack(
     scale = np.float32(1.0 / full_scale(dtype))
     if isinstance(frames, np.ndarray):
         return np.ascontiguousarray(frames), scale
+    shared = _rows_of_one_array(frames)
+    if shared is not None:  # e.g. VirtualRig.capture's frames: read in place
+        return shared, scale
     out = np.empty((n, *shape), dtype=dtype)
     for i, f in enumerate(frames):
         out[i] = f
     return out, scale
+
+
+def _rows_of_one_array(frames: Sequence[np.ndarray]) -> np.ndarray | None:
+    """``frames`` as one ``N×H×W`` array without a copy where they lie back to back, in
+    order, in the memory of one array (the rows of a stack: ``list(stack)``, as
+    :meth:`slscan.simulate.VirtualRig.capture` returns); None where they do not."""
+    first = frames[0]
+    base = getattr(first, "base", None)  # NumPy's views name the array that owns the memory
+    if not (isinstance(base, np.ndarray) and base.flags.c_contiguous):
+        return None
+    size = first.nbytes
+    start = first.__array_interface__["data"][0]
+    for i, f in enumerate(frames):
+        if not (
+            isinstance(f, np.ndarray)
+            and f.base is base
+            and f.flags.c_contiguous
+            and f.shape == first.shape
+            and f.dtype == first.dtype
+            and f.__array_interface__["data"][0] == start + i * size
+        ):
+            return None
+    offset = start - base.__array_interface__["data"][0]
+    if offset < 0 or offset + len(frames) * size > base.nbytes:
+        return None
+    return np.ndarray((len(frames), *first.shape), first.dtype, buffer=base, offset=offset)
 
 
 def white_and_black(stack: np.ndarray, scale: np.float32) -> tuple[np.ndarray, np.ndarray]:

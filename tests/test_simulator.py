@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import small_rig
+from slscan.decode.frames import frame_stack
 from slscan.errors import SlscanError
 from slscan.simulate import (
     ProjectorResponse,
@@ -321,6 +322,17 @@ def test_frames_rendered_at_once_are_the_frames_rendered_one_by_one():
     assert steps == [(i + 1, len(patterns)) for i in range(len(patterns))]
     with pytest.raises(SlscanError, match="pattern is"):  # a wrong pattern fails at once
         vr.frame_async(np.zeros((H + 1, W), np.uint8), 0)
+    # The frames are the rows of one array, which a decoder takes as its stack uncopied;
+    # frames reordered or replaced are copied into a stack of their own.
+    stack, _ = frame_stack(frames, len(frames))
+    assert np.shares_memory(stack, frames[0]) and np.array_equal(stack, np.stack(one_by_one))
+    assert np.shares_memory(frame_stack(frames[2:6], 4)[0], frames[2])
+    swapped = [frames[1], frames[0], *frames[2:]]
+    assert not np.shares_memory(frame_stack(swapped, len(frames))[0], frames[0])
+    replaced = [*frames[:-1], frames[-1].copy()]
+    assert np.array_equal(frame_stack(replaced, len(frames))[0], stack)
+    assert not np.shares_memory(frame_stack(replaced, len(frames))[0], frames[0])
+    assert not np.shares_memory(frame_stack([f[:, :-1] for f in frames], len(frames))[0], stack)
 
 
 def test_renderer_rejects_distortion_and_wrong_pattern_size():
