@@ -98,14 +98,17 @@ def component_sizes(mask, right, down):  # pragma: no cover - compiled
     Union–find over runs, not pixels: each row splits into runs of pixels joined by
     ``right`` (rows in parallel), and only the ``down`` pairs join runs — a pair that joins
     the same two runs as the pair before it (most, on a surface) is skipped without a
-    look-up."""
+    look-up. Indices and counts in 32 bits (the arrays are read and written whole several
+    times: half the memory traffic of 64; 2³² pixels is 65 536² of them)."""
     H, W = mask.shape
     n = H * W
+    if n >= 2**32:
+        raise ValueError("component_sizes: more than 2**32 pixels")
     # Unsigned: every access goes through an index read from the array, and Numba guards a
     # signed one against negative wrap-around (a quarter of the time).
-    run = np.empty(n, np.uint64)  # each pixel's run: the flat index of its first pixel
-    parent = np.empty(n, np.uint64)
-    count = np.zeros(n, np.int64)  # at each run's first pixel: its pixels in the mask
+    run = np.empty(n, np.uint32)  # each pixel's run: the flat index of its first pixel
+    parent = np.empty(n, np.uint32)  # union-find links, read and written at run starts only
+    count = np.empty(n, np.int32)  # at each run's first pixel: its pixels in the mask
     width = np.uint64(W)
     for y in prange(H):
         row = np.uint64(y) * width
@@ -115,8 +118,9 @@ def component_sizes(mask, right, down):  # pragma: no cover - compiled
             start = start if x > 0 and right[y, x - 1] else i
             run[i] = start
             parent[i] = i
+            count[i] = 0  # (a run's start comes first: zeroed before it counts)
             count[start] += mask[y, x]
-    last_a = last_b = np.uint64(n)
+    last_a = last_b = np.uint32(n)
     for y in range(H - 1):
         row = np.uint64(y) * width
         for x in range(W):
@@ -127,22 +131,23 @@ def component_sizes(mask, right, down):  # pragma: no cover - compiled
             if a == last_a and b == last_b:
                 continue
             last_a, last_b = a, b
-            a, b = _root(parent, a), _root(parent, b)
+            a, b = _root(parent, np.uint64(a)), _root(parent, np.uint64(b))
             if a != b:
                 parent[max(a, b)] = min(a, b)
-    # Every link points to a smaller index: one forward pass leaves each run its root, and
-    # adds the run's pixels to the root's.
-    size = np.zeros(n, np.int64)
+    # Every link points to a smaller index: one forward pass over the run starts leaves each
+    # its root, and adds the run's pixels to the root's.
+    size = np.zeros(n, np.int32)
     for i in range(n):
-        root = parent[parent[i]]
-        parent[i] = root
-        size[root] += count[i]
+        if run[i] == i:
+            root = np.uint64(parent[np.uint64(parent[i])])
+            parent[i] = root
+            size[root] += count[i]
     flat = mask.reshape(-1)
     out = np.zeros((H, W), np.int64)
     flat_out = out.reshape(-1)
     for i in prange(n):
         if flat[i]:
-            flat_out[i] = size[parent[run[i]]]
+            flat_out[i] = size[np.uint64(parent[np.uint64(run[i])])]
     return out
 
 
