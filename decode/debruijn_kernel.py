@@ -114,7 +114,8 @@ def _align_row(
     n_prev = 0
     prev = 0
     # Edge slots past the row's last never match: their rows of S would repeat row n, and
-    # the backtrack from (m, N) would climb through them to (n, N)'s first step — start there.
+    # the backtrack from (m, N) would walk left and up through them onto the path from
+    # (n, N) — so they are not filled and the backtrack starts there.
     n = min(counts[r], m)
     for i in range(n):
         cur = 1 - prev
