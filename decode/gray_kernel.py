@@ -406,11 +406,10 @@ def refine_lines(
             continue
         # Each line's pixels start as the integer decode; the stretch between two consecutive
         # edges is interpolated as soon as its second edge is found (the last edge per line).
-        last_pos = np.empty(group, np.float64)
-        last_bound = np.empty(group, np.float64)
-        last_sig = np.empty(group, np.float64)
-        last_idx = np.empty(group, np.int64)
-        seen = np.zeros(group, np.bool_)
+        # Per line of the block: the last edge's position, bound and variance, and its index
+        # (−1: none yet), side by side.
+        last = np.empty((group, 3), np.float64)
+        last_idx = np.full(group, -1, np.int64)
         for i in range(length):
             for g in range(g_n):
                 y, x = _index(l0 + g, i, along_rows)
@@ -440,17 +439,18 @@ def refine_lines(
                 var0 = _difference_variance(white, black, y0, x0, a32, b32)
                 var1 = _difference_variance(white, black, y1, x1, a32, b32)
                 f, sr = _crossing(d0, d1, var0, var1)
-                xl, bl, sl, il = last_pos[g], last_bound[g], last_sig[g], last_idx[g]
-                last_pos[g] = i + f
-                last_bound[g] = hi - 0.5
-                last_sig[g] = sr
+                xl, bl, sl, il = last[g, 0], last[g, 1], last[g, 2], last_idx[g]
+                xr = i + f
+                br = hi - 0.5
+                last[g, 0] = xr
+                last[g, 1] = br
+                last[g, 2] = sr
                 last_idx[g] = i
-                if not seen[g]:
-                    seen[g] = True
+                if il < 0:
                     continue
                 _fill_stretch(
-                    value, mask, l0 + g, along_rows, il, xl, bl, sl, i, last_pos[g],
-                    last_bound[g], sr, max_span, refined, ok, sigma,
+                    value, mask, l0 + g, along_rows, il, xl, bl, sl, i, xr, br, sr, max_span,
+                    refined, ok, sigma,
                 )  # fmt: skip
     return refined, ok, sigma
 
