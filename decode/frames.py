@@ -103,7 +103,9 @@ def _rows_of_one_array(frames: Sequence[np.ndarray]) -> np.ndarray | None:
     :meth:`slscan.simulate.VirtualRig.capture` returns); None where they do not."""
     first = frames[0]
     base = getattr(first, "base", None)  # NumPy's views name the array that owns the memory
-    if not (isinstance(base, np.ndarray) and base.flags.c_contiguous):
+    # (Writeable only: the compiled kernels are built for writeable arrays; a read-only
+    # capture is copied into one, as before.)
+    if not (isinstance(base, np.ndarray) and base.flags.c_contiguous and base.flags.writeable):
         return None
     size = first.nbytes
     start = first.__array_interface__["data"][0]

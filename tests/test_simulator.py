@@ -333,6 +333,9 @@ def test_frames_rendered_at_once_are_the_frames_rendered_one_by_one():
     assert np.array_equal(frame_stack(replaced, len(frames))[0], stack)
     assert not np.shares_memory(frame_stack(replaced, len(frames))[0], frames[0])
     assert not np.shares_memory(frame_stack([f[:, :-1] for f in frames], len(frames))[0], stack)
+    read_only = np.stack(frames)
+    read_only.flags.writeable = False  # copied: the compiled kernels take writeable arrays
+    assert frame_stack(list(read_only), len(frames))[0].flags.writeable
 
 
 def test_renderer_rejects_distortion_and_wrong_pattern_size():
