@@ -265,14 +265,14 @@ class DeBruijn:
             levels,
         )
         lit = int(level_counts.sum()) if levels else samples.size
-        if lit < MIN_NOISE_SAMPLES:  # a dim capture: NumPy, as pixel_noise does
-            d = np.abs(rgb[:, 1:] - rgb[:, :-1])
-            samples = _dim_samples(d, (high - low)[:, 1:].max(axis=2))
-            noise = _noise_from_samples(samples, _level(img.dtype), in_place=True)
-        elif levels:
-            noise = _noise_from_level_counts(level_counts.sum(axis=0), _level(img.dtype))
+        lsb = _level(img.dtype)
+        if levels and lit >= MIN_NOISE_SAMPLES:
+            noise = _noise_from_level_counts(level_counts.sum(axis=0), lsb)
         else:
-            noise = _noise_from_samples(samples, _level(img.dtype), in_place=True)
+            if lit < MIN_NOISE_SAMPLES:  # a dim capture: NumPy, as pixel_noise does
+                d = np.abs(rgb[:, 1:] - rgb[:, :-1])
+                samples = _dim_samples(d, (high - low)[:, 1:].max(axis=2))
+            noise = _noise_from_samples(samples, lsb, in_place=True)
         filled = np.arange(xs.shape[1])[None, :] < counts[:, None]
         curvature = np.maximum(-den, np.float32(1e-3))
         edge_sigma = np.where(
@@ -605,7 +605,7 @@ def _noise_from_samples(samples: np.ndarray, lsb: float, in_place: bool = False)
         middle = [half - 1, half] if samples.size % 2 == 0 else [half]
         samples.partition(middle)
         median = samples[middle[0] : half + 1].mean()  # as np.median: the float32 mean
-    return np.float32(median / (0.6745 * np.sqrt(2.0)))
+    return _sigma_of_median(median)
 
 
 def _noise_from_level_counts(level_counts: np.ndarray, lsb: float) -> np.float32:
@@ -619,6 +619,12 @@ def _noise_from_level_counts(level_counts: np.ndarray, lsb: float) -> np.float32
     level = int(np.searchsorted(total, size // 2, side="right"))  # first level past the middle
     below = int(total[level - 1]) if level > 0 else 0
     median = _grouped_median(level, below, int(total[level]), size, lsb)
+    return _sigma_of_median(median)
+
+
+def _sigma_of_median(median: float) -> np.float32:
+    """σ of one pixel's noise from the median absolute neighbour difference: the difference
+    of two noisy pixels has √2 σ, and its absolute value's median is 0.6745 of that."""
     return np.float32(median / (0.6745 * np.sqrt(2.0)))
 
 
