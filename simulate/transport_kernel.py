@@ -15,52 +15,150 @@ from numba import njit, prange
 from ..compiled import deferring_interrupts
 
 MAX_ENTRIES = 64  # per camera pixel: up to 4 texels for each of up to 16 samples, unmerged
+GRID = 64  # texels of a pixel's merge box: samples whose lookups fit it merge by index
 
 
 @njit(inline="always")
-def _exact_ray(x, y, ox, oy, cam):  # pragma: no cover - compiled
-    """Unit direction of the exact float64 ray through image point (x + ox, y + oy)."""
-    dx = (x + ox - cam[2]) / cam[0]
-    dy = (y + oy - cam[3]) / cam[1]
+def _unit(dx, dy):  # pragma: no cover - compiled
+    """The unit vector along (dx, dy, 1)."""
     norm = np.sqrt(dx * dx + dy * dy + 1.0)
     return dx / norm, dy / norm, 1.0 / norm
 
 
 @njit(inline="always")
+def _exact_ray(x, y, ox, oy, cam):  # pragma: no cover - compiled
+    """Unit direction of the exact float64 ray through image point (x + ox, y + oy)."""
+    return _unit((x + ox - cam[2]) / cam[0], (y + oy - cam[3]) / cam[1])
+
+
+@njit(inline="always")
+def _corner_weight(corner, fu, fv):  # pragma: no cover - compiled
+    """Bilinear weight of a lookup's corner 0–3 (column step ``corner % 2``, row step
+    ``corner // 2``) at fractional position (fu, fv)."""
+    dc, dr = corner % 2, corner // 2
+    return (fu if dc else 1 - fu) * (fv if dr else 1 - fv)
+
+
+@njit(inline="always")
 def _pixel_entries(
-    along, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val
-):  # pragma: no cover - compiled
-    """The merged (texel, value per channel) entries of camera pixel (y, x), sorted by texel;
-    returns their count."""
+    along, values, ray_x, ray_y, y, x, KR, Kt, Wp, Hp, bilinear, count_only,
+    tex, val, su, sv, sk, grid, seen,
+):  # pragma: no cover - compiled  # fmt: skip
+    """The merged (texel, value per channel) entries of camera pixel (y, x), sorted by texel,
+    into ``tex``/``val``; returns their count (only the count with ``count_only``). The
+    sub-samples' rays are ``(ray_x[k, x], ray_y[k, y], 1)``; ``su``, ``sv``, ``sk`` (one per
+    sample), ``grid`` (GRID×C) and ``seen`` (GRID) are scratch.
+
+    A pixel's samples lie within a texel or two of each other, except across a depth edge:
+    their lookups are merged in a box of at most GRID texels (cell = texel, so no search and
+    no sort: the box's cells are in texel order), otherwise by :func:`_merge_by_search`. Both
+    add a texel's shares in the same order (sample, then corner): the same sums."""
     n_samples = along.shape[0]
     channels = val.shape[1]
-    n = 0
+    # The samples' projector coordinates, and the box of the lookups' first corners.
+    m = 0
+    c_lo, c_hi, r_lo, r_hi = np.inf, -np.inf, np.inf, -np.inf
     for k in range(n_samples):
         if not values[k, y, x, 0] > 0:
             continue
         # The exact ray of the sub-pixel; Mitsuba's float32 hit distance along it.
-        dx, dy, dz = _exact_ray(x, y, offsets[k, 0], offsets[k, 1], cam)
+        dx, dy, dz = _unit(ray_x[k, x], ray_y[k, y])
         t = along[k, y, x]
         px, py, pz = t * dx, t * dy, t * dz
         uw = KR[0, 0] * px + KR[0, 1] * py + KR[0, 2] * pz + Kt[0]
         vw = KR[1, 0] * px + KR[1, 1] * py + KR[1, 2] * pz + Kt[1]
         ww = KR[2, 0] * px + KR[2, 1] * py + KR[2, 2] * pz + Kt[2]
         u, v = uw / ww, vw / ww
+        su[m], sv[m], sk[m] = u, v, k
+        m += 1
+        c0 = np.floor(u) if bilinear else np.floor(u + 0.5)
+        r0 = np.floor(v) if bilinear else np.floor(v + 0.5)
+        # (NaN coordinates, which no texel takes, leave the box as it is.)
+        c_lo = c0 if c0 < c_lo else c_lo
+        c_hi = c0 if c0 > c_hi else c_hi
+        r_lo = r0 if r0 < r_lo else r_lo
+        r_hi = r0 if r0 > r_hi else r_hi
+    reach = 1.0 if bilinear else 0.0  # the last corner's step
+    c_lo, c_hi = max(c_lo, 0.0), min(c_hi + reach, Wp - 1.0)  # texels outside take nothing
+    r_lo, r_hi = max(r_lo, 0.0), min(r_hi + reach, Hp - 1.0)
+    if m == 0 or c_hi < c_lo or r_hi < r_lo:
+        return 0
+    box_w = c_hi - c_lo + 1
+    if box_w * (r_hi - r_lo + 1) > GRID:
+        return _merge_by_search(values, y, x, Wp, Hp, bilinear, tex, val, su, sv, sk, m)
+    bw = np.int64(box_w)
+    cells = bw * np.int64(r_hi - r_lo + 1)
+    seen[:cells] = False
+    for i in range(m):
+        k, u, v = sk[i], su[i], sv[i]
+        if bilinear:
+            c0, r0 = np.floor(u), np.floor(v)
+            fu, fv = u - c0, v - r0
+            total = 0.0
+            if not count_only:
+                for corner in range(4):
+                    if 0 <= c0 + corner % 2 < Wp and 0 <= r0 + corner // 2 < Hp:
+                        total += _corner_weight(corner, fu, fv)
+            for corner in range(4):
+                cw = _corner_weight(corner, fu, fv)
+                col, row = c0 + corner % 2, r0 + corner // 2
+                if cw > 0 and 0 <= col < Wp and 0 <= row < Hp:
+                    cell = np.int64(row - r_lo) * bw + np.int64(col - c_lo)
+                    if count_only:
+                        seen[cell] = True
+                    else:
+                        share = (cw / total) / n_samples
+                        _accumulate(grid, seen, cell, values, k, y, x, share)
+        else:
+            col, row = np.floor(u + 0.5), np.floor(v + 0.5)
+            if 0 <= col < Wp and 0 <= row < Hp:
+                cell = np.int64(row - r_lo) * bw + np.int64(col - c_lo)
+                if count_only:
+                    seen[cell] = True
+                else:
+                    _accumulate(grid, seen, cell, values, k, y, x, 1.0 / n_samples)
+    n = 0
+    for cell in range(cells):
+        if seen[cell]:
+            if not count_only:
+                tex[n] = np.int64((r_lo + cell // bw) * Wp + (c_lo + cell % bw))
+                for c in range(channels):
+                    val[n, c] = grid[cell, c]
+            n += 1
+    return n
+
+
+@njit(inline="always")
+def _accumulate(grid, seen, cell, values, k, y, x, scale):  # pragma: no cover - compiled
+    """Add sample ``k``'s light × ``scale`` to a merge-box cell (the first share sets it)."""
+    for c in range(grid.shape[1]):
+        share = np.float64(values[k, y, x, c]) * scale
+        grid[cell, c] = grid[cell, c] + share if seen[cell] else share
+    seen[cell] = True
+
+
+@njit
+def _merge_by_search(
+    values, y, x, Wp, Hp, bilinear, tex, val, su, sv, sk, m
+):  # pragma: no cover - compiled
+    """:func:`_pixel_entries` for samples spread too far for a merge box: each lookup's
+    texel searched among the entries so far, then the entries sorted by texel."""
+    channels = val.shape[1]
+    n = 0
+    for i in range(m):
+        k, u, v = sk[i], su[i], sv[i]
         if bilinear:
             c0, r0 = np.floor(u), np.floor(v)
             fu, fv = u - c0, v - r0
             total = 0.0
             for corner in range(4):
-                dc, dr = corner % 2, corner // 2
-                cw = (fu if dc else 1 - fu) * (fv if dr else 1 - fv)
-                if 0 <= c0 + dc < Wp and 0 <= r0 + dr < Hp:
-                    total += cw
+                if 0 <= c0 + corner % 2 < Wp and 0 <= r0 + corner // 2 < Hp:
+                    total += _corner_weight(corner, fu, fv)
             for corner in range(4):
-                dc, dr = corner % 2, corner // 2
-                cw = (fu if dc else 1 - fu) * (fv if dr else 1 - fv)
-                if cw > 0 and 0 <= c0 + dc < Wp and 0 <= r0 + dr < Hp:
-                    texel = np.int64((r0 + dr) * Wp + (c0 + dc))
-                    n = _add(tex, val, n, texel, values, k, y, x, cw / total)
+                cw = _corner_weight(corner, fu, fv)
+                col, row = c0 + corner % 2, r0 + corner // 2
+                if cw > 0 and 0 <= col < Wp and 0 <= row < Hp:
+                    n = _add(tex, val, n, np.int64(row * Wp + col), values, k, y, x, cw / total)
         else:
             col, row = np.floor(u + 0.5), np.floor(v + 0.5)
             if 0 <= col < Wp and 0 <= row < Hp:
@@ -121,6 +219,21 @@ def store_pass(out, offset, cam, along, values, z_min, z_max):  # pragma: no cov
             z_max[y, x] = max(z_max[y, x], z)
 
 
+@njit(inline="always")
+def _scratch(n_samples, channels):  # pragma: no cover - compiled
+    """A row's scratch for :func:`_pixel_entries`: entries (texels, values), the samples'
+    coordinates and indices, the merge box's cells and their flags."""
+    return (
+        np.empty(MAX_ENTRIES, np.int64),
+        np.empty((MAX_ENTRIES, channels), np.float64),
+        np.empty(n_samples, np.float64),
+        np.empty(n_samples, np.float64),
+        np.empty(n_samples, np.int64),
+        np.empty((GRID, channels), np.float64),
+        np.empty(GRID, np.bool_),
+    )
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def transport_csr(
     along, values, offsets, cam, KR, Kt, Wp, Hp, bilinear
@@ -131,25 +244,33 @@ def transport_csr(
     0 where the sample is unlit, then for a colour camera its three channels), ``offsets``
     (S×2 sub-pixel offsets), the camera's (fx, fy, cx, cy) and the projection
     ``[u·w, v·w, w] = KR·X + Kt`` into the ``Wp×Hp`` projector."""
-    _, H, W, channels = values.shape
+    n_samples, H, W, channels = values.shape
+    # The sub-samples' rays (x + ox - cx) / fx and (y + oy - cy) / fy, per column and row.
+    ray_x = np.empty((n_samples, W))
+    ray_y = np.empty((n_samples, H))
+    for k in range(n_samples):
+        for x in range(W):
+            ray_x[k, x] = (x + offsets[k, 0] - cam[2]) / cam[0]
+        for y in range(H):
+            ray_y[k, y] = (y + offsets[k, 1] - cam[3]) / cam[1]
     counts = np.zeros(H * W + 1, np.int64)
     for y in prange(H):
-        tex = np.empty(MAX_ENTRIES, np.int64)
-        val = np.empty((MAX_ENTRIES, channels), np.float64)
+        tex, val, su, sv, sk, grid, seen = _scratch(n_samples, channels)
         for x in range(W):
             counts[y * W + x + 1] = _pixel_entries(
-                along, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val,
+                along, values, ray_x, ray_y, y, x, KR, Kt, Wp, Hp, bilinear, True,
+                tex, val, su, sv, sk, grid, seen,
             )  # fmt: skip
     indptr = np.cumsum(counts)
     nnz = indptr[-1]
     indices = np.empty(nnz, np.int32)
     data = np.empty((nnz, channels), np.float32)
     for y in prange(H):
-        tex = np.empty(MAX_ENTRIES, np.int64)
-        val = np.empty((MAX_ENTRIES, channels), np.float64)
+        tex, val, su, sv, sk, grid, seen = _scratch(n_samples, channels)
         for x in range(W):
             n = _pixel_entries(
-                along, values, offsets, y, x, cam, KR, Kt, Wp, Hp, bilinear, tex, val,
+                along, values, ray_x, ray_y, y, x, KR, Kt, Wp, Hp, bilinear, False,
+                tex, val, su, sv, sk, grid, seen,
             )  # fmt: skip
             start = indptr[y * W + x]
             for i in range(n):
