@@ -49,6 +49,20 @@ def direct_samples(
         oriented); all zero where the ray hits nothing — the layout of Mitsuba's ``aov``
         integrator with ``pos:position,nn:geo_normal`` around a depth-2 ``path``.
     """
+    planes = direct_sample_planes(mi, scene, camera, offset)
+    H, W = planes[0].shape
+    if out is None:
+        out = np.empty((H, W, CHANNELS), np.float32)
+    for i, plane in enumerate(planes):
+        out[..., i] = plane
+    return out
+
+
+def direct_sample_planes(
+    mi: ModuleType, scene: Any, camera: Device, offset: tuple[float, float] = (0.0, 0.0)
+) -> tuple[np.ndarray, ...]:
+    """:func:`direct_samples` as its nine channels apart: ``H×W`` float32 each, read-only
+    views of Dr.Jit's buffers (no copy; interleaving them costs 25 ms at 1280×1024)."""
     import drjit as dr
 
     W, H = camera.size
@@ -70,12 +84,13 @@ def direct_samples(
     point = dr.select(hit, si.p, 0.0)
     normal = dr.select(hit, si.n, 0.0)
     dr.eval(radiance, point, normal)
-    if out is None:
-        out = np.empty((H, W, CHANNELS), np.float32)
-    flat = out.reshape(H * W, CHANNELS)
-    for i, value in enumerate((radiance, point, normal)):
-        flat[:, 3 * i : 3 * i + 3] = np.asarray(value).T
-    return out
+    planes = []
+    for value in (radiance, point, normal):
+        for c in range(3):
+            plane = np.asarray(value[c]).reshape(H, W)  # keeps Dr.Jit's buffer alive
+            plane.flags.writeable = False
+            planes.append(plane)
+    return tuple(planes)
 
 
 def mitsuba_sensor_samples(

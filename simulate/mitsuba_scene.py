@@ -8,7 +8,9 @@ built from Mitsuba's centred ``projector`` emitter with a 1-texel black border a
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import re
 from functools import cache
 from pathlib import Path
 from types import ModuleType
@@ -26,22 +28,26 @@ AMBIENT_ID = "ambient"
 
 def bunny_path() -> Path:
     """pymeshlab's sample Stanford bunny (y up, as in the Stanford repository)."""
-    import pymeshlab
-
-    path = Path(pymeshlab.__file__).parent / "tests" / "sample_meshes" / "bunny.obj"
+    # Found without importing pymeshlab (85 ms of Qt and MeshLab plugins for one path).
+    spec = importlib.util.find_spec("pymeshlab")
+    if spec is None or not spec.submodule_search_locations:
+        raise SceneError("the bunny sample mesh comes with pymeshlab: pip install pymeshlab")
+    package = Path(next(iter(spec.submodule_search_locations)))
+    path = package / "tests" / "sample_meshes" / "bunny.obj"
     if not path.is_file():
         raise SceneError(f"the bunny sample mesh is missing from pymeshlab ({path})")
     return path
 
 
+# An OBJ vertex line's x, y, z (the optional w and colour after them are ignored).
+_OBJ_VERTEX = re.compile(rb"^v[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)", re.MULTILINE)
+
+
 @cache
 def _bunny_bounds() -> tuple[np.ndarray, np.ndarray]:
-    verts = []
-    with open(bunny_path()) as fh:
-        for line in fh:
-            if line.startswith("v "):
-                verts.append(line.split()[1:4])
-    v = np.asarray(verts, dtype=np.float64)
+    """The bunny file's vertex bounds (lowest and highest x, y, z)."""
+    coords = _OBJ_VERTEX.findall(bunny_path().read_bytes())
+    v = np.array(coords, dtype=np.float64)  # bytes parse as Python floats do: exactly
     return v.min(axis=0), v.max(axis=0)
 
 

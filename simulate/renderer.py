@@ -30,7 +30,12 @@ from ..compiled import use_compiled
 from ..errors import SlscanError
 from ..triangulate.lens import project
 from ..triangulate.rig import Rig
-from .direct_samples import direct_samples, mitsuba_sensor_samples
+from .direct_samples import (
+    CHANNELS,
+    direct_sample_planes,
+    direct_samples,
+    mitsuba_sensor_samples,
+)
 from .ground_truth import GroundTruth
 from .mitsuba_scene import PROJECTOR_ID, pad_pattern, scene_dict, sensor_dict
 from .radiometry import ProjectorResponse, SensorModel
@@ -226,12 +231,19 @@ class VirtualRig:
             values = np.empty((len(offsets), H, W, 4 if color else 1), np.float32)
         out = None
         for k, offset in enumerate(offsets):
-            out = self._direct_pass(offset, out)
+            if compiled and is_jit(self.mi):  # the pass's channels as Dr.Jit left them
+                planes = direct_sample_planes(self.mi, self._mi_scene, cam, offset)
+            else:
+                out = self._direct_pass(offset, out)
+                planes = tuple(out[..., c] for c in range(CHANNELS))
             if compiled:  # what the kernel needs of each pass: hit distances, white radiance
-                _store_pass(out, np.asarray(offset), camera, along[k], values[k], z_min, z_max)
+                _store_pass(planes, np.asarray(offset), camera, along[k], values[k], z_min, z_max)
                 if k == centre:
+                    out = np.stack(planes, axis=-1) if out is None else out
                     self._mitsuba_points = out[..., 3:6].copy()
                     self._ground_truth = self._make_ground_truth(out, values[k, ..., 0] > 0)
+                    out = None if is_jit(self.mi) else out
+                del planes
                 if progress is not None:
                     progress(k + 1, len(offsets))
                 continue

@@ -194,24 +194,32 @@ def _add(tex, val, n, texel, values, k, y, x, share):  # pragma: no cover - comp
 
 
 @njit(parallel=True, cache=True)
-def store_pass(out, offset, cam, along, values, z_min, z_max):  # pragma: no cover - compiled
-    """One pass's samples ``out`` (H×W×9 float32: RGB radiance under white, hit point,
-    normal; rays through image points (x + ox, y + oy), ``offset`` = (ox, oy)) into the
-    pass's ``along`` (H×W float64: the hit's distance along the exact float64 ray of its
-    image point, for camera (fx, fy, cx, cy) ``cam``), ``values`` (H×W×C: the grey weight,
-    the mean of RGB, then for C = 4 the RGB), and the running depth range of the pixel's
-    hits in ``z_min``/``z_max`` (H×W float64; a miss counts as depth +inf)."""
-    H, W = out.shape[0], out.shape[1]
+def store_pass(planes, offset, cam, along, values, z_min, z_max):  # pragma: no cover - compiled
+    """One pass's samples ``planes`` (nine H×W float32 channels: RGB radiance under white,
+    hit point, normal; rays through image points (x + ox, y + oy), ``offset`` = (ox, oy))
+    into the pass's ``along`` (H×W float64: the hit's distance along the exact float64 ray
+    of its image point, for camera (fx, fy, cx, cy) ``cam``), ``values`` (H×W×C: the grey
+    weight, the mean of RGB, then for C = 4 the RGB), and the running depth range of the
+    pixel's hits in ``z_min``/``z_max`` (H×W float64; a miss counts as depth +inf)."""
+    H, W = along.shape
     color = values.shape[2] > 1
+    red, green, blue, hit_x, hit_y, hit_z = (
+        planes[0],
+        planes[1],
+        planes[2],
+        planes[3],
+        planes[4],
+        planes[5],
+    )
     for y in prange(H):
         for x in range(W):
-            r, g, b = out[y, x, 0], out[y, x, 1], out[y, x, 2]
+            r, g, b = red[y, x], green[y, x], blue[y, x]
             values[y, x, 0] = (r + g + b) / np.float32(3.0)
             if color:
                 values[y, x, 1] = r
                 values[y, x, 2] = g
                 values[y, x, 3] = b
-            px, py, pz = out[y, x, 3], out[y, x, 4], out[y, x, 5]
+            px, py, pz = hit_x[y, x], hit_y[y, x], hit_z[y, x]
             dx, dy, dz = _exact_ray(x, y, offset[0], offset[1], cam)
             along[y, x] = np.float64(px) * dx + np.float64(py) * dy + np.float64(pz) * dz
             z = np.float64(pz) if (px != 0 or py != 0 or pz != 0) else np.inf
