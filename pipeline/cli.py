@@ -670,7 +670,7 @@ def cmd_calibrate_response(args: argparse.Namespace) -> None:
 
     curve, rig_path = calibrate_response(args.capture, args.out, args.rig)
     print(
-        f"projector response from {curve.pixels} pixels: gamma {curve.gamma:.3f} (fit RMS "
+        f"projector response from {curve.pixels} pixels: gamma {curve.gamma:.2f} (fit RMS "
         f"{curve.gamma_rms:.4f} of full scale); LUT at levels 64/128/192: "
         f"{curve.lut[64]:.4f} {curve.lut[128]:.4f} {curve.lut[192]:.4f}"
     )

@@ -17,6 +17,7 @@ rig's projector), whose next-event estimation uses no random sample.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
@@ -49,20 +50,47 @@ def direct_samples(
         oriented); all zero where the ray hits nothing — the layout of Mitsuba's ``aov``
         integrator with ``pos:position,nn:geo_normal`` around a depth-2 ``path``.
     """
-    planes = direct_sample_planes(mi, scene, camera, offset)
+    return interleave(direct_sample_planes(mi, scene, camera, offset)[0], out)
+
+
+def interleave(planes: tuple[np.ndarray, ...], out: np.ndarray | None = None) -> np.ndarray:
+    """The ``H×W`` planes of :func:`direct_sample_planes` as one ``H×W×9`` float32 image
+    (into ``out`` where given)."""
     H, W = planes[0].shape
     if out is None:
-        out = np.empty((H, W, CHANNELS), np.float32)
+        out = np.empty((H, W, len(planes)), np.float32)
     for i, plane in enumerate(planes):
         out[..., i] = plane
     return out
 
 
+@dataclass(frozen=True)
+class AmbientRays:
+    """What :func:`direct_sample_planes` adds of the ambient light (a constant environment
+    of ``radiance`` that the loaded scene does not hold, geometry only): ``rays`` BSDF-
+    sampled rays from each hit, random numbers from ``seed``."""
+
+    radiance: float
+    rays: int
+    seed: int
+
+
 def direct_sample_planes(
-    mi: ModuleType, scene: Any, camera: Device, offset: tuple[float, float] = (0.0, 0.0)
-) -> tuple[np.ndarray, ...]:
+    mi: ModuleType,
+    scene: Any,
+    camera: Device,
+    offset: tuple[float, float] = (0.0, 0.0),
+    ambient: AmbientRays | None = None,
+) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...] | None]:
     """:func:`direct_samples` as its nine channels apart: ``H×W`` float32 each, read-only
-    views of Dr.Jit's buffers (no copy; interleaving them costs 25 ms at 1280×1024)."""
+    views of Dr.Jit's buffers (no copy; interleaving them costs 25 ms at 1280×1024).
+
+    With ``ambient``, also the ambient light reflected at each hit, summed over its rays
+    (three ``H×W`` float32 planes, RGB; zero where the ray hits nothing): each ray samples
+    the surface's BSDF and, where it escapes the scene, brings the BSDF weight (f·cos/pdf)
+    times the environment's radiance — the estimate of Mitsuba's depth-2 ``path``
+    integrator without its emitter sampling, from the camera ray already traced (the
+    separate render cost 0.63 s at 4 samples per pixel, a ray here 25 ms per pass)."""
     import drjit as dr
 
     W, H = camera.size
@@ -79,18 +107,31 @@ def direct_sample_planes(
     # weight is exact (no random choice between emitters).
     ds, emitted = scene.sample_emitter_direction(si, mi.Point2f(0.5, 0.5), True, hit)
     lit = hit & (ds.pdf != 0)
-    reflected = si.bsdf(ray).eval(mi.BSDFContext(), si, si.to_local(ds.d), lit)
+    bsdf = si.bsdf(ray)
+    reflected = bsdf.eval(mi.BSDFContext(), si, si.to_local(ds.d), lit)
     radiance = dr.select(lit, reflected * emitted, 0.0)
     point = dr.select(hit, si.p, 0.0)
     normal = dr.select(hit, si.n, 0.0)
-    dr.eval(radiance, point, normal)
+    outputs = [radiance, point, normal]
+    if ambient is not None:
+        # The seed is opaque: a literal would compile a new kernel for every pass.
+        rng = mi.PCG32(W * H, dr.opaque(mi.UInt64, ambient.seed), mi.UInt64(index))
+        total = dr.zeros(mi.Color3f, W * H)
+        for _ in range(ambient.rays):
+            sample = mi.Point2f(rng.next_float32(), rng.next_float32())
+            bs, weight = bsdf.sample(mi.BSDFContext(), si, rng.next_float32(), sample, hit)
+            traced = hit & (dr.max(weight) > 0)
+            escaped = traced & ~scene.ray_test(si.spawn_ray(si.to_world(bs.wo)), traced)
+            total += dr.select(escaped, weight * ambient.radiance, 0.0)
+        outputs.append(total)
+    dr.eval(*outputs)
     planes = []
-    for value in (radiance, point, normal):
+    for value in outputs:
         for c in range(3):
             plane = np.asarray(value[c]).reshape(H, W)  # keeps Dr.Jit's buffer alive
             plane.flags.writeable = False
             planes.append(plane)
-    return tuple(planes)
+    return tuple(planes[:CHANNELS]), tuple(planes[CHANNELS:]) if ambient is not None else None
 
 
 def mitsuba_sensor_samples(

@@ -124,40 +124,50 @@ class SensorModel:
 
     def capture(self, radiance: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Radiance image (float, ``H×W``) → digital image (uint8/uint16), with noise drawn
-        from ``rng``; values past the full well saturate at the ADC maximum."""
+        from ``rng``; values past the full well saturate at the ADC maximum.
+
+        Shot noise (variance: the mean signal in electrons) and read noise (variance
+        ``read_noise²``) are independent and, where the shot noise is Gaussian, sum to one
+        Gaussian: one standard normal per pixel carries both (drawing them apart took half
+        a simulated frame's time). Where the signal is dim the shot noise is the exact
+        Poisson draw and that pixel's normal carries the read noise alone. The draws come in
+        a fixed order (the normals, then the Poisson counts), so a seed gives the same frame
+        on the compiled and the NumPy path.
+        """
         mean = self.electrons(np.asarray(radiance, dtype=np.float32))
         read = np.float32(self.read_noise)
-        # The draws in a fixed order (shot noise, Poisson where dim, read noise): a seed gives
-        # the same frame on every path and in every version.
-        shot = rng.standard_normal(mean.shape, dtype=np.float32) if self.shot_noise else None
+        noisy = self.shot_noise or self.read_noise > 0
+        normal = rng.standard_normal(mean.shape, dtype=np.float32) if noisy else None
         low = poisson = None
         if self.shot_noise:
             low = np.flatnonzero(mean.reshape(-1) < self.poisson_below)
             if low.size:
                 poisson = rng.poisson(mean.reshape(-1)[low].astype(np.float64))
-        noise = rng.standard_normal(mean.shape, dtype=np.float32) if self.read_noise > 0 else None
         if use_compiled(_noisy_counts):
             out = np.empty(mean.shape, dtype=self.dtype)
-            unused = np.empty(1, np.float32)
             _noisy_counts(
                 mean.reshape(-1),
-                unused if shot is None else shot.reshape(-1),
-                unused if noise is None else noise.reshape(-1),
-                read, np.float32(self.max_dn / self.full_well), np.float32(self.max_dn),
-                out.reshape(-1),
+                np.empty(1, np.float32) if normal is None else normal.reshape(-1),
+                self.shot_noise, read, np.float32(self.max_dn / self.full_well),
+                np.float32(self.max_dn), out.reshape(-1),
             )  # fmt: skip
             if poisson is not None:  # the exact Poisson shot noise where the signal is dim
-                e = poisson.astype(np.float32)
-                if noise is not None:
-                    e += noise.reshape(-1)[low] * read
-                out.reshape(-1)[low] = self._quantise(e)
+                out.reshape(-1)[low] = self._quantise(self._poisson_electrons(poisson, normal, low))
             return out
-        e = mean + np.sqrt(mean) * shot if shot is not None else mean
+        e = mean
+        if normal is not None:
+            variance = mean + read * read if self.shot_noise else read * read
+            e = mean + np.sqrt(variance) * normal
         if poisson is not None:
-            e.reshape(-1)[low] = poisson
-        if noise is not None:
-            e += noise * read
+            e.reshape(-1)[low] = self._poisson_electrons(poisson, normal, low)
         return self._quantise(e)
+
+    def _poisson_electrons(
+        self, poisson: np.ndarray, normal: np.ndarray, low: np.ndarray
+    ) -> np.ndarray:
+        """Electrons of the dim pixels ``low`` (flat indices): their Poisson shot-noise
+        counts plus their normal draws' read noise (float32)."""
+        return poisson.astype(np.float32) + normal.reshape(-1)[low] * np.float32(self.read_noise)
 
     def _quantise(self, electrons: np.ndarray) -> np.ndarray:
         """Electrons (float32) → ADC counts, saturating at the full well."""

@@ -32,8 +32,10 @@ from ..triangulate.lens import project
 from ..triangulate.rig import Rig
 from .direct_samples import (
     CHANNELS,
+    AmbientRays,
     direct_sample_planes,
     direct_samples,
+    interleave,
     mitsuba_sensor_samples,
 )
 from .ground_truth import GroundTruth
@@ -72,7 +74,8 @@ class RenderSettings:
             pixel, like the blur of a real lens; phase-shift codecs need it, or any blur, to
             leave the piecewise-constant staircase) or ``nearest`` (an ideal pixelated
             projector with sharp pixel edges, as Mitsuba's projector with nearest texels).
-        ambient_spp: samples per pixel of the ambient-light image.
+        ambient_spp: samples per pixel of the ambient-light image (with the transport
+            method, spread over the pixel's sub-sample positions).
         reference_distance: mm at which a white surface facing the projector under full
             white has radiance 1.0 (defaults to the projector-to-scene working distance 500).
         projector: projector response; sensor: camera sensor model.
@@ -192,11 +195,26 @@ class VirtualRig:
     def precompute(self, progress: Progress | None = None) -> None:
         """Render the ground truth and the direct light transport now (otherwise done on first
         use), reporting one step per pixel sub-sample pass."""
-        if self.uses_transport and self._ambient is None:  # first: no other big buffer yet
-            self._ambient_image()
+        if self.uses_transport and self._ambient is None and not self._ambient_in_passes:
+            self._ambient_image()  # first: no other big buffer yet
             self._release_render_memory()
         if self._ground_truth is None:
             self._precompute(progress)
+
+    @property
+    def _ambient_in_passes(self) -> bool:
+        """Whether the precompute's sample passes also trace the ambient light (the
+        transport method on a JIT variant of Mitsuba), rather than a render of its own."""
+        return self.uses_transport and is_jit(self.mi) and self.scene.ambient != 0
+
+    def _ambient_rays(self, k: int, passes: int) -> AmbientRays | None:
+        """The ambient rays of sample pass ``k`` of ``passes``: ``ambient_spp`` rays per
+        pixel in all, spread evenly over the passes (none in some where fewer)."""
+        spp = self.settings.ambient_spp
+        rays = (k + 1) * spp // passes - k * spp // passes
+        if rays == 0:
+            return None
+        return AmbientRays(self.scene.ambient, rays, (self.settings.seed + 7919) * passes + k)
 
     def _release_render_memory(self) -> None:
         """Hand Dr.Jit's cache of freed render buffers back to the system (after the ambient
@@ -230,19 +248,27 @@ class VirtualRig:
             along = np.empty((len(offsets), H, W))  # hit distance along each exact ray
             values = np.empty((len(offsets), H, W, 4 if color else 1), np.float32)
         out = None
+        ambient_sum = None
+        if self._ambient_in_passes and self._ambient is None:
+            ambient_sum = np.zeros((H, W, 3), np.float32)
         for k, offset in enumerate(offsets):
-            if compiled and is_jit(self.mi):  # the pass's channels as Dr.Jit left them
-                planes = direct_sample_planes(self.mi, self._mi_scene, cam, offset)
-            else:
+            if is_jit(self.mi):  # the pass's channels as Dr.Jit left them
+                rays = None if ambient_sum is None else self._ambient_rays(k, len(offsets))
+                planes, ambient = direct_sample_planes(self.mi, self._mi_scene, cam, offset, rays)
+                for c in range(3 if ambient is not None else 0):
+                    ambient_sum[..., c] += ambient[c]
+                if not compiled:
+                    out = interleave(planes, out)
+            else:  # Mitsuba's own film, in the scalar variant
                 out = self._direct_pass(offset, out)
                 planes = tuple(out[..., c] for c in range(CHANNELS))
             if compiled:  # what the kernel needs of each pass: hit distances, white radiance
                 _store_pass(planes, np.asarray(offset), camera, along[k], values[k], z_min, z_max)
                 if k == centre:
-                    out = np.stack(planes, axis=-1) if out is None else out
-                    self._mitsuba_points = out[..., 3:6].copy()
-                    self._ground_truth = self._make_ground_truth(out, values[k, ..., 0] > 0)
-                    out = None if is_jit(self.mi) else out
+                    samples = interleave(planes) if out is None else out
+                    self._mitsuba_points = samples[..., 3:6].copy()
+                    self._ground_truth = self._make_ground_truth(samples, values[k, ..., 0] > 0)
+                    del samples
                 del planes
                 if progress is not None:
                     progress(k + 1, len(offsets))
@@ -268,6 +294,8 @@ class VirtualRig:
             if progress is not None:
                 progress(k + 1, len(offsets))
         del out
+        if ambient_sum is not None:
+            self._ambient = ambient_sum / np.float32(self.settings.ambient_spp)
         self._release_render_memory()  # before the transport matrix is assembled
         # Footprints whose samples lie more than MIXED_DEPTH_MM apart in depth (or partly miss)
         # straddle a depth discontinuity: their pixel-centre truth is ambiguous.
@@ -410,6 +438,8 @@ class VirtualRig:
             H, W = self.rig.camera.height, self.rig.camera.width
             if self.scene.ambient == 0:
                 self._ambient = np.zeros((H, W, 3), dtype=np.float32)
+            elif self._ambient_in_passes:
+                self._precompute()  # traces the ambient light with the sample passes
             else:
                 ambient_scene = self.mi.load_dict(
                     scene_dict(self.mi, self.scene, self.rig, 0.0, light="ambient")

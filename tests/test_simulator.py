@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import small_rig
+from conftest import roi_rig, small_rig
 from slscan.decode.frames import frame_stack
 from slscan.errors import SlscanError
 from slscan.simulate import (
@@ -20,6 +20,7 @@ from slscan.simulate import (
 from slscan.simulate.direct_samples import direct_samples, mitsuba_sensor_samples
 from slscan.simulate.mitsuba_scene import sensor_dict
 from slscan.simulate.renderer import FRAMES_IN_FLIGHT
+from slscan.simulate.scene import v_groove_scene
 from slscan.simulate.variant import is_jit
 from slscan.triangulate.lens import pixel_grid, project
 
@@ -234,6 +235,43 @@ def test_transport_renderer_matches_full_mitsuba_renders(texel_filter):
         # (two with scalar_rgb, whose ray arithmetic differs from the JIT variant's).
         flips = 1 if fast.mi.variant().startswith("llvm") else 2
         assert np.all(np.abs(a - b) <= flips * white / 9 + 1e-5)
+
+
+@pytest.mark.parametrize("scene", ["groove", "glossy"])
+def test_ambient_light_traced_in_the_passes_matches_mitsuba(scene):
+    """The transport method traces the ambient light with its sample passes (BSDF-sampled
+    rays from each hit); Mitsuba's own depth-2 render of it agrees: the image mean within
+    0.6 % (measured 0.03–0.3 %), 16×16-pixel blocks within 2 % median and 8 % worst (noise
+    at 64 and 256 rays per pixel: measured 0.9 % and 4.3 % in the groove, whose sides hide
+    part of the sky, 0.1 % and 0.7 % on a glossy sphere). A Lambertian plane under an open
+    sky reflects exactly albedo × ambient, with no noise at all."""
+    if scene == "groove":
+        scene = v_groove_scene()
+    else:
+        scene = Scene.from_dict(
+            {
+                "ambient": 0.02,
+                "objects": [
+                    {"shape": "plane", "point": [0, 0, 560], "normal": [0, 0, -1],
+                     "size": [2000, 2000], "albedo": 0.5},
+                    {"shape": "sphere", "center": [0, 0, 500], "radius": 30,
+                     "albedo": [0.7, 0.6, 0.5], "roughness": 0.2, "specular": 0.5},
+                ],
+            }
+        )  # fmt: skip
+    rig = roi_rig(160, 128)
+    traced = VirtualRig(scene, rig, RenderSettings(ambient_spp=64))
+    if not traced._ambient_in_passes:
+        pytest.skip("the ambient light is traced with the passes on a JIT variant only")
+    a = traced._ambient_image().astype(np.float64)
+    full = VirtualRig(scene, rig, RenderSettings(ambient_spp=256, method="mitsuba"))
+    b = full._ambient_image().astype(np.float64)
+    assert abs(a.mean() / b.mean() - 1) < 0.006
+    blocks = [x.reshape(8, 16, 10, 16, 3).mean(axis=(1, 3)) for x in (a, b)]
+    error = np.abs(blocks[0] / blocks[1] - 1)
+    assert np.median(error) < 0.02 and error.max() < 0.08
+    plane = VirtualRig(plane_scene(albedo=0.8, ambient=0.02), rig)._ambient_image()
+    np.testing.assert_allclose(plane, 0.8 * 0.02, rtol=1e-5)
 
 
 def test_global_illumination_adds_interreflections():
