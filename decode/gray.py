@@ -209,7 +209,7 @@ class GrayCode:
         to pass to :meth:`decode` of bands of the capture."""
         if not self.subpixel:
             return None
-        return noise_from_frames(frames, 2, len(frames), use_compiled(_kernels))
+        return noise_from_frames(frames, 2, len(frames))
 
     def decode(
         self, frames: Sequence[np.ndarray] | np.ndarray, noise: NoiseModel | None = None
@@ -237,7 +237,10 @@ class GrayCode:
         white, black = white_and_black(stack, scale)
         decoded, weak, refine_mask = self._integer_codes(stack, scale, compiled, white, black)
         if noise is None and self.subpixel:  # (as noise_model: the same frames)
-            noise = noise_from_pairs(stack[2:], white, black, scale)
+            if compiled:
+                noise = noise_from_pairs(stack[2:], white, black, scale)
+            else:  # from the camera's values, not the float stack's (as the compiled path)
+                noise = noise_from_frames(frames, 2, self.frame_count)
         # The integer codes go as their axis is refined (peak memory: 5 MB an array at 1.3 MP).
         results: list[np.ndarray | None] = []
         sigmas: list[np.ndarray | None] = []

@@ -156,20 +156,18 @@ def _bins(
 
 
 def noise_from_frames(
-    frames: Sequence[np.ndarray] | np.ndarray, first: int, stop: int, compiled: bool
+    frames: Sequence[np.ndarray] | np.ndarray, first: int, stop: int
 ) -> NoiseModel:
     """:func:`noise_from_pairs` of the pairs at frames ``first … stop − 1`` against the white
-    and black frames (0 and 1), as a decode computes it from the whole capture (in the
-    camera's type where ``compiled``, else as float32 in [0, 1]) but reading only the frames
-    it uses: for a capture decoded in bands (:mod:`slscan.decode.bands`)."""
-    from .frames import frame_stack, to_float_stack, white_and_black
+    and black frames (0 and 1), from the frames in the camera's own type (as the compiled
+    decoders read them: the NumPy decoders' stacks are float, whose levels are not the
+    camera's integer codes), reading only the frames it uses: for a decode, and for a capture
+    decoded in bands (:mod:`slscan.decode.bands`)."""
+    from .frames import frame_stack, white_and_black
 
     picked = [0, 1, *range(first, min(stop, first + 2 * NOISE_PAIRS))]
     head = np.stack([np.asarray(frames[i]) for i in picked])
-    if compiled:
-        stack, scale = frame_stack(head, len(picked))
-    else:
-        stack, scale = to_float_stack(head, len(picked)), np.float32(1.0)
+    stack, scale = frame_stack(head, len(picked))
     white, black = white_and_black(stack, scale)
     return noise_from_pairs(stack[2:], white, black, scale)
 
@@ -187,7 +185,14 @@ def noise_from_pairs(
     ``white`` and its dark frame from ``black`` by noise alone (variance 2σ² at the white and
     at the black level), which pins both ends of ``σ²(I)``. Every ``stride``-th pixel along
     each axis is enough for the fit. ``pairs`` may be in the camera's own type, with ``scale``
-    mapping its values to [0, 1]."""
+    mapping its values to [0, 1].
+
+    A sample's level is the mean of its two values, not the reference frame's value: the sum
+    of two equally noisy values is independent of their difference, while binned by one of
+    them the extreme bins gather that value's noise excursions and with them the largest
+    differences (on a uniformly lit surface this inflated the fitted noise floor 2–9×).
+    From integer frames the level is the sum of the two camera values (its code), halved
+    where it would overflow 16 bits."""
     n_pairs = min(max_pairs, len(pairs) // 2)
     if (
         use_compiled(_pair_samples)
@@ -200,13 +205,30 @@ def noise_from_pairs(
         )
         return fit_noise_model(levels, residuals, dof=1, scale=2.0, codes=codes)
     sub = (slice(None, None, stride), slice(None, None, stride))
-    pairs = np.multiply(pairs[: 2 * max_pairs][(slice(None), *sub)], scale, dtype=np.float32)
+    picked = np.asarray(pairs[: 2 * n_pairs][(slice(None), *sub)])
+    integer = picked.dtype.kind in "ui"
+    values = np.multiply(picked, scale, dtype=np.float32)
     white, black = white[sub], black[sub]
     contrast = white - black
+
+    shift = 1 if 2.0 / np.float64(scale) > 65535.5 else 0  # as the compiled sampling
+    unit = np.float64(scale) * (0.5 if shift == 0 else 1.0)
+
+    def level(raw: np.ndarray, value: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """The level of the samples of camera values ``raw`` (``value`` in [0, 1]) against
+        the reference frame's values ``reference`` (in [0, 1])."""
+        if not integer:
+            return 0.5 * (value.astype(np.float64) + reference.astype(np.float64))
+        code = (raw.astype(np.int64) + np.rint(reference / scale).astype(np.int64)) >> shift
+        return code.astype(np.float64) * unit
+
     levels, residuals = [], []
-    for p, q in zip(pairs[0::2], pairs[1::2], strict=True):
+    for k in range(n_pairs):
+        p, q = values[2 * k], values[2 * k + 1]
         clear = np.abs(p - q) > 0.5 * contrast
         bright, dark = np.maximum(p, q), np.minimum(p, q)
-        levels += [white[clear], black[clear]]
+        hi = np.maximum(picked[2 * k], picked[2 * k + 1])
+        lo = np.minimum(picked[2 * k], picked[2 * k + 1])
+        levels += [level(hi, bright, white)[clear], level(lo, dark, black)[clear]]
         residuals += [(bright - white)[clear] ** 2, (dark - black)[clear] ** 2]
     return fit_noise_model(np.concatenate(levels), np.concatenate(residuals), dof=1, scale=2.0)

@@ -18,9 +18,14 @@ from ..compiled import deferring_interrupts
 def pair_samples(pairs, white, black, scale, n_pairs, stride):  # pragma: no cover - compiled
     """``(levels, residuals, codes)`` (float64, float64, uint16) over every ``stride``-th
     pixel of each axis: per pair ``b`` < ``n_pairs`` of ``pairs`` (2k×H×W, pattern first),
-    where ``|p − q| > contrast / 2``, the white level then the black level of those pixels
-    (row-major), with ``(max(p, q) − white)²`` and ``(min(p, q) − black)²``."""
+    where ``|p − q| > contrast / 2``, the bright samples then the dark ones of those pixels
+    (row-major): ``(max(p, q) − white)²`` at the level of ``max(p, q)`` and ``white``
+    together, ``(min(p, q) − black)²`` at that of ``min(p, q)`` and ``black`` (see
+    :func:`slscan.decode.noise.noise_from_pairs`)."""
     _, H, W = pairs.shape
+    # The sum of two camera values, halved where it would overflow 16 bits.
+    shift = 1 if 2.0 / np.float64(scale) > 65535.5 else 0
+    unit = np.float64(scale) * (0.5 if shift == 0 else 1.0)
     h = (H + stride - 1) // stride
     w = (W + stride - 1) // stride
     counts = np.zeros((n_pairs, h + 1), np.int64)
@@ -56,12 +61,16 @@ def pair_samples(pairs, white, black, scale, n_pairs, stride):  # pragma: no cov
                     continue
                 bright = (max(p, q) - wh) ** 2
                 dark = (min(p, q) - bl) ** 2
-                levels[k] = np.float64(wh)
+                hi = max(pairs[2 * b, yy, xx], pairs[2 * b + 1, yy, xx])
+                lo = min(pairs[2 * b, yy, xx], pairs[2 * b + 1, yy, xx])
+                code_hi = (np.int64(hi) + np.int64(np.rint(wh / scale))) >> shift
+                code_lo = (np.int64(lo) + np.int64(np.rint(bl / scale))) >> shift
+                levels[k] = np.float64(code_hi) * unit
                 residuals[k] = np.float64(bright)
-                codes[k] = np.uint16(np.rint(wh / scale))
-                levels[k + n_b] = np.float64(bl)
+                codes[k] = np.uint16(code_hi)
+                levels[k + n_b] = np.float64(code_lo) * unit
                 residuals[k + n_b] = np.float64(dark)
-                codes[k + n_b] = np.uint16(np.rint(bl / scale))
+                codes[k + n_b] = np.uint16(code_lo)
                 k += 1
     return levels, residuals, codes
 

@@ -204,10 +204,9 @@ class PhaseShift(AxisPatterns):
                 models.append(self._offset_noise(*offsets))
                 k += self.steps * len(self._periods(size))
             return tuple(models)
-        compiled = use_compiled(_kernel)
         for _, size in self._axes():
             bits = PeriodCode(size, self.period).bits
-            models.append(noise_from_frames(frames, k, k + 2 * bits, compiled))
+            models.append(noise_from_frames(frames, k, k + 2 * bits))
             k += 2 * bits + self.steps * len(self._periods(size))
         return tuple(models)
 
@@ -235,6 +234,7 @@ class PhaseShift(AxisPatterns):
         k = 2
         for i, (axis, size) in enumerate(self._axes()):  # (Gray unwrapping: see above)
             code = PeriodCode(size, self.period)
+            first = k  # this axis's Gray pairs
             gray_pairs = stack[k : k + 2 * code.bits]
             k += 2 * code.bits
             fit = wrapped_phase(stack[k : k + self.steps])
@@ -248,7 +248,9 @@ class PhaseShift(AxisPatterns):
             # black, and the larger noise they imply rejects the pixels they corrupt (one
             # model for both axes decoded half the V-groove with 1.3 % gross errors); their
             # redundancy is one no pattern distortion (gamma) disturbs.
-            axis_noise = (noise[i] if noise else None) or noise_from_pairs(gray_pairs, white, black)
+            axis_noise = (noise[i] if noise else None) or noise_from_frames(
+                frames, first, first + 2 * code.bits
+            )
             sigma = self._phase_sigma(fit.sin2_weighted, fit.modulation, axis_noise)
             sigma *= self.period / TWO_PI
             out.add(axis, x, sigma, ok & (sigma <= self.max_sigma))

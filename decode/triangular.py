@@ -187,7 +187,7 @@ class Triangular(AxisPatterns):
     def noise_model(self, frames: Sequence[np.ndarray] | np.ndarray) -> NoiseModel:
         """The camera noise :meth:`decode` estimates from a capture, reading only the frames
         it comes from: to pass to :meth:`decode` of bands of the capture."""
-        return noise_from_frames(frames, 2, len(frames), use_compiled(_kernel))
+        return noise_from_frames(frames, 2, len(frames))
 
     def decode(
         self, frames: Sequence[np.ndarray] | np.ndarray, noise: NoiseModel | None = None
@@ -204,7 +204,7 @@ class Triangular(AxisPatterns):
         stack = to_float_stack(frames, self.frame_count)
         white, black = stack[0], stack[1]
         lit, inv_c = lit_pixels(white, black, self.min_contrast)
-        noise = noise or noise_from_pairs(stack[2:], white, black)
+        noise = noise or noise_from_frames(frames, 2, self.frame_count)
         mask = lit & (white < 0.999)
         out = {"col": None, "row": None}
         k = 2
