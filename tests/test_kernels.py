@@ -583,3 +583,29 @@ def test_ply_written_in_blocks_of_rows(sphere_rig, tmp_path, monkeypatch):
         scan.save_ply(tmp_path / "whole.ply")
     assert (tmp_path / "whole.ply").read_bytes() == (tmp_path / "blocks.ply").read_bytes()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["blocks.ply", "whole.ply"]
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
+def test_noise_fit_matches_the_sensor_on_a_uniform_plane(compiled, monkeypatch):
+    """On a uniformly lit plane (under strong ambient light: black level ≈ 0.27, white
+    ≈ 0.83) the noise fitted from the Gray pairs is the sensor's own: shot noise I/10 000,
+    read noise 5 e⁻ and the 8-bit quantisation, within 15 % at both levels (measured 2–8 %;
+    with each sample binned by its reference frame's value, the black level's came out 40 %
+    high: its bins sorted by the noise of that value)."""
+    from slscan.decode.noise import noise_from_frames
+    from slscan.simulate.scene import plane_scene
+
+    if not compiled:
+        monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
+    rig = roi_rig(200, 200)
+    sensor = SensorModel()
+    vr = VirtualRig(plane_scene(ambient=0.5), rig, RenderSettings(projector_filter="bilinear"))
+    frames = vr.capture(GrayCode(*rig.projector.size).patterns())
+    model = noise_from_frames(frames, 2, len(frames))
+    for frame in frames[:2]:
+        level = float(np.mean(frame)) / sensor.max_dn
+        electrons = level * sensor.full_well
+        true = (electrons + sensor.read_noise**2) / sensor.full_well**2 + 1 / (
+            12 * sensor.max_dn**2
+        )
+        assert abs(model.variance(np.array(level)) / true - 1) < 0.15, (level, model)
