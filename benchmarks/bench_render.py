@@ -84,7 +84,7 @@ def run(quick: bool = False) -> list[Row]:
             "44-frame Gray capture, direct light (load + precompute + frames)",
             total,
             1 if quick else 3,
-            note="target ≤ 10 s on 2 cores",
+            note="target ≤ 2.5 s on 2 cores (issue 12)",
         )
     )
 
