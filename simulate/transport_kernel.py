@@ -40,6 +40,18 @@ def _corner_weight(corner, fu, fv):  # pragma: no cover - compiled
 
 
 @njit(inline="always")
+def _weight_inside(c0, r0, fu, fv, Wp, Hp):  # pragma: no cover - compiled
+    """The bilinear weight of a lookup at texel corner (``c0``, ``r0``) that falls on the
+    projector's ``Wp × Hp`` texels (each corner's share is divided by it: the light of a
+    lookup past the edge goes to the texels inside)."""
+    total = 0.0
+    for corner in range(4):
+        if 0 <= c0 + corner % 2 < Wp and 0 <= r0 + corner // 2 < Hp:
+            total += _corner_weight(corner, fu, fv)
+    return total
+
+
+@njit(inline="always")
 def _pixel_entries(
     along, values, ray_x, ray_y, y, x, KR, Kt, Wp, Hp, bilinear, count_only,
     tex, val, su, sv, sk, grid, seen,
@@ -94,11 +106,7 @@ def _pixel_entries(
         if bilinear:
             c0, r0 = np.floor(u), np.floor(v)
             fu, fv = u - c0, v - r0
-            total = 0.0
-            if not count_only:
-                for corner in range(4):
-                    if 0 <= c0 + corner % 2 < Wp and 0 <= r0 + corner // 2 < Hp:
-                        total += _corner_weight(corner, fu, fv)
+            total = 0.0 if count_only else _weight_inside(c0, r0, fu, fv, Wp, Hp)
             for corner in range(4):
                 cw = _corner_weight(corner, fu, fv)
                 col, row = c0 + corner % 2, r0 + corner // 2
@@ -150,10 +158,7 @@ def _merge_by_search(
         if bilinear:
             c0, r0 = np.floor(u), np.floor(v)
             fu, fv = u - c0, v - r0
-            total = 0.0
-            for corner in range(4):
-                if 0 <= c0 + corner % 2 < Wp and 0 <= r0 + corner // 2 < Hp:
-                    total += _corner_weight(corner, fu, fv)
+            total = _weight_inside(c0, r0, fu, fv, Wp, Hp)
             for corner in range(4):
                 cw = _corner_weight(corner, fu, fv)
                 col, row = c0 + corner % 2, r0 + corner // 2
