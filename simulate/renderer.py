@@ -34,7 +34,6 @@ from .direct_samples import (
     CHANNELS,
     AmbientRays,
     direct_sample_planes,
-    direct_samples,
     interleave,
     mitsuba_sensor_samples,
 )
@@ -176,16 +175,6 @@ class VirtualRig:
         # where a fresh NumPy image per pass pays the page faults of 47 MB each time.
         return np.asarray(img, dtype=np.float32)
 
-    def _direct_pass(
-        self, offset: tuple[float, float], out: np.ndarray | None = None
-    ) -> np.ndarray:
-        """Radiance under the current (white) texture, hit points and normals of the rays
-        through image points (x + ox, y + oy): ``H×W×9`` float32 (see :mod:`.direct_samples`;
-        Mitsuba's own sensor and ``aov`` film in the scalar variant)."""
-        if is_jit(self.mi):
-            return direct_samples(self.mi, self._mi_scene, self.rig.camera, offset, out)
-        return mitsuba_sensor_samples(self._render, self.mi, self.rig.camera, offset)
-
     def _sample_offsets(self) -> list[tuple[float, float]]:
         n = self.settings.samples_per_axis
         steps = [(i + 0.5) / n - 0.5 for i in range(n)]
@@ -259,8 +248,8 @@ class VirtualRig:
                     ambient_sum[..., c] += ambient[c]
                 if not compiled:
                     out = interleave(planes, out)
-            else:  # Mitsuba's own film, in the scalar variant
-                out = self._direct_pass(offset, out)
+            else:  # Mitsuba's own sensor and `aov` film, in the scalar variant
+                out = mitsuba_sensor_samples(self._render, self.mi, self.rig.camera, offset)
                 planes = tuple(out[..., c] for c in range(CHANNELS))
             if compiled:  # what the kernel needs of each pass: hit distances, white radiance
                 _store_pass(planes, np.asarray(offset), camera, along[k], values[k], z_min, z_max)
