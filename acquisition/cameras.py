@@ -16,13 +16,13 @@ import threading
 import warnings
 from collections import deque
 from collections.abc import Sequence
-from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..opencv_log import quiet_opencv
 from .devices import Clock, DeviceError, Frame, MonotonicClock, check_patterns
 
 
@@ -55,7 +55,7 @@ class OpenCVCamera:
         self.clock = clock or MonotonicClock()
         self.sequence_file = isinstance(source, str) and "%" in source
         api = cv2.CAP_IMAGES if self.sequence_file else cv2.CAP_ANY
-        with _quiet_opencv():  # its "can't open camera by index": ours says it in one line
+        with quiet_opencv():  # its "can't open camera by index": ours says it in one line
             self._cap = cv2.VideoCapture(source, api)
         if not self._cap.isOpened():
             what = f"index {source}" if isinstance(source, int) else repr(source)
@@ -259,25 +259,10 @@ class NullProjector:
         pass
 
 
-@contextmanager
-def _quiet_opencv():
-    """OpenCV's log silenced for a while (its warnings for a camera that is not there)."""
-    logging = getattr(getattr(cv2, "utils", None), "logging", None)
-    if logging is None:
-        yield
-        return
-    level = logging.getLogLevel()
-    logging.setLogLevel(logging.LOG_LEVEL_SILENT)
-    try:
-        yield
-    finally:
-        logging.setLogLevel(level)
-
-
 def list_cameras(max_index: int = 8) -> list[tuple[int, int, int]]:
     """OpenCV camera indices that open and deliver a frame: (index, width, height)."""
     found = []
-    with _quiet_opencv():
+    with quiet_opencv():
         for i in range(max_index):
             cap = cv2.VideoCapture(i)
             if cap.isOpened():

@@ -170,3 +170,11 @@ def test_malformed_rig_files_give_one_line(tmp_path, capsys, text, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"slscan: error: rig file {path}"), err
     assert not (tmp_path / "cap").exists()
+
+
+def test_unwritable_rig_file_is_one_line(tmp_path, capfd):
+    """A rig saved where no file can be written: slscan's error, and not OpenCV's C++ warning
+    for the same failure on the terminal before it."""
+    with pytest.raises(RigFileError, match="cannot write rig file"):
+        default_rig().save(tmp_path / "no such folder" / "rig.yml")
+    assert "persistence" not in capfd.readouterr().err

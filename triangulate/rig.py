@@ -18,6 +18,7 @@ import numpy as np
 
 from ..decode.response import response_lut
 from ..errors import SlscanError
+from ..opencv_log import quiet_opencv
 
 
 class RigFileError(SlscanError):
@@ -162,7 +163,8 @@ class Rig:
     # ------------------------------------------------------------------ file format
     def save(self, path: str | Path) -> None:
         """Write the rig as OpenCV FileStorage (YAML, or XML when the suffix is .xml)."""
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        with quiet_opencv():  # its "Can't open file": the error below says it in one line
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
         if not fs.isOpened():
             raise RigFileError(f"cannot write rig file {path}")
         fs.write("format", "slscan-rig-1")
