@@ -18,35 +18,70 @@ from ..compiled import deferring_interrupts
 
 
 @njit(inline="always")
-def _close(points, mask, y0, x0, y1, x1, fx, ratio):  # pragma: no cover - compiled
-    if not (mask[y0, x0] and mask[y1, x1]):
-        return False
-    dx = points[y0, x0, 0] - points[y1, x1, 0]
-    dy = points[y0, x0, 1] - points[y1, x1, 1]
-    dz = points[y0, x0, 2] - points[y1, x1, 2]
+def _near(ax, ay, az, bx, by, bz, fx, ratio):  # pragma: no cover - compiled
+    """Whether two points (a, b; mm, NaN coordinates count as 0 apart) are closer than
+    ``ratio`` pixel footprints (z / fx mm, z the nearer one's depth), without branches."""
+    dx = ax - bx
+    dy = ay - by
+    dz = az - bz
     dist = np.sqrt(
         (dx if np.isfinite(dx) else 0.0) ** 2
         + (dy if np.isfinite(dy) else 0.0) ** 2
         + (dz if np.isfinite(dz) else 0.0) ** 2
     )
-    z = min(points[y0, x0, 2], points[y1, x1, 2])
+    z = min(az, bz)
     z = z if np.isfinite(z) else 0.0
     return dist <= ratio * z / fx
+
+
+@njit(inline="always")
+def _close(points, mask, y0, x0, y1, x1, fx, ratio):  # pragma: no cover - compiled
+    """Whether pixels (y0, x0) and (y1, x1) are both valid and their points closer than
+    ``ratio`` pixel footprints (:func:`_near`)."""
+    if not (mask[y0, x0] and mask[y1, x1]):
+        return False
+    return _near(
+        points[y0, x0, 0], points[y0, x0, 1], points[y0, x0, 2],
+        points[y1, x1, 0], points[y1, x1, 1], points[y1, x1, 2], fx, ratio,
+    )  # fmt: skip
+
+
+@njit(inline="always")
+def _row_planes(points, y, planes, first):  # pragma: no cover - compiled
+    """Row ``y`` of an H×W×3 point map into rows ``first``, ``first + 1``, ``first + 2`` of
+    ``planes`` (x, y, z): the loops over a row then read each coordinate in order, and
+    vectorise (reading them interleaved, they ran one pixel at a time)."""
+    for x in range(points.shape[1]):
+        planes[first, x] = points[y, x, 0]
+        planes[first + 1, x] = points[y, x, 1]
+        planes[first + 2, x] = points[y, x, 2]
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def continuity(points, mask, fx, ratio):  # pragma: no cover - compiled
     """Horizontal (H×(W−1)) and vertical ((H−1)×W) neighbour pairs both valid and closer
-    than ``ratio`` pixel footprints (z / fx mm)."""
+    than ``ratio`` pixel footprints (z / fx mm): :func:`_close` of each pair, computed for
+    every pair of a row at once from its planes and the next row's."""
     H, W = mask.shape
     right = np.zeros((H, W - 1), np.bool_)
     down = np.zeros((max(H - 1, 0), W), np.bool_)
     for y in prange(H):
+        rows = np.empty((6, W))  # this row's x, y, z planes, then the next row's
+        _row_planes(points, y, rows, 0)
         for x in range(W - 1):
-            right[y, x] = _close(points, mask, y, x, y, x + 1, fx, ratio)
+            near = _near(
+                rows[0, x], rows[1, x], rows[2, x], rows[0, x + 1], rows[1, x + 1],
+                rows[2, x + 1], fx, ratio,
+            )  # fmt: skip
+            right[y, x] = mask[y, x] & mask[y, x + 1] & near
         if y < H - 1:
+            _row_planes(points, y + 1, rows, 3)
             for x in range(W):
-                down[y, x] = _close(points, mask, y, x, y + 1, x, fx, ratio)
+                near = _near(
+                    rows[0, x], rows[1, x], rows[2, x], rows[3, x], rows[4, x], rows[5, x],
+                    fx, ratio,
+                )  # fmt: skip
+                down[y, x] = mask[y, x] & mask[y + 1, x] & near
     return right, down
 
 
@@ -151,6 +186,38 @@ def component_sizes(mask, right, down):  # pragma: no cover - compiled
     return out
 
 
+@njit(inline="always")
+def _normal_at(rows, flags, valid, x, left, right):  # pragma: no cover - compiled
+    """The normal at pixel ``x`` of a row (:func:`normals`) from ``rows`` (the planes of the
+    rows above, at and below it), ``flags`` (its continuity with its right, left, lower and
+    upper neighbours) and whether it is valid; ``left``, ``right``: its neighbours' columns.
+    NaN where undefined."""
+    p0, p1, p2 = rows[3, x], rows[4, x], rows[5, x]
+    r, l, d, u = flags[0, x], flags[1, x], flags[2, x], flags[3, x]
+    # The tangents: central differences, one-sided where a neighbour is not continuous (the
+    # sums start at 0.0, as the NumPy version's do).
+    tx0 = 0.0 + (rows[3, right] - p0 if r else 0.0) + (p0 - rows[3, left] if l else 0.0)
+    tx1 = 0.0 + (rows[4, right] - p1 if r else 0.0) + (p1 - rows[4, left] if l else 0.0)
+    tx2 = 0.0 + (rows[5, right] - p2 if r else 0.0) + (p2 - rows[5, left] if l else 0.0)
+    ty0 = 0.0 + (rows[6, x] - p0 if d else 0.0) + (p0 - rows[0, x] if u else 0.0)
+    ty1 = 0.0 + (rows[7, x] - p1 if d else 0.0) + (p1 - rows[1, x] if u else 0.0)
+    ty2 = 0.0 + (rows[8, x] - p2 if d else 0.0) + (p2 - rows[2, x] if u else 0.0)
+    # (down × right) points towards the camera for a facing surface.
+    n0 = ty1 * tx2 - ty2 * tx1
+    n1 = ty2 * tx0 - ty0 * tx2
+    n2 = ty0 * tx1 - ty1 * tx0
+    norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    good = valid & (r | l) & (d | u) & (norm > 0)
+    n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
+    flip = n0 * p0 + n1 * p1 + n2 * p2 > 0
+    nan = np.nan
+    return (
+        (-n0 if flip else n0) if good else nan,
+        (-n1 if flip else n1) if good else nan,
+        (-n2 if flip else n2) if good else nan,
+    )
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def normals(points, mask, right, down):  # pragma: no cover - compiled
     """Normals from central differences along x and y (one-sided at borders and
@@ -158,48 +225,36 @@ def normals(points, mask, right, down):  # pragma: no cover - compiled
     towards the camera; NaN where undefined."""
     H, W = mask.shape
     out = np.empty((H, W, 3), np.float64)
-    for y in prange(H):
+    for task in prange(H):
+        y = np.int64(task)  # (prange's index is unsigned: mixed with a signed one, a float)
+        # Rows y − 1, y, y + 1 as planes (0 beyond the map), the continuity flags and the
+        # normals as one array each: the row's loop then reads two arrays and writes one
+        # (with a dozen, the vectoriser gave up checking them all for overlap).
+        rows = np.zeros((9, W))
+        for k in range(3):
+            if 0 <= y - 1 + k < H:
+                _row_planes(points, y - 1 + k, rows, 3 * k)
+        flags = np.zeros((4, W), np.bool_)
+        for x in range(W - 1):
+            flags[0, x] = right[y, x]
+            flags[1, x + 1] = right[y, x]
+        if y < H - 1:
+            for x in range(W):
+                flags[2, x] = down[y, x]
+        if y > 0:
+            for x in range(W):
+                flags[3, x] = down[y - 1, x]
+        valid = mask[y]
+        row = np.empty((3, W))
+        for x in range(1, W - 1):  # the neighbours' columns in order: this loop vectorises
+            row[0, x], row[1, x], row[2, x] = _normal_at(rows, flags, valid[x], x, x - 1, x + 1)
+        for x in (0, W - 1):  # (no continuous neighbour beyond the border)
+            left, right_x = max(x - 1, 0), min(x + 1, W - 1)
+            row[0, x], row[1, x], row[2, x] = _normal_at(rows, flags, valid[x], x, left, right_x)
         for x in range(W):
-            # The tangents in scalars: small arrays here were allocated for every pixel.
-            tx0 = tx1 = tx2 = ty0 = ty1 = ty2 = 0.0
-            okx = False
-            oky = False
-            if x < W - 1 and right[y, x]:
-                tx0 += points[y, x + 1, 0] - points[y, x, 0]
-                tx1 += points[y, x + 1, 1] - points[y, x, 1]
-                tx2 += points[y, x + 1, 2] - points[y, x, 2]
-                okx = True
-            if x > 0 and right[y, x - 1]:
-                tx0 += points[y, x, 0] - points[y, x - 1, 0]
-                tx1 += points[y, x, 1] - points[y, x - 1, 1]
-                tx2 += points[y, x, 2] - points[y, x - 1, 2]
-                okx = True
-            if y < H - 1 and down[y, x]:
-                ty0 += points[y + 1, x, 0] - points[y, x, 0]
-                ty1 += points[y + 1, x, 1] - points[y, x, 1]
-                ty2 += points[y + 1, x, 2] - points[y, x, 2]
-                oky = True
-            if y > 0 and down[y - 1, x]:
-                ty0 += points[y, x, 0] - points[y - 1, x, 0]
-                ty1 += points[y, x, 1] - points[y - 1, x, 1]
-                ty2 += points[y, x, 2] - points[y - 1, x, 2]
-                oky = True
-            # (down × right) points towards the camera for a facing surface.
-            n0 = ty1 * tx2 - ty2 * tx1
-            n1 = ty2 * tx0 - ty0 * tx2
-            n2 = ty0 * tx1 - ty1 * tx0
-            norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-            if not (mask[y, x] and okx and oky and norm > 0):
-                out[y, x, 0] = np.nan
-                out[y, x, 1] = np.nan
-                out[y, x, 2] = np.nan
-                continue
-            n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
-            if n0 * points[y, x, 0] + n1 * points[y, x, 1] + n2 * points[y, x, 2] > 0:
-                n0, n1, n2 = -n0, -n1, -n2
-            out[y, x, 0] = n0
-            out[y, x, 1] = n1
-            out[y, x, 2] = n2
+            out[y, x, 0] = row[0, x]
+            out[y, x, 1] = row[1, x]
+            out[y, x, 2] = row[2, x]
     return out
 
 
