@@ -190,17 +190,26 @@ def test_range_map_kernels_match_numpy(monkeypatch):
     mask[9, 9:14] = mask[13, 9:14] = mask[9:14, 9] = mask[9:14, 13] = False  # a 3×3 speck
     points[~mask] = np.nan
     fx = rig.camera.fx
-    fast = (
-        outliers.reject_outliers(points, mask, fx, 8.0, 20),
-        grid_normals(points, mask, fx, 8.0),
-        grid_faces(points, mask, fx, 8.0),
-    )
+
+    def products():
+        return (
+            outliers.reject_outliers(points, mask, fx, 8.0, 20),
+            grid_normals(points, mask, fx, 8.0),
+            grid_faces(points, mask, fx, 8.0),
+            # the kept pixels and their continuity (one compiled call), with and without
+            # the small components' removal
+            [outliers.reject_outliers_with_continuity(points, mask, fx, 8.0, m) for m in (0, 20)],
+        )
+
+    fast = products()
     monkeypatch.setenv("SLSCAN_NO_NUMBA", "1")
-    slow = (
-        outliers.reject_outliers(points, mask, fx, 8.0, 20),
-        grid_normals(points, mask, fx, 8.0),
-        grid_faces(points, mask, fx, 8.0),
-    )
+    slow = products()
+    for (keep_a, (right_a, down_a)), (keep_b, (right_b, down_b)) in zip(
+        fast[3], slow[3], strict=True
+    ):
+        assert np.array_equal(keep_a, keep_b)
+        assert np.array_equal(right_a, right_b) and np.array_equal(down_a, down_b)
+    assert fast[3][1][0].sum() < fast[3][0][0].sum()  # the speck goes with components only
     assert np.array_equal(fast[2], slow[2])  # the same triangles in the same order
     assert len(fast[2]) > 1.5 * mask.sum()
     assert np.array_equal(fast[0], slow[0])

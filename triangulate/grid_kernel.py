@@ -57,11 +57,10 @@ def _row_planes(points, y, planes, first):  # pragma: no cover - compiled
         planes[first + 2, x] = points[y, x, 2]
 
 
-@njit(parallel=True, cache=True, error_model="numpy")
-def continuity(points, mask, fx, ratio):  # pragma: no cover - compiled
-    """Horizontal (H×(W−1)) and vertical ((H−1)×W) neighbour pairs both valid and closer
-    than ``ratio`` pixel footprints (z / fx mm): :func:`_close` of each pair, computed for
-    every pair of a row at once from its planes and the next row's."""
+@njit(inline="always")
+def _continuity(points, mask, fx, ratio):  # pragma: no cover - compiled
+    """:func:`continuity`, inlined where another kernel needs it (a compiled function it
+    called would keep its own parallel loops, which a build made ahead of time cannot)."""
     H, W = mask.shape
     right = np.zeros((H, W - 1), np.bool_)
     down = np.zeros((max(H - 1, 0), W), np.bool_)
@@ -85,10 +84,17 @@ def continuity(points, mask, fx, ratio):  # pragma: no cover - compiled
     return right, down
 
 
-@njit(parallel=True, cache=True)
-def flying(mask, right, down):  # pragma: no cover - compiled
-    """Valid pixels that along x or along y have a valid neighbour they are discontinuous
-    from and no neighbour they are continuous with."""
+@njit(parallel=True, cache=True, error_model="numpy")
+def continuity(points, mask, fx, ratio):  # pragma: no cover - compiled
+    """Horizontal (H×(W−1)) and vertical ((H−1)×W) neighbour pairs both valid and closer
+    than ``ratio`` pixel footprints (z / fx mm): :func:`_close` of each pair, computed for
+    every pair of a row at once from its planes and the next row's."""
+    return _continuity(points, mask, fx, ratio)
+
+
+@njit(inline="always")
+def _flying(mask, right, down):  # pragma: no cover - compiled
+    """:func:`flying`, inlined where another kernel needs it (as :func:`_continuity`)."""
     H, W = mask.shape
     out = np.zeros((H, W), np.bool_)
     for y in prange(H):
@@ -117,6 +123,13 @@ def flying(mask, right, down):  # pragma: no cover - compiled
     return out
 
 
+@njit(parallel=True, cache=True)
+def flying(mask, right, down):  # pragma: no cover - compiled
+    """Valid pixels that along x or along y have a valid neighbour they are discontinuous
+    from and no neighbour they are continuous with."""
+    return _flying(mask, right, down)
+
+
 @njit(inline="always")
 def _root(parent, i):  # pragma: no cover - compiled
     while parent[i] != i:
@@ -125,16 +138,11 @@ def _root(parent, i):  # pragma: no cover - compiled
     return i
 
 
-@njit(parallel=True, cache=True)
-def component_sizes(mask, right, down):  # pragma: no cover - compiled
-    """Per pixel, the size of its 4-connected component through the continuous pairs
-    (``right``, ``down``) among ``mask`` pixels (0 outside the mask).
-
-    Union–find over runs, not pixels: each row splits into runs of pixels joined by
-    ``right`` (rows in parallel), and only the ``down`` pairs join runs — a pair that joins
-    the same two runs as the pair before it (most, on a surface) is skipped without a
-    look-up. Indices and counts in 32 bits (the arrays are read and written whole several
-    times: half the memory traffic of 64; 2³² pixels is 65 536² of them)."""
+@njit(inline="always")
+def _component_roots(mask, right, down):  # pragma: no cover - compiled
+    """The union–find of :func:`component_sizes`: per pixel its run (the flat index of the
+    run's first pixel), per run start its component's root, and per root the component's
+    pixels in ``mask`` (``run``, ``parent``, ``size``; n-sized, 32-bit)."""
     H, W = mask.shape
     n = H * W
     if n >= 2**32:
@@ -177,13 +185,69 @@ def component_sizes(mask, right, down):  # pragma: no cover - compiled
             root = np.uint64(parent[np.uint64(parent[i])])
             parent[i] = root
             size[root] += count[i]
+    return run, parent, size
+
+
+@njit(parallel=True, cache=True)
+def component_sizes(mask, right, down):  # pragma: no cover - compiled
+    """Per pixel, the size of its 4-connected component through the continuous pairs
+    (``right``, ``down``) among ``mask`` pixels (0 outside the mask).
+
+    Union–find over runs, not pixels: each row splits into runs of pixels joined by
+    ``right`` (rows in parallel), and only the ``down`` pairs join runs — a pair that joins
+    the same two runs as the pair before it (most, on a surface) is skipped without a
+    look-up. Indices and counts in 32 bits (the arrays are read and written whole several
+    times: half the memory traffic of 64; 2³² pixels is 65 536² of them)."""
+    H, W = mask.shape
+    run, parent, size = _component_roots(mask, right, down)
     flat = mask.reshape(-1)
     out = np.zeros((H, W), np.int64)
     flat_out = out.reshape(-1)
-    for i in prange(n):
+    for i in prange(H * W):
         if flat[i]:
             flat_out[i] = size[np.uint64(parent[np.uint64(run[i])])]
     return out
+
+
+@njit(inline="always")
+def _keep_pairs(keep, right, down):  # pragma: no cover - compiled
+    """``right`` and ``down`` less the pairs that touch a pixel not in ``keep``, in place."""
+    H, W = keep.shape
+    for y in prange(H):
+        for x in range(W - 1):
+            right[y, x] = right[y, x] & keep[y, x] & keep[y, x + 1]
+        if y < H - 1:
+            for x in range(W):
+                down[y, x] = down[y, x] & keep[y, x] & keep[y + 1, x]
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def reject(points, mask, fx, ratio, min_component):  # pragma: no cover - compiled
+    """:func:`slscan.triangulate.outliers.reject_outliers_with_continuity` in one call: the
+    continuity of ``mask``'s points, the mask without flying pixels, then without the
+    components of fewer than ``min_component`` pixels (``keep``), and the continuity among
+    the kept pixels (``right``, ``down``). Returns ``keep, right, down``."""
+    H, W = mask.shape
+    right, down = _continuity(points, mask, fx, ratio)
+    keep = _flying(mask, right, down)
+    for y in prange(H):
+        for x in range(W):
+            keep[y, x] = mask[y, x] & (not keep[y, x])
+    _keep_pairs(keep, right, down)
+    if min_component > 1:
+        run, parent, size = _component_roots(keep, right, down)
+        small = np.zeros(H, np.bool_)  # per row: whether it lost a pixel
+        width = np.uint64(W)
+        for y in prange(H):
+            row = np.uint64(y) * width
+            for x in range(W):
+                i = row + np.uint64(x)
+                if keep[y, x] and size[np.uint64(parent[np.uint64(run[i])])] < min_component:
+                    keep[y, x] = False
+                    small[y] = True
+        if small.any():
+            _keep_pairs(keep, right, down)
+    return keep, right, down
 
 
 @njit(inline="always")
@@ -410,4 +474,5 @@ continuity, flying, component_sizes, normals, grid_faces, finite_points, finish_
         continuity, flying, component_sizes, normals, grid_faces, finite_points, finish_map
     )
 )
+reject = deferring_interrupts(reject)
 ply_vertices = deferring_interrupts(ply_vertices)

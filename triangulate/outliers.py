@@ -151,6 +151,15 @@ def reject_outliers_with_continuity(
     continuous among the kept pixels exactly when it was among all and both are kept), for
     :func:`~slscan.triangulate.rangemap.grid_normals` of the kept map without a second
     pass over the points."""
+    if compiled():  # the same steps in one compiled call
+        keep, right, down = _kernels.reject(
+            np.ascontiguousarray(points, dtype=np.float64),
+            np.ascontiguousarray(mask),
+            float(fx),
+            float(max_edge_ratio),
+            int(min_component),
+        )
+        return keep, (right, down)
     right, down = continuity(points, mask, fx, max_edge_ratio)
     keep = mask & ~flying_pixels(points, mask, fx, max_edge_ratio, (right, down))
     # The continuity of the kept pixels: the same pairs, less those touching a dropped one.
