@@ -1,6 +1,7 @@
 """Compiled (Numba) kernels of the range-map products on the pixel grid: neighbour
 continuity (:func:`slscan.triangulate.outliers.continuity`), flying pixels, the sizes of
-continuity components (union–find instead of a sparse graph of every pixel), normals
+continuity components (union–find instead of a sparse graph of every pixel), the three
+as one rejection (:func:`slscan.triangulate.outliers.reject_outliers_with_continuity`), normals
 (:func:`slscan.triangulate.rangemap.grid_normals`), the mesh's triangles
 (:func:`~slscan.triangulate.rangemap.grid_faces`), a range map's finite points and
 per-pixel outputs (:meth:`~slscan.triangulate.rangemap.RangeMap.from_correspondence`) and
