@@ -17,6 +17,7 @@ Frames then pass through the projector response and the camera sensor model.
 from __future__ import annotations
 
 import os
+import weakref
 from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -569,7 +570,19 @@ class VirtualRig:
         self.precompute()  # what frames share, computed once, here
         if not self.settings.sensor.color:
             self._ambient_in_camera()
-        return _frame_pool().submit(self.frame, pattern, index)
+        # The worker holds the rig weakly: the last reference, and with it the Mitsuba
+        # scene's release, stays with the caller's thread (a scene freed on a worker while
+        # the caller loads the next one through Mitsuba is a race inside Dr.Jit).
+        return _frame_pool().submit(_frame_of, weakref.ref(self), pattern, index)
+
+
+def _frame_of(rig: weakref.ref[VirtualRig], pattern: np.ndarray, index: int) -> np.ndarray:
+    """:meth:`VirtualRig.frame` of a weakly held rig, on a worker thread; its local reference
+    is gone when it returns, before the caller sees the frame."""
+    virtual_rig = rig()
+    if virtual_rig is None:  # (its caller gave it up: nobody waits for this frame)
+        raise SlscanError("the virtual rig was released before its frame was rendered")
+    return virtual_rig.frame(pattern, index)
 
 
 FRAMES_IN_FLIGHT = max(1, min(4, os.cpu_count() or 1))
