@@ -189,6 +189,13 @@ def _component_roots(mask, right, down):  # pragma: no cover - compiled
     return run, parent, size
 
 
+@njit(inline="always")
+def _size_of(run, parent, size, i):  # pragma: no cover - compiled
+    """The size of pixel ``i``'s component (flat index; :func:`_component_roots`' arrays:
+    after them, a run start's parent is its root)."""
+    return size[np.uint64(parent[np.uint64(run[i])])]
+
+
 @njit(parallel=True, cache=True)
 def component_sizes(mask, right, down):  # pragma: no cover - compiled
     """Per pixel, the size of its 4-connected component through the continuous pairs
@@ -206,7 +213,7 @@ def component_sizes(mask, right, down):  # pragma: no cover - compiled
     flat_out = out.reshape(-1)
     for i in prange(H * W):
         if flat[i]:
-            flat_out[i] = size[np.uint64(parent[np.uint64(run[i])])]
+            flat_out[i] = _size_of(run, parent, size, i)
     return out
 
 
@@ -243,7 +250,7 @@ def reject(points, mask, fx, ratio, min_component):  # pragma: no cover - compil
             row = np.uint64(y) * width
             for x in range(W):
                 i = row + np.uint64(x)
-                if keep[y, x] and size[np.uint64(parent[np.uint64(run[i])])] < min_component:
+                if keep[y, x] and _size_of(run, parent, size, i) < min_component:
                     keep[y, x] = False
                     small[y] = True
         if small.any():
