@@ -26,9 +26,16 @@ def _unit(dx, dy):  # pragma: no cover - compiled
 
 
 @njit(inline="always")
+def _slope(i, offset, centre, focal):  # pragma: no cover - compiled
+    """The exact ray's slope along one image axis through coordinate ``i + offset`` (for
+    x: ``(x + ox − cx) / fx``)."""
+    return (i + offset - centre) / focal
+
+
+@njit(inline="always")
 def _exact_ray(x, y, ox, oy, cam):  # pragma: no cover - compiled
     """Unit direction of the exact float64 ray through image point (x + ox, y + oy)."""
-    return _unit((x + ox - cam[2]) / cam[0], (y + oy - cam[3]) / cam[1])
+    return _unit(_slope(x, ox, cam[2], cam[0]), _slope(y, oy, cam[3], cam[1]))
 
 
 @njit(inline="always")
@@ -258,14 +265,14 @@ def transport_csr(
     (S×2 sub-pixel offsets), the camera's (fx, fy, cx, cy) and the projection
     ``[u·w, v·w, w] = KR·X + Kt`` into the ``Wp×Hp`` projector."""
     n_samples, H, W, channels = values.shape
-    # The sub-samples' rays (x + ox - cx) / fx and (y + oy - cy) / fy, per column and row.
+    # The sub-samples' ray slopes per column and per row (as _exact_ray's).
     ray_x = np.empty((n_samples, W))
     ray_y = np.empty((n_samples, H))
     for k in range(n_samples):
         for x in range(W):
-            ray_x[k, x] = (x + offsets[k, 0] - cam[2]) / cam[0]
+            ray_x[k, x] = _slope(x, offsets[k, 0], cam[2], cam[0])
         for y in range(H):
-            ray_y[k, y] = (y + offsets[k, 1] - cam[3]) / cam[1]
+            ray_y[k, y] = _slope(y, offsets[k, 1], cam[3], cam[1])
     counts = np.zeros(H * W + 1, np.int64)
     for y in prange(H):
         tex, val, su, sv, sk, grid, seen = _scratch(n_samples, channels)
